@@ -1,0 +1,320 @@
+"""The 15-segment Hanavan body model: skeleton tree, joint axis-angle pairs, forward kinematics, limits,
+and N-pose calibration of the sensors on the body (paper sections III.A and III.C, eqs. 3-4, 11-13).
+
+Segment frames: in the N-pose every segment frame is the body frame, x to the subject's right, y
+forward, z up. A segment's origin is its proximal joint (the joint towards the root of the tree; the
+lower trunk's origin is the midpoint between the hip joints). ``R_world_seg`` arrays are (S, 3, 3).
+
+Forward kinematics multiplies the local transfer matrices of eq. (11), A = [R_parent_child, offset; 0 1],
+along the tree (eq. 12); it is done as the equivalent rotation-and-offset recursion, one numpy call per
+tree level, batched over every segment of that level.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isptrack import rotations as rot
+
+SEGMENTS: tuple[str, ...] = (
+    "lower_trunk", "upper_trunk", "head",
+    "upper_arm_r", "lower_arm_r", "hand_r",
+    "upper_arm_l", "lower_arm_l", "hand_l",
+    "thigh_r", "shank_r", "foot_r",
+    "thigh_l", "shank_l", "foot_l",
+)
+PARENT: dict[str, str | None] = {
+    "lower_trunk": None, "upper_trunk": "lower_trunk", "head": "upper_trunk",
+    "upper_arm_r": "upper_trunk", "lower_arm_r": "upper_arm_r", "hand_r": "lower_arm_r",
+    "upper_arm_l": "upper_trunk", "lower_arm_l": "upper_arm_l", "hand_l": "lower_arm_l",
+    "thigh_r": "lower_trunk", "shank_r": "thigh_r", "foot_r": "shank_r",
+    "thigh_l": "lower_trunk", "shank_l": "thigh_l", "foot_l": "shank_l",
+}
+JOINT_OF: dict[str, str] = {  # child segment -> the joint at its proximal end
+    "upper_trunk": "lumbar", "head": "neck",
+    "upper_arm_r": "shoulder_r", "lower_arm_r": "elbow_r", "hand_r": "wrist_r",
+    "upper_arm_l": "shoulder_l", "lower_arm_l": "elbow_l", "hand_l": "wrist_l",
+    "thigh_r": "hip_r", "shank_r": "knee_r", "foot_r": "ankle_r",
+    "thigh_l": "hip_l", "shank_l": "knee_l", "foot_l": "ankle_l",
+}
+
+# Anatomical limits: (max swing, min twist, max twist) in degrees, twist about the child's long (z) axis.
+# Ranges of motion after the AAOS tables (Greene & Heckman, "The Clinical Measurement of Joint Motion",
+# 1994), rounded outwards so that ordinary motion is never flagged.
+JOINT_LIMITS_DEG: dict[str, tuple[float, float, float]] = {
+    "lumbar": (60, -45, 45), "neck": (80, -85, 85),
+    "shoulder_r": (180, -100, 100), "shoulder_l": (180, -100, 100),
+    "elbow_r": (155, -95, 95), "elbow_l": (155, -95, 95),
+    "wrist_r": (90, -30, 30), "wrist_l": (90, -30, 30),
+    "hip_r": (130, -50, 50), "hip_l": (130, -50, 50),
+    "knee_r": (150, -40, 40), "knee_l": (150, -40, 40),
+    "ankle_r": (60, -35, 35), "ankle_l": (60, -35, 35),
+}
+
+
+def anthropometric_lengths(height_m: float) -> dict[str, float]:
+    """Segment lengths (m) from body height: Drillis & Contini (1966) as tabulated by Winter,
+    "Biomechanics and Motor Control of Human Movement", 4th ed. (2009), fig. 4.1."""
+    H = float(height_m)
+    return {
+        "lower_trunk": 0.100 * H,   # hip centres (0.530 H) to lumbar joint (~0.630 H)
+        "upper_trunk": 0.188 * H,   # lumbar joint to shoulder level (0.818 H)
+        "head": 0.182 * H,          # shoulder level to vertex
+        "upper_arm_r": 0.186 * H, "upper_arm_l": 0.186 * H,
+        "lower_arm_r": 0.146 * H, "lower_arm_l": 0.146 * H,
+        "hand_r": 0.108 * H, "hand_l": 0.108 * H,
+        "thigh_r": 0.245 * H, "thigh_l": 0.245 * H,
+        "shank_r": 0.246 * H, "shank_l": 0.246 * H,
+        "foot_r": 0.152 * H, "foot_l": 0.152 * H,
+    }
+
+
+@dataclass
+class Geometry:
+    """Per-segment geometry in N-pose segment frames, m.
+
+    ``offset[name]``: the segment's origin (proximal joint) in its parent's frame; for the root, its
+    origin in the world. ``distal[name]``: the segment's distal end in its own frame.
+    """
+
+    offset: dict[str, np.ndarray]
+    distal: dict[str, np.ndarray]
+
+    @classmethod
+    def from_height(cls, height_m: float = 1.75, lengths: dict[str, float] | None = None,
+                    shoulder_half_width_m: float | None = None, hip_half_width_m: float | None = None,
+                    ) -> "Geometry":
+        H = float(height_m)
+        L = anthropometric_lengths(H)
+        L.update(lengths or {})
+        sw = 0.259 * H / 2 if shoulder_half_width_m is None else shoulder_half_width_m  # biacromial 0.259 H
+        hw = 0.191 * H / 4 if hip_half_width_m is None else hip_half_width_m  # pelvis width 0.191 H
+        v = lambda x, y, z: np.array([x, y, z], dtype=float)  # noqa: E731
+        off = {
+            "lower_trunk": v(0, 0, 0.530 * H),
+            "upper_trunk": v(0, 0, L["lower_trunk"]),
+            "head": v(0, 0, L["upper_trunk"]),
+            "upper_arm_r": v(sw, 0, L["upper_trunk"]), "upper_arm_l": v(-sw, 0, L["upper_trunk"]),
+            "lower_arm_r": v(0, 0, -L["upper_arm_r"]), "lower_arm_l": v(0, 0, -L["upper_arm_l"]),
+            "hand_r": v(0, 0, -L["lower_arm_r"]), "hand_l": v(0, 0, -L["lower_arm_l"]),
+            "thigh_r": v(hw, 0, 0), "thigh_l": v(-hw, 0, 0),
+            "shank_r": v(0, 0, -L["thigh_r"]), "shank_l": v(0, 0, -L["thigh_l"]),
+            "foot_r": v(0, 0, -L["shank_r"]), "foot_l": v(0, 0, -L["shank_l"]),
+        }
+        ankle_h = 0.039 * H
+        dist = {
+            "lower_trunk": v(0, 0, L["lower_trunk"]), "upper_trunk": v(0, 0, L["upper_trunk"]),
+            "head": v(0, 0, L["head"]),
+            "foot_r": v(0, 0.75 * L["foot_r"], -ankle_h), "foot_l": v(0, 0.75 * L["foot_l"], -ankle_h),
+        }
+        for s in ("upper_arm_r", "upper_arm_l", "lower_arm_r", "lower_arm_l", "hand_r", "hand_l",
+                  "thigh_r", "thigh_l", "shank_r", "shank_l"):
+            dist[s] = v(0, 0, -L[s])
+        return cls(off, dist)
+
+
+@dataclass
+class Pose:
+    """What the body model makes of one instant. S segments, J joints (model order)."""
+
+    R_world_seg: np.ndarray   # (S, 3, 3)
+    quat: np.ndarray          # (S, 4) [w, x, y, z], segment to world
+    p_prox: np.ndarray        # (S, 3) world position of each segment's proximal end, m
+    p_dist: np.ndarray        # (S, 3) world position of each segment's distal end, m
+    joint_angle: np.ndarray   # (J,) theta in [0, pi], rad
+    joint_axis: np.ndarray    # (J, 3) unit axis in the parent frame
+    joint_swing: np.ndarray   # (J,) rad
+    joint_twist: np.ndarray   # (J,) rad
+    joint_limit: np.ndarray   # (J,) bool: past an anatomical limit
+
+
+class BodyModel:
+    """A connected subset of the 15-segment tree with its geometry.
+
+    ``segments`` may be any connected subset (the upper body, one arm); its root is ``root`` when given
+    and present (``foot_l``/``foot_r`` pin that foot's sole instead of the pelvis), else the segment
+    whose parent is missing.
+    """
+
+    def __init__(self, segments: list[str] | tuple[str, ...] = SEGMENTS, geometry: Geometry | None = None,
+                 root: str = "lower_trunk", anchor: str = "fixed"):
+        segs = [s for s in SEGMENTS if s in set(segments)]
+        unknown = set(segments) - set(SEGMENTS)
+        if unknown:
+            raise ValueError(f"unknown segments: {sorted(unknown)}")
+        tops = [s for s in segs if PARENT[s] not in segs]
+        if len(tops) != 1:
+            raise ValueError(f"segments {segs} are not one connected tree (tops: {tops})")
+        self.segments = segs
+        self.top = tops[0]
+        self.index = {s: i for i, s in enumerate(segs)}
+        self.geometry = geometry or Geometry.from_height()
+        self.pin = root if root in ("foot_l", "foot_r") and root in segs else None
+        self.anchor = anchor
+        self.parent_idx = np.array([self.index.get(PARENT[s], -1) for s in segs])
+        self.joint_child = np.array([i for i, s in enumerate(segs) if s != self.top], dtype=int)
+        self.joint_parent = self.parent_idx[self.joint_child]
+        self.joints = [JOINT_OF[segs[i]] for i in self.joint_child]
+        self.offset = np.array([self.geometry.offset[s] for s in segs])
+        self.distal = np.array([self.geometry.distal[s] for s in segs])
+        self.root_pos = self.geometry.offset[self.top].copy()
+        if self.top != "lower_trunk":  # a partial body: its top segment at its N-pose height
+            self.root_pos = _npose_positions(self.geometry)[self.top]
+        lim = np.array([JOINT_LIMITS_DEG[j] for j in self.joints], dtype=float).reshape(-1, 3)
+        self.limit_swing = np.radians(lim[:, 0])
+        self.limit_twist = np.radians(lim[:, 1:])
+        depth = np.zeros(len(segs), dtype=int)
+        for i in range(len(segs)):
+            p = self.parent_idx[i]
+            depth[i] = 0 if p < 0 else depth[p] + 1
+        self.levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+        self._anchor_state: tuple[int, np.ndarray] | None = None
+
+    def joint_angles(self, R_world_seg: np.ndarray):
+        """Joint rotations R_parent_child = R_wp^T R_wc as (axis (J,3) in the parent frame, theta (J,))."""
+        Rp = R_world_seg[self.joint_parent]
+        Rc = R_world_seg[self.joint_child]
+        R_pc = np.swapaxes(Rp, -1, -2) @ Rc
+        q = rot.quat_from_matrix(R_pc)
+        axis, theta = rot.axis_angle_from_quat(q)
+        return q, axis, theta
+
+    def positions(self, R_world_seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forward kinematics (eqs. 11-12): world positions (S, 3) of proximal and distal ends."""
+        prox = np.empty((len(self.segments), 3))
+        prox[self.index[self.top]] = self.root_pos
+        for lev in self.levels:
+            par = self.parent_idx[lev]
+            prox[lev] = prox[par] + np.einsum("nij,nj->ni", R_world_seg[par], self.offset[lev])
+        dist = prox + np.einsum("nij,nj->ni", R_world_seg, self.distal)
+        if self.pin is not None or self.anchor == "stance_foot":
+            shift = self._anchor_shift(dist)
+            prox += shift
+            dist += shift
+        return prox, dist
+
+    def _anchor_shift(self, dist: np.ndarray) -> np.ndarray:
+        feet = [self.index[f] for f in ("foot_l", "foot_r") if f in self.index]
+        if not feet:
+            return np.zeros(3)
+        if self.pin is not None and self.anchor != "stance_foot":
+            i = self.index[self.pin]
+            home = _npose_positions(self.geometry, distal=True)[self.pin]
+            return home - dist[i]
+        low = feet[int(np.argmin(dist[feet, 2]))]
+        if self._anchor_state is None:
+            self._anchor_state = (low, dist[low].copy())
+        held, where = self._anchor_state
+        shift = where - dist[held]
+        if low != held:  # contact moved to the other foot: it stays where it is now
+            self._anchor_state = (low, dist[low] + shift)
+        shift[2] = 0.0 if self.pin is None else shift[2]
+        return shift
+
+    def pose(self, R_world_seg: np.ndarray) -> Pose:
+        """Joint angles, limits and positions of every segment from their orientations (S, 3, 3)."""
+        q_pc, axis, theta = self.joint_angles(R_world_seg)
+        swing, twist = rot.swing_twist_z(q_pc)
+        limit = (swing > self.limit_swing) | (twist < self.limit_twist[:, 0]) | (twist > self.limit_twist[:, 1])
+        prox, dist = self.positions(R_world_seg)
+        return Pose(R_world_seg, rot.quat_from_matrix(R_world_seg), prox, dist, theta, axis, swing, twist,
+                    limit)
+
+
+def _npose_positions(geom: Geometry, distal: bool = False) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for s in SEGMENTS:
+        p = PARENT[s]
+        out[s] = geom.offset[s].copy() if p is None else out[p] + geom.offset[s]
+    if distal:
+        return {s: out[s] + geom.distal[s] for s in SEGMENTS}
+    return out
+
+
+# --- calibration of the sensors on the body ---------------------------------------------------------
+
+class CalibrationError(ValueError):
+    """An N-pose calibration that cannot be trusted; the message says why."""
+
+
+@dataclass
+class MountCalibration:
+    """Per-segment mounting rotations R_sensor_segment and the subject's heading at calibration."""
+
+    segments: list[str]
+    R_sensor_seg: np.ndarray       # (S, 3, 3)
+    heading_rad: float
+    residual_deg: dict[str, float] = field(default_factory=dict)
+
+    def apply(self, R_world_sensor: np.ndarray) -> np.ndarray:
+        """Segment orientations from sensor orientations: R_world_seg = R_world_sensor R_sensor_seg."""
+        return R_world_sensor @ self.R_sensor_seg
+
+    def to_dict(self) -> dict:
+        return {"segments": self.segments, "R_sensor_seg": self.R_sensor_seg.round(12).tolist(),
+                "heading_rad": self.heading_rad, "residual_deg": self.residual_deg}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MountCalibration":
+        return cls(list(d["segments"]), np.asarray(d["R_sensor_seg"], dtype=float),
+                   float(d["heading_rad"]), dict(d.get("residual_deg", {})))
+
+    @classmethod
+    def identity(cls, segments: list[str]) -> "MountCalibration":
+        return cls(list(segments), np.repeat(np.eye(3)[None], len(segments), axis=0), 0.0)
+
+
+def heading_of(R_world_seg: np.ndarray) -> np.ndarray:
+    """Heading (rad, counter-clockwise from north about up) of each segment's forward (y) axis."""
+    f = R_world_seg[..., :, 1]
+    return np.arctan2(-f[..., 0], f[..., 1])
+
+
+def calibrate_npose(segments: list[str], R_world_sensor: np.ndarray, gyr: np.ndarray,
+                    reference: str = "lower_trunk", heading_rad: float | None = None,
+                    R_sensor_seg_nominal: np.ndarray | None = None,
+                    max_rate_rps: float = 0.15, max_spread_deg: float = 3.0) -> MountCalibration:
+    """N-pose calibration from a still window.
+
+    ``R_world_sensor`` (N, S, 3, 3) and ``gyr`` (N, S, 3), rad/s, cover a few seconds in which the
+    subject stands still in the N-pose. In that pose every segment's orientation is R_z(heading), so
+    R_sensor_seg = R_world_sensor^T R_z(heading). The subject's heading is ``heading_rad`` when given,
+    else that of the ``reference`` segment's sensor through its nominal mounting (its mounting is assumed
+    right about the vertical: put that pack on square). Raises :class:`CalibrationError` when a segment
+    moved (gyro or orientation spread) or the reference is missing.
+    """
+    R = np.asarray(R_world_sensor, dtype=float)
+    if R.ndim != 4 or R.shape[1] != len(segments) or R.shape[0] < 2:
+        raise CalibrationError("need at least two samples of every segment")
+    if not np.all(np.isfinite(R)):
+        raise CalibrationError("a sensor has no orientation yet (missing or not started)")
+    rate = np.linalg.norm(np.asarray(gyr, dtype=float), axis=-1).max(axis=0)
+    moving = [s for s, r in zip(segments, rate) if r > max_rate_rps]
+    if moving:
+        raise CalibrationError(f"subject moved during calibration: {', '.join(moving)} turned faster "
+                               f"than {np.degrees(max_rate_rps):.0f} deg/s")
+    q = rot.quat_from_matrix(R)
+    qm = q.mean(axis=0)
+    # sign-align to the mean before averaging
+    q = np.where((q * q[:1]).sum(-1, keepdims=True) < 0, -q, q)
+    qm = q.mean(axis=0)
+    qm /= np.linalg.norm(qm, axis=-1, keepdims=True)
+    spread = np.degrees(2 * np.arccos(np.clip(np.abs((q * qm).sum(-1)), 0, 1))).max(axis=0)
+    drift = [s for s, d in zip(segments, spread) if d > max_spread_deg]
+    if drift:
+        raise CalibrationError(f"subject moved during calibration: {', '.join(drift)} turned more than "
+                               f"{max_spread_deg:g} deg")
+    Rm = rot.matrix_from_quat(qm)
+    nominal = (np.repeat(np.eye(3)[None], len(segments), axis=0) if R_sensor_seg_nominal is None
+               else np.asarray(R_sensor_seg_nominal, dtype=float))
+    if heading_rad is None:
+        if reference not in segments:
+            raise CalibrationError(f"reference segment {reference!r} has no ISP: give heading explicitly")
+        i = segments.index(reference)
+        heading_rad = float(heading_of(Rm[i] @ nominal[i]))
+    Rz = rot.rot_z(heading_rad)
+    R_sensor_seg = np.swapaxes(Rm, -1, -2) @ Rz
+    resid = {s: float(d) for s, d in zip(segments, spread)}
+    return MountCalibration(list(segments), R_sensor_seg, float(heading_rad), resid)

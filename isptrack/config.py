@@ -1,0 +1,192 @@
+"""Configuration model of isptrackd (``config.toml``), validated with pydantic.
+
+Every key is documented in ``docs/configuration.md``. :func:`load` turns a TOML file into a
+:class:`Config` or raises :class:`ConfigError`, whose ``problems`` name each offending key path
+(``isp[3].baud``) with what is wrong.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from isptrack.body import SEGMENTS
+
+EX_CONFIG = 78  # sysexits.h: configuration error
+
+
+class ConfigError(Exception):
+    """A configuration that cannot be used; ``problems`` is a list of (key path, message)."""
+
+    def __init__(self, problems: list[tuple[str, str]], source: str = ""):
+        self.problems = problems
+        self.source = source
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        head = f"invalid configuration {self.source}".rstrip() + ":"
+        return "\n".join([head] + [f"  {p or '<top>'}: {m}" for p, m in self.problems])
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LoopConfig(_Model):
+    rate_hz: float = Field(100.0, ge=20.0, le=2000.0, description="fusion loop rate, Hz (>= 20)")
+    delay_ms: float = Field(10.0, ge=0.0, le=1000.0,
+                            description="each tick describes the instant this long before it, ms")
+    timeout_ms: float = Field(250.0, gt=0.0, le=60000.0,
+                              description="a segment with no sample for this long is invalid, ms")
+
+
+class ZenohConfig(_Model):
+    mode: Literal["router", "peer", "client"] = "router"
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    multicast_scouting: bool = False
+    config_file: str | None = Field(None, description="zenoh json5 file; the keys above override it")
+
+
+class PublishConfig(_Model):
+    joints: bool = True
+    segments: bool = True
+    status_hz: float = Field(1.0, gt=0.0, le=50.0)
+
+
+class FusionConfig(_Model):
+    method: Literal["zhu2004", "zhu2004_fading", "gyro", "accmag"] = "zhu2004_fading"
+    gyr_noise_rps_rthz: float = Field(0.005, gt=0.0, description="gyro noise density, rad/s/sqrt(Hz)")
+    acc_noise_mps2_rthz: float = Field(0.02, gt=0.0, description="accelerometer noise density")
+    mag_noise_ut_rthz: float = Field(0.1, gt=0.0, description="magnetometer noise density, uT/sqrt(Hz)")
+
+
+class BodyConfig(_Model):
+    height_m: float = Field(1.75, gt=0.5, lt=2.6)
+    root: Literal["lower_trunk", "foot_l", "foot_r"] = "lower_trunk"
+    lengths_m: dict[str, float] = Field(default_factory=dict,
+                                        description="per-segment length overrides, m")
+    clamp_limits: bool = False
+
+    @field_validator("lengths_m")
+    @classmethod
+    def _known_segments(cls, v: dict[str, float]) -> dict[str, float]:
+        for k, length in v.items():
+            if k not in SEGMENTS:
+                raise ValueError(f"unknown segment {k!r} (known: {', '.join(SEGMENTS)})")
+            if not 0.0 < length < 1.5:
+                raise ValueError(f"length of {k!r} must be in (0, 1.5) m, got {length}")
+        return v
+
+
+class CalibrationConfig(_Model):
+    file: str = Field("calibration.json", description="where the N-pose calibration is kept")
+    queryable: bool = True
+    on_start: bool = Field(True, description="calibrate automatically on the first still N-pose")
+    still_s: float = Field(1.0, gt=0.1, le=30.0, description="stillness needed for N-pose calibration")
+
+
+class IspConfig(_Model):
+    segment: str
+    port: str = Field(min_length=1, description="device path or pyserial URL (sim://, socket://, loop://)")
+    baud: int = Field(115200, ge=300, le=3_000_000)
+    protocol: Literal["binary", "ascii"] = "binary"
+    device: int = Field(0, ge=0, le=255)
+    acc_lsb: float | None = Field(None, gt=0.0)
+    gyr_lsb: float | None = Field(None, gt=0.0)
+    mag_lsb: float | None = Field(None, gt=0.0)
+
+    @field_validator("segment")
+    @classmethod
+    def _known_segment(cls, v: str) -> str:
+        if v not in SEGMENTS:
+            raise ValueError(f"unknown segment {v!r} (known: {', '.join(SEGMENTS)})")
+        return v
+
+
+class Config(_Model):
+    subject: str = Field("s1", pattern=r"^[A-Za-z0-9_\-]{1,64}$")
+    loop: LoopConfig = LoopConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    publish: PublishConfig = PublishConfig()
+    fusion: FusionConfig = FusionConfig()
+    body: BodyConfig = BodyConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
+    isp: list[IspConfig] = Field(default_factory=list)
+
+    def segments(self) -> list[str]:
+        """The configured segments in body-model order."""
+        have = {i.segment for i in self.isp}
+        return [s for s in SEGMENTS if s in have]
+
+
+def _path(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _cross_checks(cfg: Config) -> list[tuple[str, str]]:
+    problems = []
+    seen_seg: dict[str, int] = {}
+    seen_dev: dict[tuple[str, int], int] = {}
+    for i, isp in enumerate(cfg.isp):
+        if isp.segment in seen_seg:
+            problems.append((f"isp[{i}].segment",
+                             f"segment {isp.segment!r} already used by isp[{seen_seg[isp.segment]}]"))
+        seen_seg.setdefault(isp.segment, i)
+        key = (isp.port, isp.device)
+        if key in seen_dev:
+            problems.append((f"isp[{i}].device",
+                             f"port {isp.port!r} device {isp.device} already used by isp[{seen_dev[key]}]"))
+        seen_dev.setdefault(key, i)
+    if not cfg.isp:
+        problems.append(("isp", "no ISP configured: add at least one [[isp]] table"))
+    return problems
+
+
+def from_dict(data: dict, source: str = "") -> Config:
+    """Validate a parsed TOML document; raises :class:`ConfigError` naming every bad key."""
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as e:
+        problems = []
+        for err in e.errors():
+            msg = err["msg"]
+            if err["type"] == "extra_forbidden":
+                msg = "unknown key"
+            problems.append((_path(err["loc"]), msg))
+        raise ConfigError(problems, source) from None
+    problems = _cross_checks(cfg)
+    if problems:
+        raise ConfigError(problems, source)
+    return cfg
+
+
+def loads(text: str, source: str = "") -> Config:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError([("", f"not valid TOML: {e}")], source) from None
+    return from_dict(data, source)
+
+
+def load(path: str | Path) -> Config:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError([("", f"cannot read {p}: {e.strerror}")], str(p)) from None
+    return loads(text, str(p))
+
+
+def default_path() -> Path:
+    """The embedded default configuration (simulated ISPs), shipped inside the package."""
+    return Path(__file__).with_name("default_config.toml")

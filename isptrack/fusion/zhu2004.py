@@ -1,0 +1,189 @@
+"""The linear Kalman filter of Zhu & Zhou (2004), section III.B, eqs. (6)-(10), batched over segments.
+
+State S = [g; H] (6,): the gravity (specific force at rest, m/s^2) and magnetic field (uT) vectors in
+sensor axes. A world-fixed vector v seen from a frame rotating at omega (sensor axes) obeys
+dv/dt = -omega x v (the paper's printed eq. (9) has the opposite sign and a garbled magnetic block); over
+a sample interval the exact transition is the rotation Phi = exp(-[omega]x dt), applied to both halves,
+so the state keeps its length. Gyro noise (density sigma_w) enters as Q = sigma_w^2 dt V V^T with
+V = [[g]x; [H]x], which correlates the two halves. The measurement is the identity (eq. 10): z = [acc; mag].
+
+The fading-memory variant (the paper's section VI proposal against its lag) inflates the predicted
+covariance by an adaptive factor lambda >= 1 driven by the innovations, and adapts the measurement noise:
+the accelerometer's grows with its disagreement from the predicted gravity (linear acceleration), the
+magnetometer's with the field's departure from the learned norm and dip (magnetic disturbance). Which
+measurement was down-weighted is reported per segment in ``flags``.
+
+The orientation R_world_sensor is the TRIAD solution of the estimated (g, H): up from g, heading from
+the horizontal part of H.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from isptrack import rotations as rot
+
+FLAG_ACC = 1      # accelerometer down-weighted (linear acceleration)
+FLAG_MAG = 2      # magnetometer down-weighted (magnetic disturbance)
+FLAG_FADING = 4   # fading memory active
+G = 9.80665
+
+
+@dataclass(frozen=True)
+class Zhu2004Params:
+    """Tunables. Noise densities so that per-sample std = density * sqrt(rate)."""
+
+    gyr_noise_rps_rthz: float = 0.005      # gyro noise density driving the state model, rad/s/sqrt(Hz)
+    acc_noise_mps2_rthz: float = 0.02      # accelerometer measurement noise density
+    mag_noise_ut_rthz: float = 0.1         # magnetometer measurement noise density
+    acc_motion_std_mps2: float = 0.0       # extra accelerometer std allowed for linear acceleration
+    adaptive: bool = True                  # adaptive measurement noise (the fading variant)
+    fading: bool = True                    # adaptive fading memory on the predicted covariance
+    acc_reject_gain: float = 3.0           # std added per m/s^2 of |acc - g_pred| (adaptive)
+    mag_reject_gain: float = 3.0           # std added per uT of field departure (adaptive)
+    mag_dip_reject_gain: float = 1.0       # std added per degree of dip departure (adaptive)
+    fading_max: float = 1.2                # cap of the fading factor lambda
+    field_learn_s: float = 10.0            # time constant of the learned field norm and dip
+    flag_ratio: float = 4.0                # a measurement is flagged when its std grew by this factor
+
+    @classmethod
+    def plain(cls, **kw) -> "Zhu2004Params":
+        """The paper's filter as printed: fixed noises, no fading, no adaptation."""
+        base = dict(adaptive=False, fading=False, acc_motion_std_mps2=1.0)
+        base.update(kw)
+        return cls(**base)
+
+    def with_(self, **kw) -> "Zhu2004Params":
+        return replace(self, **kw)
+
+
+class Zhu2004:
+    """Batched filter for B segments. State is exposed for diagnostics: ``x`` (B,6), ``P`` (B,6,6),
+    ``r_acc``/``r_mag`` (B,) the measurement stds used for the last sample, ``lam`` (B,) fading factor,
+    ``field_norm``/``field_dip`` (B,) the learned undisturbed field."""
+
+    def __init__(self, n: int, params: Zhu2004Params = Zhu2004Params(), rate_hz: float = 100.0):
+        self.n = n
+        self.p = params
+        self.rate = rate_hz
+        self.x = np.zeros((n, 6))
+        self.P = np.repeat(np.eye(6)[None], n, axis=0)
+        self.initialised = np.zeros(n, dtype=bool)
+        self.flags = np.zeros(n, dtype=np.uint8)
+        self.last_gyr = np.zeros((n, 3))
+        self.r_acc = np.zeros(n)
+        self.r_mag = np.zeros(n)
+        self.lam = np.ones(n)
+        self.field_norm = np.zeros(n)
+        self.field_dip = np.zeros(n)
+        self._eye6 = np.eye(6)
+
+    def _base_std(self, dt):
+        p = self.p
+        rate = 1.0 / dt
+        a = np.sqrt(p.acc_noise_mps2_rthz**2 * rate + p.acc_motion_std_mps2**2)
+        m = p.mag_noise_ut_rthz * np.sqrt(rate)
+        return a, m
+
+    def _init(self, acc, mag, m):
+        self.x[m, :3] = acc[m]
+        self.x[m, 3:] = mag[m]
+        a, mm = self._base_std(1.0 / self.rate)
+        P0 = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
+        self.P[m] = P0
+        g = np.linalg.norm(acc[m], axis=-1)
+        h = np.linalg.norm(mag[m], axis=-1)
+        self.field_norm[m] = h
+        self.field_dip[m] = np.degrees(np.arcsin(np.clip(-(acc[m] * mag[m]).sum(-1) / (g * h + 1e-12),
+                                                         -1, 1)))
+        self.initialised |= m
+
+    def update(self, gyr, acc, mag, dt, mask=None):
+        p = self.p
+        gyr = np.asarray(gyr, dtype=float)
+        acc = np.asarray(acc, dtype=float)
+        mag = np.asarray(mag, dtype=float)
+        m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        new = m & ~self.initialised
+        if new.any():
+            self._init(acc, mag, new)
+            self.last_gyr[new] = gyr[new]
+        run = m & ~new
+        w = 0.5 * (gyr + self.last_gyr)  # rate over the interval: mean of its two ends
+        self.last_gyr[m] = gyr[m]
+        if not run.any():
+            return
+        dt = np.broadcast_to(np.asarray(dt, dtype=float), (self.n,))
+        # --- predict: exact rotation of both vectors, covariance through the same rotation
+        Phi = rot.rotvec_to_matrix(-w * dt[:, None])                         # (B,3,3)
+        g = np.einsum("bij,bj->bi", Phi, self.x[:, :3])
+        h = np.einsum("bij,bj->bi", Phi, self.x[:, 3:])
+        F = np.zeros((self.n, 6, 6))
+        F[:, :3, :3] = Phi
+        F[:, 3:, 3:] = Phi
+        V = np.concatenate([rot.skew(g), rot.skew(h)], axis=1)              # (B,6,3)
+        Q = (p.gyr_noise_rps_rthz**2 * dt)[:, None, None] * (V @ np.swapaxes(V, 1, 2))
+        FPF = F @ self.P @ np.swapaxes(F, 1, 2)
+        # --- measurement noise
+        a_std, m_std = self._base_std(dt)
+        a_std = np.broadcast_to(a_std, (self.n,)).copy()
+        m_std = np.broadcast_to(m_std, (self.n,)).copy()
+        flags = np.zeros(self.n, dtype=np.uint8)
+        if p.adaptive:
+            a_dev = np.linalg.norm(acc - g, axis=-1)
+            a_std = np.sqrt(a_std**2 + (p.acc_reject_gain * a_dev) ** 2)
+            hn = np.linalg.norm(mag, axis=-1)
+            an = np.linalg.norm(acc, axis=-1)
+            dip = np.degrees(np.arcsin(np.clip(-(acc * mag).sum(-1) / (an * hn + 1e-12), -1, 1)))
+            n_dev = np.abs(hn - self.field_norm)
+            d_dev = np.abs(dip - self.field_dip)
+            m_std = np.sqrt(m_std**2 + (p.mag_reject_gain * n_dev) ** 2
+                            + (p.mag_dip_reject_gain * d_dev) ** 2)
+            base_a, base_m = self._base_std(dt)
+            flags |= np.where(a_std > p.flag_ratio * base_a, FLAG_ACC, 0).astype(np.uint8)
+            mag_bad = m_std > p.flag_ratio * base_m
+            flags |= np.where(mag_bad, FLAG_MAG, 0).astype(np.uint8)
+            # learn the undisturbed field slowly, only while it looks undisturbed and acc is quiet
+            k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0)
+            self.field_norm += k * (hn - self.field_norm)
+            self.field_dip += k * (dip - self.field_dip)
+        R_diag = np.concatenate([np.repeat(a_std[:, None] ** 2, 3, 1), np.repeat(m_std[:, None] ** 2, 3, 1)],
+                                axis=1)
+        x_pred = np.concatenate([g, h], axis=1)
+        nu = np.concatenate([acc, mag], axis=1) - x_pred
+        if p.fading:
+            # innovation-based fading factor: lambda = tr(nu nu^T - R) / tr(F P F^T + Q), clipped
+            num = (nu**2 - R_diag).sum(-1)
+            den = np.trace(FPF + Q, axis1=1, axis2=2)
+            lam = np.clip(num / np.maximum(den, 1e-12), 1.0, p.fading_max)
+            flags |= np.where(lam > 1.0 + 1e-9, FLAG_FADING, 0).astype(np.uint8)
+        else:
+            lam = np.ones(self.n)
+        Pp = lam[:, None, None] * FPF + Q
+        # --- update with the identity measurement
+        S = Pp + R_diag[:, :, None] * self._eye6
+        K = np.swapaxes(np.linalg.solve(S, Pp), 1, 2)      # P S^-1 (both symmetric)
+        x_new = x_pred + np.einsum("bij,bj->bi", K, nu)
+        P_new = Pp - K @ Pp
+        P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
+        r = run[:, None]
+        self.x = np.where(r, x_new, self.x)
+        self.P = np.where(r[:, :, None], P_new, self.P)
+        self.r_acc = np.where(run, a_std, self.r_acc)
+        self.r_mag = np.where(run, m_std, self.r_mag)
+        self.lam = np.where(run, lam, self.lam)
+        self.flags = np.where(run, flags, self.flags)
+
+    def matrix(self, dt_ahead=None) -> np.ndarray:
+        """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""
+        g, h = self.x[:, :3], self.x[:, 3:]
+        if dt_ahead is not None:
+            Phi = rot.rotvec_to_matrix(-self.last_gyr * np.asarray(dt_ahead, dtype=float)[..., None])
+            g = np.einsum("bij,bj->bi", Phi, g)
+            h = np.einsum("bij,bj->bi", Phi, h)
+        return rot.triad(g, h)
+
+    def quat(self, dt_ahead=None) -> np.ndarray:
+        return rot.quat_from_matrix(self.matrix(dt_ahead))

@@ -1,0 +1,440 @@
+"""The ISP wire protocol, version 1 (``shared/PROTOCOL.md``): encoders and incremental decoders.
+
+Binary framing: ``A5 5A LEN PAYLOAD[LEN] CRC16`` (CRC-16/CCITT-FALSE over LEN and PAYLOAD, little-endian).
+A frame whose CRC fails is discarded and scanning resumes at the byte after its SYNC0, so a corrupt or
+false frame never swallows the valid frame behind it. The ASCII variant carries one sample a line.
+
+Decoders are incremental and pure: ``feed(bytes)`` returns what became complete. Samples come out as a
+:class:`SampleBatch` of numpy arrays in SI units (m/s^2, rad/s, microtesla), converted with the device's
+sensitivities (from INFO or given by the operator); samples of a device whose sensitivities are not yet
+known are counted as dropped.
+"""
+
+from __future__ import annotations
+
+import struct
+from binascii import crc_hqx
+from dataclasses import asdict, dataclass, field
+from functools import reduce
+from operator import xor
+
+import numpy as np
+
+SYNC = b"\xa5\x5a"
+MSG_SAMPLE = 0x01
+MSG_INFO = 0x02
+SAMPLE_LEN = 26
+INFO_LEN = 30
+MAX_LEN = 250
+ASCII_MAX_LINE = 256
+
+_SAMPLE = struct.Struct("<BBHI9h")      # type, dev, seq, t_us, acc[3], gyr[3], mag[3]
+_SAMPLE_BODY = struct.Struct("<BHI9h")  # after the type byte
+_INFO = struct.Struct("<BB12sBBHfff")
+
+
+def crc16(data: bytes | bytearray | memoryview) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, xorout 0). crc16(b"123456789") == 0x29B1."""
+    return crc_hqx(data, 0xFFFF)
+
+
+def encode_frame(payload: bytes) -> bytes:
+    """Wrap a payload (its first byte is the message type) in SYNC, LEN and CRC."""
+    n = len(payload)
+    if not 1 <= n <= MAX_LEN:
+        raise ValueError(f"payload length {n} outside 1..{MAX_LEN}")
+    body = bytes([n]) + payload
+    return SYNC + body + struct.pack("<H", crc16(body))
+
+
+def encode_sample(dev: int, seq: int, t_us: int, acc, gyr, mag) -> bytes:
+    """One SAMPLE frame (31 bytes) from raw counts; seq and t_us wrap as the device's do."""
+    payload = _SAMPLE.pack(MSG_SAMPLE, dev, seq & 0xFFFF, t_us & 0xFFFFFFFF, *acc, *gyr, *mag)
+    return encode_frame(payload)
+
+
+def encode_samples(dev: int, seq, t_us, counts) -> bytes:
+    """Many SAMPLE frames of one device at once: ``seq`` (n,), ``t_us`` (n,), ``counts`` (n, 9) int."""
+    out = bytearray(31 * len(seq))
+    pack = _SAMPLE.pack_into
+    c = np.asarray(counts, dtype=np.int64).tolist()
+    s = (np.asarray(seq, dtype=np.int64) & 0xFFFF).tolist()
+    t = (np.asarray(t_us, dtype=np.int64) & 0xFFFFFFFF).tolist()
+    mv = memoryview(out)
+    for k in range(len(s)):
+        o = 31 * k
+        out[o] = 0xA5
+        out[o + 1] = 0x5A
+        out[o + 2] = SAMPLE_LEN
+        pack(out, o + 3, MSG_SAMPLE, dev, s[k], t[k], *c[k])
+        crc = crc_hqx(mv[o + 2:o + 29], 0xFFFF)
+        out[o + 29] = crc & 0xFF
+        out[o + 30] = crc >> 8
+    return bytes(out)
+
+
+@dataclass(frozen=True)
+class Info:
+    """Message 0x02 INFO: who a device is and how to read its counts."""
+
+    dev: int
+    serial: str
+    fw_major: int
+    fw_minor: int
+    rate_hz: int
+    acc_lsb: float   # m/s^2 per count
+    gyr_lsb: float   # rad/s per count
+    mag_lsb: float   # uT per count
+
+    def sensitivities(self) -> tuple[float, float, float]:
+        return (self.acc_lsb, self.gyr_lsb, self.mag_lsb)
+
+
+REFERENCE_LSB = (9.80665e-3, 1e-3, 0.1)
+
+
+def encode_info(info: Info) -> bytes:
+    payload = _INFO.pack(MSG_INFO, info.dev, info.serial.encode("ascii")[:12], info.fw_major,
+                         info.fw_minor, info.rate_hz, info.acc_lsb, info.gyr_lsb, info.mag_lsb)
+    return encode_frame(payload)
+
+
+def encode_ascii(dev: int, seq: int, t_us: int, acc, gyr, mag) -> bytes:
+    """One ASCII-variant line, values in SI units."""
+    vals = ",".join(f"{v:.6g}" for v in (*acc, *gyr, *mag))
+    body = f"ISP,{dev},{seq & 0xFFFF},{t_us & 0xFFFFFFFF},{vals}".encode("ascii")
+    return b"$" + body + b"*" + f"{reduce(xor, body, 0):02X}".encode("ascii") + b"\r\n"
+
+
+@dataclass
+class Counters:
+    """What a decoder has seen on one port. Every byte is either in a frame or in ``bytes_discarded``."""
+
+    bytes: int = 0
+    frames: int = 0            # valid frames (any type)
+    samples: int = 0           # SAMPLE messages delivered in SI units
+    infos: int = 0
+    crc_errors: int = 0        # candidate frames whose CRC failed (binary) / bad checksums (ascii)
+    bad_length: int = 0        # LEN of 0 or > 250, or a known type with the wrong LEN
+    resyncs: int = 0           # times bytes were skipped to find the next SYNC
+    bytes_discarded: int = 0
+    unknown_types: int = 0
+    malformed: int = 0         # ascii: wrong field count, unparsable number, overlong line
+    dropped_no_info: int = 0   # samples of a device whose sensitivities are not known yet
+    duplicates: int = 0
+    seq_gaps: int = 0          # gaps in seq
+    lost_samples: int = 0      # samples missing inside those gaps
+    restarts: int = 0          # device restarted or swapped (INFO changed, seq/t_us went backwards)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SampleBatch:
+    """Samples decoded from one ``feed``, in arrival order; n samples.
+
+    dev (n,) int; seq (n,) int; t_us (n,) int64, the raw device clock (wraps at 2^32);
+    restart (n,) bool, true on the first sample after that device restarted;
+    acc (n, 3) m/s^2; gyr (n, 3) rad/s; mag (n, 3) uT.
+    """
+
+    dev: np.ndarray
+    seq: np.ndarray
+    t_us: np.ndarray
+    restart: np.ndarray
+    acc: np.ndarray
+    gyr: np.ndarray
+    mag: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.dev)
+
+    @staticmethod
+    def empty() -> "SampleBatch":
+        z = np.zeros(0, dtype=np.int64)
+        v = np.zeros((0, 3))
+        return SampleBatch(z, z, z, np.zeros(0, dtype=bool), v, v, v)
+
+    @staticmethod
+    def concat(batches: list["SampleBatch"]) -> "SampleBatch":
+        if not batches:
+            return SampleBatch.empty()
+        if len(batches) == 1:
+            return batches[0]
+        return SampleBatch(*(np.concatenate([getattr(b, f) for b in batches])
+                             for f in ("dev", "seq", "t_us", "restart", "acc", "gyr", "mag")))
+
+
+@dataclass
+class Decoded:
+    """What one ``feed`` produced."""
+
+    samples: SampleBatch
+    infos: list[Info] = field(default_factory=list)
+    restarts: list[int] = field(default_factory=list)   # device ids that restarted or were swapped
+
+
+@dataclass
+class _Dev:
+    lsb: tuple[float, float, float] | None = None
+    fixed: bool = False          # sensitivities given by the operator: INFO does not override them
+    info: Info | None = None
+    seq: int | None = None
+    t_us: int | None = None
+
+
+class _Tracker:
+    """Per-device state shared by both decoders: sensitivities, seq gaps, restarts, SI conversion."""
+
+    def __init__(self, counters: Counters, sensitivities: dict[int, tuple[float, float, float]] | None):
+        self.c = counters
+        self.devs: dict[int, _Dev] = {}
+        for d, lsb in (sensitivities or {}).items():
+            self.devs[d] = _Dev(lsb=tuple(lsb), fixed=True)
+
+    def dev(self, d: int) -> _Dev:
+        st = self.devs.get(d)
+        if st is None:
+            st = self.devs[d] = _Dev()
+        return st
+
+    def info(self, info: Info, out: Decoded) -> None:
+        st = self.dev(info.dev)
+        if st.info is not None and (st.info.serial != info.serial
+                                    or st.info.sensitivities() != info.sensitivities()):
+            self.c.restarts += 1
+            out.restarts.append(info.dev)
+            st.seq = st.t_us = None
+        st.info = info
+        if not st.fixed:
+            st.lsb = info.sensitivities()
+        out.infos.append(info)
+
+    def convert(self, raw: np.ndarray, si: bool, out: Decoded, batches: list[SampleBatch]) -> None:
+        """raw: (n, 12) [dev, seq, t_us, acc3, gyr3, mag3], counts (binary) or SI (ascii)."""
+        devs = raw[:, 0].astype(np.int64)
+        for d in np.unique(devs).tolist():
+            sel = raw[devs == d]
+            st = self.dev(d)
+            if not si and st.lsb is None:
+                self.c.dropped_no_info += len(sel)
+                continue
+            seq = sel[:, 1].astype(np.int64)
+            t = sel[:, 2].astype(np.int64)
+            prev_seq = seq[0] - 1 if st.seq is None else st.seq
+            prev_t = t[0] - 1 if st.t_us is None else st.t_us
+            dseq = (np.diff(seq, prepend=prev_seq) + 0x8000) % 0x10000 - 0x8000
+            dt = (np.diff(t, prepend=prev_t) + 0x80000000) % 0x100000000 - 0x80000000
+            restart = (dt < 0) | (dseq < 0)
+            dup = (dseq == 0) & (dt == 0)
+            gaps = (dseq > 1) & ~restart
+            self.c.seq_gaps += int(gaps.sum())
+            self.c.lost_samples += int((dseq[gaps] - 1).sum())
+            nrest = int(restart.sum())
+            if nrest:
+                self.c.restarts += nrest
+                out.restarts.extend([d] * nrest)
+            if dup.any():
+                self.c.duplicates += int(dup.sum())
+                keep = ~dup
+                sel, seq, t, restart = sel[keep], seq[keep], t[keep], restart[keep]
+            if len(sel) == 0:
+                continue
+            st.seq = int(seq[-1])
+            st.t_us = int(t[-1])
+            vals = sel[:, 3:12].astype(float)
+            if not si:
+                a, g, m = st.lsb
+                vals = vals * np.repeat(np.array([a, g, m]), 3)
+            self.c.samples += len(sel)
+            batches.append(SampleBatch(np.full(len(sel), d, dtype=np.int64), seq, t, restart,
+                                       vals[:, 0:3], vals[:, 3:6], vals[:, 6:9]))
+
+
+class BinaryDecoder:
+    """Incremental decoder of the binary framing. ``feed(data)`` -> :class:`Decoded`.
+
+    ``sensitivities`` maps device id -> (acc_lsb, gyr_lsb, mag_lsb) given by the operator; otherwise
+    they come from each device's INFO.
+    """
+
+    def __init__(self, sensitivities: dict[int, tuple[float, float, float]] | None = None):
+        self.counters = Counters()
+        self._buf = bytearray()
+        self._t = _Tracker(self.counters, sensitivities)
+
+    @property
+    def devices(self) -> dict[int, _Dev]:
+        return self._t.devs
+
+    def feed(self, data: bytes) -> Decoded:
+        c = self.counters
+        c.bytes += len(data)
+        buf = self._buf
+        buf += data
+        n = len(buf)
+        mv = memoryview(buf)
+        out = Decoded(SampleBatch.empty())
+        batches: list[SampleBatch] = []
+        raw: list[tuple] = []
+        unpack = _SAMPLE_BODY.unpack_from
+        p = 0
+        discarded = 0
+        try:
+            while True:
+                i = buf.find(SYNC, p)
+                if i < 0:
+                    keep = n - 1 if n > p and buf[n - 1] == 0xA5 else n
+                    if keep > p:
+                        discarded += keep - p
+                        c.resyncs += 1
+                    p = keep
+                    break
+                if i > p:
+                    discarded += i - p
+                    c.resyncs += 1
+                    p = i
+                if i + 3 > n:
+                    break
+                length = buf[i + 2]
+                if length == 0 or length > MAX_LEN:
+                    c.bad_length += 1
+                    discarded += 1
+                    p = i + 1
+                    continue
+                end = i + 5 + length
+                if end > n:
+                    break
+                if crc_hqx(mv[i + 2:end - 2], 0xFFFF) != buf[end - 2] | (buf[end - 1] << 8):
+                    c.crc_errors += 1
+                    discarded += 1
+                    p = i + 1
+                    continue
+                c.frames += 1
+                typ = buf[i + 3]
+                if typ == MSG_SAMPLE:
+                    if length == SAMPLE_LEN:
+                        raw.append(unpack(buf, i + 4))
+                    else:
+                        c.bad_length += 1
+                elif typ == MSG_INFO:
+                    if length == INFO_LEN:
+                        if raw:
+                            self._t.convert(np.array(raw, dtype=np.int64), False, out, batches)
+                            raw = []
+                        self._info(mv[i + 3:end - 2], out)
+                    else:
+                        c.bad_length += 1
+                else:
+                    c.unknown_types += 1
+                p = end
+        finally:
+            mv.release()
+        c.bytes_discarded += discarded
+        del buf[:p]
+        if raw:
+            self._t.convert(np.array(raw, dtype=np.int64), False, out, batches)
+        out.samples = SampleBatch.concat(batches)
+        return out
+
+    def _info(self, payload, out: Decoded) -> None:
+        _, dev, serial, fmaj, fmin, rate, a, g, m = _INFO.unpack(payload)
+        self.counters.infos += 1
+        info = Info(dev, serial.rstrip(b"\0").decode("ascii", "replace"), fmaj, fmin, rate, a, g, m)
+        self._t.info(info, out)
+
+
+class AsciiDecoder:
+    """Incremental decoder of the ASCII variant: ``$ISP,dev,seq,t_us,ax..mz*CS\\r\\n``, SI units."""
+
+    def __init__(self, sensitivities=None):
+        self.counters = Counters()
+        self._buf = bytearray()
+        self._t = _Tracker(self.counters, None)
+        self._skip = False  # inside an overlong line: drop until its newline
+
+    @property
+    def devices(self) -> dict[int, _Dev]:
+        return self._t.devs
+
+    def feed(self, data: bytes) -> Decoded:
+        c = self.counters
+        c.bytes += len(data)
+        self._buf += data
+        lines = self._buf.split(b"\n")
+        tail = lines.pop()
+        out = Decoded(SampleBatch.empty())
+        rows = []
+        for line in lines:
+            if self._skip:
+                self._skip = False
+                c.bytes_discarded += len(line) + 1
+                continue
+            row = self._parse(bytes(line))
+            if row is None:
+                c.bytes_discarded += len(line) + 1
+            else:
+                c.frames += 1
+                rows.append(row)
+        if len(tail) > ASCII_MAX_LINE:
+            c.malformed += 0 if self._skip else 1
+            c.bytes_discarded += len(tail)
+            self._skip = True
+            tail = b""
+        self._buf = bytearray(tail)
+        batches: list[SampleBatch] = []
+        if rows:
+            arr = np.array(rows, dtype=float)
+            self._t.convert(arr, True, out, batches)
+        out.samples = SampleBatch.concat(batches)
+        return out
+
+    def _parse(self, line: bytes):
+        c = self.counters
+        line = line.rstrip(b"\r")
+        if len(line) + 1 > ASCII_MAX_LINE:
+            c.malformed += 1
+            return None
+        start = line.find(b"$")
+        if start < 0:
+            if line.strip():
+                c.malformed += 1
+            return None
+        star = line.rfind(b"*")
+        if star < start or len(line) - star != 3:
+            c.malformed += 1
+            return None
+        body = line[start + 1:star]
+        try:
+            cs = int(line[star + 1:], 16)
+        except ValueError:
+            c.malformed += 1
+            return None
+        if reduce(xor, body, 0) != cs:
+            c.crc_errors += 1
+            return None
+        parts = body.split(b",")
+        if len(parts) != 13 or parts[0] != b"ISP":
+            c.malformed += 1
+            return None
+        try:
+            dev, seq, t = int(parts[1]), int(parts[2]), int(parts[3])
+            vals = [float(x) for x in parts[4:]]
+        except ValueError:
+            c.malformed += 1
+            return None
+        if not (0 <= dev <= 255 and 0 <= seq <= 0xFFFF and 0 <= t <= 0xFFFFFFFF) or not np.all(
+                np.isfinite(vals)):
+            c.malformed += 1
+            return None
+        return (dev, seq, t, *vals)
+
+
+def make_decoder(protocol: str, sensitivities=None):
+    """The decoder for a port's ``protocol`` ("binary" or "ascii")."""
+    if protocol == "binary":
+        return BinaryDecoder(sensitivities)
+    if protocol == "ascii":
+        return AsciiDecoder()
+    raise ValueError(f"unknown protocol {protocol!r}")

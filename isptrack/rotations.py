@@ -1,0 +1,226 @@
+"""Rotations: matrices, unit quaternions [w, x, y, z], axis-angle pairs, the paper's Euler angles.
+
+Conventions (DESIGN.md): ``R_a_b`` maps vectors in frame b to frame a. Every function is batched over
+leading axes: a (..., 3, 3) array of matrices, (..., 4) quaternions, (..., 3) vectors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_EPS = 1e-12
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices [v]x, (..., 3) -> (..., 3, 3), so that skew(a) @ b == cross(a, b)."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def rot_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Rot(K, theta) of the paper's eq. (1): rotation by ``theta`` (rad) about unit ``axis`` (..., 3)."""
+    k = np.asarray(axis, dtype=float)
+    th = np.asarray(theta, dtype=float)[..., None, None]
+    kk = k[..., :, None] * k[..., None, :]
+    return np.cos(th) * np.eye(3) + (1.0 - np.cos(th)) * kk + np.sin(th) * skew(k)
+
+
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, rad) (..., 3) -> matrices; exact near zero."""
+    rv = np.asarray(rv, dtype=float)
+    th = np.linalg.norm(rv, axis=-1)
+    small = th < 1e-8
+    th_safe = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th) / th_safe)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th)) / th_safe**2)
+    K = skew(rv)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Matrices (..., 3, 3) -> unit quaternions [w, x, y, z] with w >= 0 (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([tr, m00, m11, m22], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    q = np.empty(R.shape[:-2] + (4,))
+    # each branch computed everywhere, then chosen: no Python loop over the batch
+    s0 = np.sqrt(np.maximum(1.0 + tr, _EPS)) * 2
+    q0 = np.stack([0.25 * s0, (R[..., 2, 1] - R[..., 1, 2]) / s0,
+                   (R[..., 0, 2] - R[..., 2, 0]) / s0, (R[..., 1, 0] - R[..., 0, 1]) / s0], -1)
+    s1 = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, _EPS)) * 2
+    q1 = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s1, 0.25 * s1,
+                   (R[..., 0, 1] + R[..., 1, 0]) / s1, (R[..., 0, 2] + R[..., 2, 0]) / s1], -1)
+    s2 = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, _EPS)) * 2
+    q2 = np.stack([(R[..., 0, 2] - R[..., 2, 0]) / s2, (R[..., 0, 1] + R[..., 1, 0]) / s2,
+                   0.25 * s2, (R[..., 1, 2] + R[..., 2, 1]) / s2], -1)
+    s3 = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, _EPS)) * 2
+    q3 = np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s3, (R[..., 0, 2] + R[..., 2, 0]) / s3,
+                   (R[..., 1, 2] + R[..., 2, 1]) / s3, 0.25 * s3], -1)
+    q = np.choose(k[..., None], [q0, q1, q2, q3])
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions [w, x, y, z] (..., 4) -> matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - w * z)
+    R[..., 0, 2] = 2 * (x * z + w * y)
+    R[..., 1, 0] = 2 * (x * y + w * z)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - w * x)
+    R[..., 2, 0] = 2 * (x * z - w * y)
+    R[..., 2, 1] = 2 * (y * z + w * x)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of quaternions [w, x, y, z]; matrix_from_quat(a*b) == Ra @ Rb."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def axis_angle_from_quat(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Quaternions -> (unit axis (..., 3), theta (...,) in [0, pi]). Axis [0, 0, 1] where theta == 0."""
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    theta = 2.0 * np.arctan2(s, q[..., 0])
+    zero = s < 1e-15
+    axis = np.where(zero[..., None], np.array([0.0, 0.0, 1.0]), v / np.where(zero, 1.0, s)[..., None])
+    return axis, theta
+
+
+def axis_angle_from_matrix(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`rot_axis_angle`: matrices -> (unit axis, theta in [0, pi]); stable at 0 and pi."""
+    return axis_angle_from_quat(quat_from_matrix(R))
+
+
+def quat_from_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float)
+    half = 0.5 * np.asarray(theta, dtype=float)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def quat_from_rotvec(rv: np.ndarray) -> np.ndarray:
+    rv = np.asarray(rv, dtype=float)
+    th = np.linalg.norm(rv, axis=-1, keepdims=True)
+    small = th < 1e-8
+    k = np.where(small, 0.5 - th**2 / 48.0, np.sin(0.5 * th) / np.where(small, 1.0, th))
+    return np.concatenate([np.cos(0.5 * th), k * rv], axis=-1)
+
+
+def euler_from_matrix(R_s_w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The paper's eq. (5): (pitch alpha, roll gamma, heading psi), rad, of R_sensor_world.
+
+    eq. (5) is the Z-Y-X (heading, pitch, roll) matrix; pitch is in [-pi/2, pi/2].
+    """
+    R = np.asarray(R_s_w, dtype=float)
+    pitch = -np.arcsin(np.clip(R[..., 0, 2], -1.0, 1.0))
+    roll = np.arctan2(R[..., 1, 2], R[..., 2, 2])
+    heading = np.arctan2(R[..., 0, 1], R[..., 0, 0])
+    return pitch, roll, heading
+
+
+def matrix_from_euler(pitch, roll, heading) -> np.ndarray:
+    """R_sensor_world of eq. (5) from (pitch, roll, heading), rad."""
+    a, g, p = (np.asarray(x, dtype=float) for x in (pitch, roll, heading))
+    ca, sa, cg, sg, cp, sp = np.cos(a), np.sin(a), np.cos(g), np.sin(g), np.cos(p), np.sin(p)
+    return np.stack([
+        np.stack([cp * ca, sp * ca, -sa], -1),
+        np.stack([cp * sa * sg - sp * cg, sp * sa * sg + cp * cg, ca * sg], -1),
+        np.stack([cp * sa * cg + sp * sg, sp * sa * cg - cp * sg, ca * cg], -1)], -2)
+
+
+def triad(g: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Orientation R_world_sensor (east-north-up) from gravity ``g`` (specific force at rest, points up)
+    and magnetic field ``h`` measured in sensor axes, (..., 3) each.
+
+    Up is exact (from g); the field only sets heading (its horizontal part). Where h is nearly parallel
+    to g the heading is undetermined: a fixed, finite heading is returned instead of NaN.
+    """
+    g = np.asarray(g, dtype=float)
+    h = np.asarray(h, dtype=float)
+    up = g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), _EPS)
+    east = np.cross(h, up)
+    n = np.linalg.norm(east, axis=-1, keepdims=True)
+    # fallback for a field parallel to gravity: any horizontal axis
+    alt = np.cross(np.where(np.abs(up[..., :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0])), up)
+    bad = n < 1e-9 * np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), _EPS)
+    east = np.where(bad, alt, east)
+    east = east / np.linalg.norm(east, axis=-1, keepdims=True)
+    north = np.cross(up, east)
+    return np.stack([east, north, up], axis=-2)  # rows: world axes in sensor coordinates
+
+
+def wahba(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rotation R minimising sum_k w_k |a_k - R b_k|^2 (Wahba's problem, SVD solution).
+
+    ``a`` and ``b`` are (..., K, 3) sets of vectors; returns (..., 3, 3). Used for eqs. (3)-(4): the
+    rotation between two segments from their gravity and magnetic vectors.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if w is None:
+        w = np.ones(a.shape[:-1])
+    B = np.einsum("...k,...ki,...kj->...ij", w, a, b)
+    U, _, Vt = np.linalg.svd(B)
+    d = np.linalg.det(U) * np.linalg.det(Vt)
+    D = np.ones(B.shape[:-2] + (3,))
+    D[..., 2] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+def relative_from_vectors(g_i, h_i, g_j, h_j) -> np.ndarray:
+    """Rot(K_i^j, theta) of eqs. (3)-(4): the R with g_j = R g_i and h_j = R h_i, from the gravity and
+    magnetic vectors of two frames (unit-normalised, equal weights), solved as Wahba's problem."""
+    def unit(v):
+        v = np.asarray(v, dtype=float)
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    a = np.stack([unit(g_j), unit(h_j)], axis=-2)
+    b = np.stack([unit(g_i), unit(h_i)], axis=-2)
+    return wahba(a, b)
+
+
+def rot_z(psi) -> np.ndarray:
+    """Rotation about the world's up axis by ``psi`` rad (counter-clockwise seen from above)."""
+    psi = np.asarray(psi, dtype=float)
+    c, s = np.cos(psi), np.sin(psi)
+    z, o = np.zeros_like(psi), np.ones_like(psi)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def swing_twist_z(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split rotations about the local z axis: (swing angle in [0, pi], twist angle in (-pi, pi]), rad."""
+    q = np.asarray(q, dtype=float)
+    w, z = q[..., 0], q[..., 3]
+    twist = 2.0 * np.arctan2(z, w)
+    twist = (twist + np.pi) % (2 * np.pi) - np.pi
+    swing = 2.0 * np.arccos(np.clip(np.sqrt(w * w + z * z), 0.0, 1.0))
+    return swing, twist

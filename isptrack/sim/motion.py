@@ -1,0 +1,327 @@
+"""Ground-truth motions: segment orientations and positions as smooth analytic functions of time.
+
+A motion gives, at any times t (N,) in seconds, ``R_world_seg`` (N, S, 3, 3) and the world position of
+each segment's origin ``p_prox`` (N, S, 3) for the 15 segments of :data:`isptrack.body.SEGMENTS`. Body
+motions are joint rotation vectors (sums of sinusoids) composed along the tree, with a C2 ramp from a
+still N-pose at the start (``hold_s`` seconds, for calibration). Derivatives are taken by
+:func:`derivatives` with 5-point stencils of these analytic functions (step 1 ms, error < 1e-8), never
+from sampled data.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from isptrack import rotations as rot
+from isptrack.body import JOINT_LIMITS_DEG, JOINT_OF, PARENT, SEGMENTS, Geometry
+
+S = len(SEGMENTS)
+_IDX = {s: i for i, s in enumerate(SEGMENTS)}
+_CHILDREN = [s for s in SEGMENTS if PARENT[s] is not None]
+
+
+def ramp(t: np.ndarray, t0: float, dur: float = 1.0) -> np.ndarray:
+    """C2 ramp (smootherstep) from 0 before t0 to 1 after t0 + dur."""
+    u = np.clip((t - t0) / dur, 0.0, 1.0)
+    return u * u * u * (u * (6 * u - 15) + 10)
+
+
+def ramp_integral(t: np.ndarray, t0: float, dur: float = 1.0) -> np.ndarray:
+    """Integral of :func:`ramp` from -inf to t, seconds."""
+    u = np.clip((t - t0) / dur, 0.0, 1.0)
+    inside = dur * (u**6 - 3 * u**5 + 2.5 * u**4)
+    return inside + np.maximum(t - t0 - dur, 0.0)
+
+
+class Motion:
+    """Base of all motions. ``frames(t)`` -> (R_world_seg (N,S,3,3), p_prox (N,S,3))."""
+
+    name = "base"
+
+    def __init__(self, geometry: Geometry | None = None, hold_s: float = 2.0, heading_deg: float = 0.0,
+                 seed: int = 0):
+        self.geometry = geometry or Geometry.from_height()
+        self.hold_s = hold_s
+        self.heading = np.radians(heading_deg)
+        self.seed = seed
+
+    # body motions override these two
+    def joint_rotvecs(self, t: np.ndarray) -> dict[str, np.ndarray]:
+        """Rotation vector of R_parent_child per child segment, (N, 3), before the ramp."""
+        return {}
+
+    def root(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rotation vector of the pelvis in the heading frame (N,3), pelvis translation (N,3) in world)."""
+        return np.zeros((len(t), 3)), np.zeros((len(t), 3))
+
+    def frames(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        n = len(t)
+        s = ramp(t, self.hold_s)[:, None]
+        rvs = self.joint_rotvecs(t)
+        rv_root, p_root = self.root(t)
+        Rz = rot.rot_z(self.heading)
+        R = np.empty((n, S, 3, 3))
+        P = np.empty((n, S, 3))
+        R[:, 0] = Rz @ rot.rotvec_to_matrix(rv_root * s)
+        P[:, 0] = Rz @ self.geometry.offset["lower_trunk"] + p_root
+        for c in _CHILDREN:
+            i, p = _IDX[c], _IDX[PARENT[c]]
+            rv = rvs.get(c)
+            Rl = np.eye(3) if rv is None else rot.rotvec_to_matrix(rv * s)
+            R[:, i] = R[:, p] @ Rl
+            P[:, i] = P[:, p] + np.einsum("nij,j->ni", R[:, p], self.geometry.offset[c])
+        return R, P
+
+
+class NPose(Motion):
+    name = "npose"
+
+
+class Walk(Motion):
+    """Walking forward at ``speed`` m/s with a 1.1 s gait cycle, arms swinging against the legs."""
+
+    name = "walk"
+
+    def __init__(self, *a, speed: float = 1.2, period_s: float = 1.1, **k):
+        super().__init__(*a, **k)
+        self.speed = speed
+        self.period = period_s
+
+    def joint_rotvecs(self, t):
+        ph = 2 * np.pi * t / self.period
+        z = np.zeros_like(t)
+        v = lambda x, y, zz: np.stack([x + z, y + z, zz + z], axis=-1)  # noqa: E731
+        out = {}
+        for side, sgn, off in (("r", 1.0, 0.0), ("l", -1.0, np.pi)):
+            p = ph + off
+            out[f"thigh_{side}"] = v(0.1 + 0.35 * np.sin(p), 0.0, 0.05 * sgn * np.sin(p))
+            knee = 0.1 + 0.6 * (1 - np.cos(p + 0.6)) / 2
+            out[f"shank_{side}"] = v(-knee, 0.0, 0.0)
+            out[f"foot_{side}"] = v(0.2 * np.sin(p - 0.5), 0.0, 0.0)
+            out[f"upper_arm_{side}"] = v(-0.3 * np.sin(p), -sgn * 0.1, 0.0)
+            out[f"lower_arm_{side}"] = v(0.35 + 0.1 * np.sin(p), 0.0, 0.0)
+            out[f"hand_{side}"] = v(0.05 * np.sin(p), 0.0, 0.0)
+        out["upper_trunk"] = v(0.03, 0.0, -0.08 * np.sin(ph))
+        out["head"] = v(0.05 * np.sin(0.5 * ph), 0.0, 0.1 * np.sin(0.31 * t))
+        return out
+
+    def root(self, t):
+        ph = 2 * np.pi * t / self.period
+        z = np.zeros_like(t)
+        rv = np.stack([0.04 * np.sin(2 * ph) + z, 0.03 * np.sin(ph), 0.1 * np.sin(ph)], axis=-1)
+        s = ramp(t, self.hold_s)
+        fwd = self.speed * ramp_integral(t, self.hold_s)
+        bob = s * 0.02 * np.cos(2 * ph)
+        north = np.stack([-np.sin(self.heading) + z, np.cos(self.heading) + z, z], -1)
+        return rv, north * fwd[:, None] + np.stack([z, z, bob], -1)
+
+
+class Wave(Motion):
+    """Right arm raised, waving from the elbow and wrist; the rest standing."""
+
+    name = "wave"
+
+    def joint_rotvecs(self, t):
+        z = np.zeros_like(t)
+        w = 2 * np.pi * 1.2 * t
+        return {
+            "upper_arm_r": np.stack([0.3 + z, -2.4 + 0.1 * np.sin(0.5 * w), z], -1),
+            "lower_arm_r": np.stack([0.8 + 0.5 * np.sin(w), z, 0.3 + z], -1),
+            "hand_r": np.stack([0.3 * np.sin(w + 0.5), z, z], -1),
+            "head": np.stack([z, z, 0.3 + 0.1 * np.sin(0.2 * w)], -1),
+        }
+
+
+class RandomMotion(Motion):
+    """Smooth random motion inside the joint limits: three sinusoids of 0.1-0.8 Hz per joint axis."""
+
+    name = "random"
+
+    def __init__(self, *a, amplitude: float = 0.3, **k):
+        super().__init__(*a, **k)
+        rng = np.random.default_rng(self.seed)
+        self.terms = {}
+        for c in _CHILDREN:
+            swing = np.radians(JOINT_LIMITS_DEG[JOINT_OF[c]][0])
+            amp = amplitude * swing / 3 * rng.uniform(0.5, 1.0, (3, 3))
+            freq = rng.uniform(0.1, 0.8, (3, 3))
+            phase = rng.uniform(0, 2 * np.pi, (3, 3))
+            self.terms[c] = (amp, freq, phase)
+        self.root_terms = (0.1 * rng.uniform(0.5, 1, (3, 3)), rng.uniform(0.1, 0.5, (3, 3)),
+                           rng.uniform(0, 2 * np.pi, (3, 3)))
+
+    @staticmethod
+    def _eval(terms, t):
+        amp, freq, phase = terms  # (axis, term)
+        return (amp[None] * np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None])).sum(-1)
+
+    def joint_rotvecs(self, t):
+        return {c: self._eval(k, t) for c, k in self.terms.items()}
+
+    def root(self, t):
+        return self._eval(self.root_terms, t), np.zeros((len(t), 3))
+
+
+class ArmWall(Motion):
+    """The paper's arm experiment (section V, eq. 13): trunk fixed facing a wall, the end of the right
+    lower arm tracing a horizontal (``line="horizontal"``) or vertical line on the wall.
+
+    Geometry: the upper-trunk ISP at the trunk's origin, the right shoulder 13 cm to the right and 19 cm
+    up from it, upper arm 31.5 cm, lower arm 30.5 cm (use :meth:`paper_geometry`). The wall is ``wall_m``
+    in front of the trunk; the line is ``amp_m`` either side of its centre at ``freq_hz``.
+    """
+
+    name = "arm_wall"
+
+    def __init__(self, *a, line: str = "horizontal", wall_m: float = 0.45, amp_m: float = 0.15,
+                 freq_hz: float = 0.25, **k):
+        super().__init__(*a, **k)
+        self.line = line
+        self.wall = wall_m
+        self.amp = amp_m
+        self.freq = freq_hz
+
+    @staticmethod
+    def paper_geometry() -> Geometry:
+        g = Geometry.from_height(1.75, lengths={"upper_arm_r": 0.315, "lower_arm_r": 0.305})
+        g.offset["upper_arm_r"] = np.array([0.13, 0.0, 0.19])
+        g.offset["lower_arm_r"] = np.array([0.0, 0.0, -0.315])
+        g.offset["hand_r"] = np.array([0.0, 0.0, -0.305])
+        g.distal["upper_arm_r"] = np.array([0.0, 0.0, -0.315])
+        g.distal["lower_arm_r"] = np.array([0.0, 0.0, -0.305])
+        return g
+
+    def target(self, t):
+        """World position of the lower arm's end, (N, 3), on the wall."""
+        g = self.geometry
+        sh = g.offset["lower_trunk"] + g.offset["upper_trunk"] + g.offset["upper_arm_r"]
+        s = ramp(t, self.hold_s) * self.amp * np.sin(2 * np.pi * self.freq * np.maximum(t - self.hold_s, 0))
+        c = sh + np.array([0.0, self.wall, -0.19])
+        z = np.zeros_like(t)
+        d = np.stack([s, z, z], -1) if self.line == "horizontal" else np.stack([z, z, s], -1)
+        return c + d
+
+    def frames(self, t):
+        t = np.asarray(t, dtype=float)
+        R, P = NPose(self.geometry, hold_s=self.hold_s).frames(t)
+        g = self.geometry
+        i_ua, i_la, i_h = _IDX["upper_arm_r"], _IDX["lower_arm_r"], _IDX["hand_r"]
+        Sh = P[:, i_ua]
+        L1 = -g.distal["upper_arm_r"][2]
+        L2 = -g.distal["lower_arm_r"][2]
+        T = self.target(t)
+        # ramp from the N-pose (arm hanging) to the wall: blend the target from the hanging hand position
+        hang = Sh + np.array([0, 0, -(L1 + L2) * 0.999])
+        w = ramp(t, self.hold_s * 0.5, self.hold_s * 0.5)[:, None]
+        T = hang + w * (T - hang)
+        d_vec = T - Sh
+        d = np.linalg.norm(d_vec, axis=-1, keepdims=True)
+        u = d_vec / d
+        cos_a = np.clip((L1**2 + d**2 - L2**2) / (2 * L1 * d), -1, 1)
+        pref = np.array([0.0, 0.0, -1.0]) + np.array([0.6, 0.0, 0.0])  # elbow down and out
+        pref = np.broadcast_to(pref, u.shape)
+        n = pref - (pref * u).sum(-1, keepdims=True) * u
+        alt = np.cross(u, np.array([1.0, 0, 0]))
+        n = np.where(np.linalg.norm(n, axis=-1, keepdims=True) < 1e-6, alt, n)
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        E = Sh + L1 * (cos_a * u + np.sqrt(1 - cos_a**2) * n)
+        a = (E - Sh) / L1
+        b = (T - E) / np.linalg.norm(T - E, axis=-1, keepdims=True)
+        x = np.cross(a, b)
+        xn = np.linalg.norm(x, axis=-1, keepdims=True)
+        x = np.where(xn < 1e-9, np.array([1.0, 0, 0]), x / np.maximum(xn, 1e-12))
+        for idx, zax in ((i_ua, -a), (i_la, -b)):
+            y = np.cross(zax, x)
+            R[:, idx] = np.stack([x, y, zax], axis=-1)
+        R[:, i_h] = R[:, i_la]
+        P[:, i_la] = E
+        P[:, i_h] = E + L2 * b
+        return R, P
+
+
+class Plane(Motion):
+    """Paper's Fig. 4: the pack moved back and forth on a horizontal plane, no rotation. Every segment
+    gets the same motion (a rig, not a body): ``amp_m`` along east at ``freq_hz``."""
+
+    name = "plane"
+
+    def __init__(self, *a, amp_m: float = 0.3, freq_hz: float = 0.5, **k):
+        super().__init__(*a, **k)
+        self.amp = amp_m
+        self.freq = freq_hz
+
+    def frames(self, t):
+        t = np.asarray(t, dtype=float)
+        n = len(t)
+        x = ramp(t, self.hold_s) * self.amp * np.sin(2 * np.pi * self.freq * t)
+        R = np.broadcast_to(rot.rot_z(self.heading), (n, S, 3, 3)).copy()
+        P = np.zeros((n, S, 3))
+        P[..., 0] = x[:, None]
+        P[..., 2] = 1.0
+        return R, P
+
+
+class Table(Motion):
+    """Paper's Fig. 5: a single-axis rotating table swinging the pack in pitch, ``amp_deg`` at
+    ``freq_hz``, the pack ``radius_m`` from the axis. ``pitch(t)`` is the table's angle (truth)."""
+
+    name = "table"
+
+    def __init__(self, *a, amp_deg: float = 30.0, freq_hz: float = 0.25, radius_m: float = 0.1, **k):
+        super().__init__(*a, **k)
+        self.amp = np.radians(amp_deg)
+        self.freq = freq_hz
+        self.radius = radius_m
+
+    def pitch(self, t):
+        t = np.asarray(t, dtype=float)
+        return ramp(t, self.hold_s) * self.amp * np.sin(2 * np.pi * self.freq * t)
+
+    def frames(self, t):
+        t = np.asarray(t, dtype=float)
+        n = len(t)
+        a = self.pitch(t)
+        Rx = rot.rot_axis_angle(np.array([1.0, 0, 0]), a)   # pitch about the sensor's x (east) axis
+        R = np.broadcast_to((rot.rot_z(self.heading) @ Rx)[:, None], (n, S, 3, 3)).copy()
+        P = np.einsum("nij,j->ni", Rx, np.array([0.0, self.radius, 0.0]))[:, None, :] + np.array([0, 0, 1.0])
+        return R, np.broadcast_to(P, (n, S, 3)).copy()
+
+
+MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, ArmWall, Plane, Table)}
+
+
+def make_motion(name: str, **kw) -> Motion:
+    try:
+        cls = MOTIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown motion {name!r} (known: {', '.join(MOTIONS)})") from None
+    return cls(**kw)
+
+
+_H = 1e-3
+_D1 = np.array([1.0, -8.0, 0.0, 8.0, -1.0]) / (12 * _H)
+_D2 = np.array([-1.0, 16.0, -30.0, 16.0, -1.0]) / (12 * _H * _H)
+_OFF = np.array([-2.0, -1.0, 0.0, 1.0, 2.0]) * _H
+
+
+def derivatives(motion: Motion, t: np.ndarray, mount_pos: np.ndarray):
+    """Truth at the sensors: for times t (N,) and mounting points ``mount_pos`` (S, 3) in segment frames:
+
+    returns R_world_seg (N,S,3,3), omega_seg (N,S,3) angular velocity in segment axes (rad/s),
+    p_mount (N,S,3) world position of each mounting point (m), a_mount (N,S,3) its world acceleration.
+    """
+    t = np.asarray(t, dtype=float)
+    n = len(t)
+    tt = (t[:, None] + _OFF[None, :]).reshape(-1)
+    R, P = motion.frames(tt)
+    R = R.reshape(n, 5, S, 3, 3)
+    P = P.reshape(n, 5, S, 3)
+    pm = P + np.einsum("nkaij,aj->nkai", R, mount_pos)
+    Rdot = np.einsum("k,nkaij->naij", _D1, R)
+    R0 = R[:, 2]
+    W = np.swapaxes(R0, -1, -2) @ Rdot
+    omega = 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
+                            W[..., 1, 0] - W[..., 0, 1]], axis=-1)
+    acc = np.einsum("k,nkai->nai", _D2, pm)
+    return R0, omega, pm[:, 2], acc

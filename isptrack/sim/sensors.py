@@ -1,0 +1,335 @@
+"""Sensor models of one ISP, and the emulated device: timing, counts, frames and line faults.
+
+Defaults follow the paper's parts: ADXL202 accelerometer (200 ug/sqrt(Hz)), ENV-05F-03 rate gyro,
+HMC1001/1002 magnetometer. Noise densities are given so that the Allan deviation at 1 s equals them
+(per-sample standard deviation = density * sqrt(rate)). All terms are configurable; ``ideal()`` turns
+every one off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from isptrack import protocol as wire
+from isptrack import rotations as rot
+from isptrack.body import SEGMENTS
+from isptrack.sim.motion import Motion, derivatives
+
+G = 9.80665
+S = len(SEGMENTS)
+
+
+def earth_field(strength_ut: float = 50.0, dip_deg: float = 65.0) -> np.ndarray:
+    """The local earth field in east-north-up, microtesla: pointing north and down by ``dip_deg``."""
+    d = np.radians(dip_deg)
+    return strength_ut * np.array([0.0, np.cos(d), -np.sin(d)])
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Error terms of one ISP's three sensors (SI units; each 0 switches it off)."""
+
+    acc_noise: float = 200e-6 * G        # m/s^2/sqrt(Hz)  (ADXL202: 200 ug/sqrt(Hz))
+    acc_bias: float = 0.02               # m/s^2, std of the constant offset per axis
+    acc_bias_rw: float = 1e-4            # m/s^2/sqrt(s)
+    acc_scale: float = 0.005             # std of scale-factor error per axis
+    acc_cross: float = 0.002             # std of cross-axis coupling
+    gyr_noise: float = np.radians(0.05)  # rad/s/sqrt(Hz) (ENV-05F-03 class)
+    gyr_bias: float = np.radians(0.2)    # rad/s, std of the bias left after the board's power-on null
+    gyr_bias_rw: float = np.radians(0.002)  # rad/s/sqrt(s)
+    gyr_scale: float = 0.003
+    gyr_cross: float = 0.002
+    mag_noise: float = 0.01              # uT/sqrt(Hz) (HMC1001/1002: tens of nT)
+    mag_hard: float = 1.0                # uT, std of the hard-iron offset per axis
+    mag_soft: float = 0.01               # std of the soft-iron matrix's deviation from identity
+    field_ut: float = 50.0
+    dip_deg: float = 65.0
+    quantise: bool = True                # counts and saturation at PROTOCOL.md's ranges
+
+    @classmethod
+    def ideal(cls, **kw) -> "SensorParams":
+        z = dict(acc_noise=0, acc_bias=0, acc_bias_rw=0, acc_scale=0, acc_cross=0, gyr_noise=0, gyr_bias=0,
+                 gyr_bias_rw=0, gyr_scale=0, gyr_cross=0, mag_noise=0, mag_hard=0, mag_soft=0,
+                 quantise=False)
+        z.update(kw)
+        return cls(**z)
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """A local magnetic field change (world frame, uT) at one segment from t_start to t_end, s."""
+
+    segment: str
+    t_start: float
+    t_end: float
+    field_ut: tuple[float, float, float] = (20.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Line faults (all off by default): probability a frame is lost, per-byte corruption probability,
+    bursty delivery (bytes released every ``burst_ms``), an unplug from ``unplug_at`` for ``unplug_s``."""
+
+    frame_loss: float = 0.0
+    byte_corruption: float = 0.0
+    burst_ms: float = 0.0
+    unplug_at: float | None = None
+    unplug_s: float = 3.0
+
+
+@dataclass(frozen=True)
+class DeviceParams:
+    """Timing and identity of one emulated ISP."""
+
+    dev: int = 0
+    serial: str = "SIM00000"
+    rate_hz: float = 100.0
+    drift_ppm: float = 0.0        # device clock runs (1 + drift) times as fast as true time
+    clock0_us: int = 0            # device clock at true time 0
+    jitter_us: float = 0.0        # std of the sampling instant around its nominal tick
+    protocol: str = "binary"
+    lsb: tuple[float, float, float] = wire.REFERENCE_LSB
+
+
+def random_mounts(seed: int, max_deg: float = 40.0) -> np.ndarray:
+    """Mounting rotations R_seg_sensor (S, 3, 3): random axes, angles of 10..max_deg degrees. The root
+    pack (lower trunk) is only tilted, never turned about the vertical, so N-pose calibration can take
+    the subject's heading from it."""
+    rng = np.random.default_rng(seed + 1000)
+    ax = rng.normal(size=(S, 3))
+    ax[0, 2] = 0.0
+    ax /= np.linalg.norm(ax, axis=-1, keepdims=True)
+    ang = np.radians(rng.uniform(10.0, max_deg, S))
+    ang[0] = np.radians(8.0)
+    return rot.rot_axis_angle(ax, ang)
+
+
+def mount_positions(motion: Motion) -> np.ndarray:
+    """Where the packs sit (S, 3), segment frame: mid-segment, 5 cm in front of the bone."""
+    g = motion.geometry
+    return np.array([0.5 * g.distal[s] + np.array([0.0, 0.05, 0.0]) for s in SEGMENTS])
+
+
+class SensorModel:
+    """The errors of one ISP, drawn once from ``params`` and ``seed``, applied to true vectors."""
+
+    def __init__(self, params: SensorParams, seed: int, rate_hz: float):
+        rng = np.random.default_rng(seed)
+        self.p = params
+        self.rng = rng
+        self.dt = 1.0 / rate_hz
+        p = params
+
+        def mis(scale, cross):
+            M = np.eye(3) + np.diag(rng.normal(0, 1, 3) * scale)
+            off = rng.normal(0, 1, (3, 3)) * cross
+            np.fill_diagonal(off, 0)
+            return M + off
+        self.M_acc = mis(p.acc_scale, p.acc_cross)
+        self.M_gyr = mis(p.gyr_scale, p.gyr_cross)
+        self.b_acc = rng.normal(0, 1, 3) * p.acc_bias
+        self.b_gyr = rng.normal(0, 1, 3) * p.gyr_bias
+        self.hard = rng.normal(0, 1, 3) * p.mag_hard
+        soft = np.eye(3) + rng.normal(0, 1, (3, 3)) * p.mag_soft
+        self.soft = 0.5 * (soft + soft.T)
+        self.field = earth_field(p.field_ut, p.dip_deg)
+
+    def apply(self, R_ws: np.ndarray, omega: np.ndarray, acc_world: np.ndarray,
+              field_world: np.ndarray | None = None):
+        """True sensor orientation (n,3,3), angular rate in sensor axes (n,3), mounting-point
+        acceleration in world (n,3) -> measured (acc m/s^2, gyr rad/s, mag uT), each (n, 3)."""
+        p, rng = self.p, self.rng
+        n = len(R_ws)
+        Rt = np.swapaxes(R_ws, -1, -2)
+        f_world = acc_world + np.array([0.0, 0.0, G])  # specific force: reads +g upwards at rest
+        acc = np.einsum("nij,nj->ni", Rt, f_world)
+        h = self.field if field_world is None else field_world
+        mag = np.einsum("nij,nj->ni", Rt, np.broadcast_to(h, (n, 3)))
+        sq = np.sqrt(self.dt)
+        if p.acc_bias_rw:
+            b = self.b_acc + np.cumsum(rng.normal(0, p.acc_bias_rw * sq, (n, 3)), axis=0)
+            self.b_acc = b[-1]
+        else:
+            b = self.b_acc
+        acc = acc @ self.M_acc.T + b + rng.normal(0, 1, (n, 3)) * (p.acc_noise / sq)
+        if p.gyr_bias_rw:
+            bg = self.b_gyr + np.cumsum(rng.normal(0, p.gyr_bias_rw * sq, (n, 3)), axis=0)
+            self.b_gyr = bg[-1]
+        else:
+            bg = self.b_gyr
+        gyr = omega @ self.M_gyr.T + bg + rng.normal(0, 1, (n, 3)) * (p.gyr_noise / sq)
+        mag = mag @ self.soft.T + self.hard + rng.normal(0, 1, (n, 3)) * (p.mag_noise / sq)
+        return acc, gyr, mag
+
+
+class EmulatedIsp:
+    """One ISP on one segment of a moving body: produces the bytes it sends, in true time order.
+
+    ``bytes_until(t_end)`` returns (data, t_emit): the frames of every sample taken before true time
+    ``t_end`` (s) since the last call, plus INFO once a second, with each frame's true emission time.
+    Line faults (frame loss, corruption) are applied; delivery pacing is the caller's.
+    """
+
+    def __init__(self, motion: Motion, segment: str, device: DeviceParams = DeviceParams(),
+                 sensors: SensorParams = SensorParams(), faults: Faults = Faults(), seed: int = 0,
+                 mounts: np.ndarray | None = None, disturbances: tuple[Disturbance, ...] = ()):
+        self.motion = motion
+        self.segment = segment
+        self.i = SEGMENTS.index(segment)
+        self.dev = device
+        self.faults = faults
+        s = seed * 101 + self.i
+        self.model = SensorModel(sensors, s, device.rate_hz)
+        self.rng = np.random.default_rng(s + 7)
+        self.R_seg_sensor = (random_mounts(seed) if mounts is None else mounts)[self.i]
+        self.mount_pos = mount_positions(motion)
+        self.disturbances = [d for d in disturbances if d.segment == segment]
+        self.k = 0                 # next sample index
+        self.next_info = 0.0       # true time of the next INFO
+        self.counts = dict(frames=0, lost=0, corrupted_bytes=0)
+        self.quantise = sensors.quantise
+
+    def sample_time(self, k: np.ndarray) -> np.ndarray:
+        """True time (s) of sample k: nominal ticks of the device clock, plus sampling jitter."""
+        d = self.dev
+        t = k / (d.rate_hz * (1.0 + d.drift_ppm * 1e-6))
+        if d.jitter_us:
+            t = t + self.rng.normal(0, d.jitter_us * 1e-6, len(k))
+        return t
+
+    def device_us(self, t: np.ndarray) -> np.ndarray:
+        d = self.dev
+        return (d.clock0_us + np.floor(t * (1.0 + d.drift_ppm * 1e-6) * 1e6)).astype(np.int64)
+
+    def truth(self, t: np.ndarray):
+        """True R_world_sensor (n,3,3), gyro truth (n,3), world acceleration (n,3) at the pack."""
+        R, w, _, a = derivatives(self.motion, t, self.mount_pos)
+        R = R[:, self.i] @ self.R_seg_sensor
+        w = np.einsum("ji,nj->ni", self.R_seg_sensor, w[:, self.i])
+        return R, w, a[:, self.i]
+
+    def measure(self, t: np.ndarray):
+        """Measured (acc, gyr, mag) in SI at true times t."""
+        R, w, a = self.truth(t)
+        return self.model.apply(R, w, a, self._field(t))
+
+    def counts_of(self, acc, gyr, mag) -> np.ndarray:
+        lsb = self.dev.lsb
+        c = np.concatenate([acc / lsb[0], gyr / lsb[1], mag / lsb[2]], axis=1)
+        return np.clip(np.rint(c), -32768, 32767).astype(np.int64)
+
+    def info(self) -> wire.Info:
+        d = self.dev
+        return wire.Info(d.dev, d.serial, 1, 0, int(round(d.rate_hz)), *d.lsb)
+
+    def pending(self, t_end: float) -> tuple[np.ndarray, np.ndarray]:
+        """Sample indices and true times (s) of the samples taken before ``t_end`` not yet emitted."""
+        d = self.dev
+        k_end = int(np.floor(t_end * d.rate_hz * (1.0 + d.drift_ppm * 1e-6))) + 1
+        k = np.arange(self.k, max(self.k, k_end))
+        if not len(k):
+            return k, np.zeros(0)
+        t = self.sample_time(k.astype(float))
+        ok = t < t_end
+        return k[ok], t[ok]
+
+    def bytes_until(self, t_end: float, truth=None) -> tuple[bytes, np.ndarray]:
+        """Frames of the samples before ``t_end``; ``truth`` optionally gives (k, t, R_world_seg,
+        omega_seg, a_mount) of this segment precomputed (see :class:`BodySim`)."""
+        d = self.dev
+        parts: list[bytes] = []
+        times: list[np.ndarray] = []
+        if self.next_info <= t_end and d.protocol == "binary":
+            parts.append(wire.encode_info(self.info()))
+            times.append(np.array([self.next_info]))
+            self.next_info += 1.0
+        if truth is None:
+            k, t = self.pending(t_end)
+            R = w = a = None
+        else:
+            k, t, R, w, a = truth
+        if len(k):
+            self.k = int(k[-1]) + 1
+            if R is None:
+                R, w, a = self.truth(t)
+            else:
+                R = R @ self.R_seg_sensor
+                w = np.einsum("ji,nj->ni", self.R_seg_sensor, w)
+            acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
+            keep = np.ones(len(k), dtype=bool)
+            if self.faults.frame_loss:
+                keep = self.rng.random(len(k)) >= self.faults.frame_loss
+                self.counts["lost"] += int((~keep).sum())
+            tu = self.device_us(t)
+            if d.protocol == "binary":
+                if self.quantise:
+                    c = self.counts_of(acc, gyr, mag)
+                else:
+                    c = np.rint(np.concatenate([acc / d.lsb[0], gyr / d.lsb[1], mag / d.lsb[2]], 1))
+                parts.append(wire.encode_samples(d.dev, k[keep], tu[keep], c[keep]))
+            else:
+                parts.append(b"".join(wire.encode_ascii(d.dev, int(kk), int(uu), aa, gg, mm)
+                                      for kk, uu, aa, gg, mm in zip(k[keep], tu[keep], acc[keep],
+                                                                    gyr[keep], mag[keep])))
+            times.append(t[keep])
+            self.counts["frames"] += int(keep.sum())
+        data = b"".join(parts)
+        if self.faults.byte_corruption and data:
+            arr = np.frombuffer(data, dtype=np.uint8).copy()
+            hit = np.flatnonzero(self.rng.random(len(arr)) < self.faults.byte_corruption)
+            arr[hit] ^= (1 << self.rng.integers(0, 8, len(hit))).astype(np.uint8)
+            self.counts["corrupted_bytes"] += len(hit)
+            data = arr.tobytes()
+        t_emit = np.concatenate(times) if times else np.zeros(0)
+        return data, t_emit
+
+    def _field(self, t: np.ndarray):
+        if not self.disturbances:
+            return None
+        field = np.broadcast_to(self.model.field, (len(t), 3)).copy()
+        for d in self.disturbances:
+            on = (t >= d.t_start) & (t < d.t_end)
+            field[on] += np.array(d.field_ut)
+        return field
+
+    def unplugged(self, t: float) -> bool:
+        f = self.faults
+        return f.unplug_at is not None and f.unplug_at <= t < f.unplug_at + f.unplug_s
+
+
+class BodySim:
+    """All the ISPs of one body: evaluates the body's truth once per chunk for all of them.
+
+    ``step(t_end)`` -> {segment: (bytes, t_emit)} for every ISP, covering the samples before ``t_end``.
+    """
+
+    def __init__(self, isps: list[EmulatedIsp]):
+        self.isps = isps
+        self.motion = isps[0].motion if isps else None
+        self.mount_pos = isps[0].mount_pos if isps else None
+
+    def step(self, t_end: float) -> dict[str, tuple[bytes, np.ndarray]]:
+        pend = [e.pending(t_end) for e in self.isps]
+        allt = np.concatenate([t for _, t in pend]) if pend else np.zeros(0)
+        out = {}
+        if len(allt):
+            R, w, _, a = derivatives(self.motion, allt, self.mount_pos)
+        o = 0
+        for e, (k, t) in zip(self.isps, pend):
+            n = len(t)
+            sl = slice(o, o + n)
+            o += n
+            tr = (k, t, R[sl, e.i], w[sl, e.i], a[sl, e.i]) if n else (k, t, None, None, None)
+            out[e.segment] = e.bytes_until(t_end, tr)
+        return out
+
+
+def with_overrides(params, **kw):
+    """``dataclasses.replace`` that ignores None values (for command-line options)."""
+    return replace(params, **{k: v for k, v in kw.items() if v is not None})
+
+
+__all__ = ["BodySim", "SensorParams", "DeviceParams", "Faults", "Disturbance", "EmulatedIsp", "SensorModel",
+           "earth_field", "random_mounts", "mount_positions", "with_overrides"]
