@@ -9,19 +9,20 @@ from __future__ import annotations
 import numpy as np
 
 _EPS = 1e-12
+_EYE3 = np.eye(3)
+
+
+_SKEW_IDX = np.array([1, 2, 3, 5, 6, 7])            # flat positions of the off-diagonal entries
+_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])            # which component goes there
+_SKEW_SGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
 
 
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrices [v]x, (..., 3) -> (..., 3, 3), so that skew(a) @ b == cross(a, b)."""
     v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
+    out = np.zeros(v.shape[:-1] + (9,))
+    out[..., _SKEW_IDX] = v[..., _SKEW_SRC] * _SKEW_SGN
+    return out.reshape(v.shape[:-1] + (3, 3))
 
 
 def rot_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -33,26 +34,24 @@ def rot_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle, rad) (..., 3) -> matrices; exact near zero."""
+    """Rotation vector (axis * angle, rad) (..., 3) -> matrices (Rodrigues); exact at and near zero."""
     rv = np.asarray(rv, dtype=float)
-    th = np.linalg.norm(rv, axis=-1)
-    small = th < 1e-8
-    th_safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th) / th_safe)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th)) / th_safe**2)
-    K = skew(rv)
-    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    th = np.sqrt(np.einsum("...i,...i->...", rv, rv))
+    ths = np.maximum(th, 1e-30)
+    a = np.sin(th) / ths                                 # sin(th) / th, 1 at 0
+    h = np.sin(0.5 * th) / ths
+    b = 2.0 * h * h                                      # (1 - cos th) / th^2 without cancellation
+    R = rv[..., :, None] * (b[..., None] * rv)[..., None, :]
+    R += skew(a[..., None] * rv)
+    R += np.cos(th)[..., None, None] * _EYE3
+    return R
 
 
-def quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Matrices (..., 3, 3) -> unit quaternions [w, x, y, z] with w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, dtype=float)
+def _quat_shepperd(R: np.ndarray) -> np.ndarray:
+    """Shepperd's method: the numerically best of four branches, chosen per matrix."""
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
-    cand = np.stack([tr, m00, m11, m22], axis=-1)
-    k = np.argmax(cand, axis=-1)
-    q = np.empty(R.shape[:-2] + (4,))
-    # each branch computed everywhere, then chosen: no Python loop over the batch
+    k = np.argmax(np.stack([tr, m00, m11, m22], axis=-1), axis=-1)
     s0 = np.sqrt(np.maximum(1.0 + tr, _EPS)) * 2
     q0 = np.stack([0.25 * s0, (R[..., 2, 1] - R[..., 1, 2]) / s0,
                    (R[..., 0, 2] - R[..., 2, 0]) / s0, (R[..., 1, 0] - R[..., 0, 1]) / s0], -1)
@@ -65,8 +64,27 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     s3 = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, _EPS)) * 2
     q3 = np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s3, (R[..., 0, 2] + R[..., 2, 0]) / s3,
                    (R[..., 1, 2] + R[..., 2, 1]) / s3, 0.25 * s3], -1)
-    q = np.choose(k[..., None], [q0, q1, q2, q3])
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.choose(k[..., None], [q0, q1, q2, q3])
+
+
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Matrices (..., 3, 3) -> unit quaternions [w, x, y, z] with w >= 0.
+
+    The trace branch serves every rotation below 120 degrees (|w| >= 0.5, no cancellation); the rest
+    go through Shepperd's method, so the result is accurate everywhere, including near pi.
+    """
+    R = np.asarray(R, dtype=float)
+    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    q = np.empty(R.shape[:-2] + (4,))
+    s = np.sqrt(np.maximum(1.0 + tr, _EPS)) * 2
+    q[..., 0] = 0.25 * s
+    q[..., 1] = (R[..., 2, 1] - R[..., 1, 2]) / s
+    q[..., 2] = (R[..., 0, 2] - R[..., 2, 0]) / s
+    q[..., 3] = (R[..., 1, 0] - R[..., 0, 1]) / s
+    bad = tr < 0.0
+    if np.any(bad):
+        q[bad] = _quat_shepperd(R[bad])
+    q /= np.sqrt((q * q).sum(-1))[..., None]
     return np.where(q[..., :1] < 0, -q, q)
 
 
@@ -158,6 +176,18 @@ def matrix_from_euler(pitch, roll, heading) -> np.ndarray:
         np.stack([cp * sa * cg + sp * sg, sp * sa * cg - cp * sg, ca * cg], -1)], -2)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (cheaper than np.cross for small batches)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.sqrt((v * v).sum(-1))[..., None]
+    return v / np.maximum(n, _EPS)
+
+
 def triad(g: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Orientation R_world_sensor (east-north-up) from gravity ``g`` (specific force at rest, points up)
     and magnetic field ``h`` measured in sensor axes, (..., 3) each.
@@ -167,15 +197,16 @@ def triad(g: np.ndarray, h: np.ndarray) -> np.ndarray:
     """
     g = np.asarray(g, dtype=float)
     h = np.asarray(h, dtype=float)
-    up = g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), _EPS)
-    east = np.cross(h, up)
-    n = np.linalg.norm(east, axis=-1, keepdims=True)
-    # fallback for a field parallel to gravity: any horizontal axis
-    alt = np.cross(np.where(np.abs(up[..., :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0])), up)
-    bad = n < 1e-9 * np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), _EPS)
-    east = np.where(bad, alt, east)
-    east = east / np.linalg.norm(east, axis=-1, keepdims=True)
-    north = np.cross(up, east)
+    up = _unit(g)
+    up = np.where((up * up).sum(-1)[..., None] > 0.5, up, np.array([0.0, 0.0, 1.0]))  # no g yet: level
+    east = cross(h, up)
+    n2 = (east * east).sum(-1)[..., None]
+    bad = n2 <= 1e-18 * np.maximum((h * h).sum(-1)[..., None], _EPS)
+    if np.any(bad):  # field parallel to gravity (or none): heading undetermined, keep any horizontal axis
+        alt = cross(np.where(np.abs(up[..., :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0])), up)
+        east = np.where(bad, alt, east)
+    east = _unit(east)
+    north = cross(up, east)
     return np.stack([east, north, up], axis=-2)  # rows: world axes in sensor coordinates
 
 

@@ -78,7 +78,10 @@ class Zhu2004:
         self.lam = np.ones(n)
         self.field_norm = np.zeros(n)
         self.field_dip = np.zeros(n)
-        self._eye6 = np.eye(6)
+        self._F = np.zeros((n, 6, 6))
+        self._d6 = np.arange(6)
+        self._noflags = np.zeros(n, dtype=np.uint8)
+        self._ones = np.ones(n)
 
     def _base_std(self, dt):
         p = self.p
@@ -93,8 +96,8 @@ class Zhu2004:
         a, mm = self._base_std(1.0 / self.rate)
         P0 = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
         self.P[m] = P0
-        g = np.linalg.norm(acc[m], axis=-1)
-        h = np.linalg.norm(mag[m], axis=-1)
+        g = np.linalg.norm(acc[m], axis=-1) + 1e-12
+        h = np.linalg.norm(mag[m], axis=-1) + 1e-12
         self.field_norm[m] = h
         self.field_dip[m] = np.degrees(np.arcsin(np.clip(-(acc[m] * mag[m]).sum(-1) / (g * h + 1e-12),
                                                          -1, 1)))
@@ -102,79 +105,85 @@ class Zhu2004:
 
     def update(self, gyr, acc, mag, dt, mask=None):
         p = self.p
+        B = self.n
         gyr = np.asarray(gyr, dtype=float)
         acc = np.asarray(acc, dtype=float)
         mag = np.asarray(mag, dtype=float)
-        m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        m = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         new = m & ~self.initialised
         if new.any():
             self._init(acc, mag, new)
             self.last_gyr[new] = gyr[new]
         run = m & ~new
-        w = 0.5 * (gyr + self.last_gyr)  # rate over the interval: mean of its two ends
-        self.last_gyr[m] = gyr[m]
         if not run.any():
             return
-        dt = np.broadcast_to(np.asarray(dt, dtype=float), (self.n,))
+        w = 0.5 * (gyr + self.last_gyr)  # rate over the interval: mean of its two ends
+        self.last_gyr[m] = gyr[m]
+        dt = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
         # --- predict: exact rotation of both vectors, covariance through the same rotation
-        Phi = rot.rotvec_to_matrix(-w * dt[:, None])                         # (B,3,3)
-        g = np.einsum("bij,bj->bi", Phi, self.x[:, :3])
-        h = np.einsum("bij,bj->bi", Phi, self.x[:, 3:])
-        F = np.zeros((self.n, 6, 6))
+        Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])                        # (B,3,3)
+        Xp = self.x.reshape(B, 2, 3) @ np.swapaxes(Phi, 1, 2)                 # rows: Phi g, Phi h
+        x_pred = Xp.reshape(B, 6)
+        F = self._F
         F[:, :3, :3] = Phi
         F[:, 3:, 3:] = Phi
-        V = np.concatenate([rot.skew(g), rot.skew(h)], axis=1)              # (B,6,3)
-        Q = (p.gyr_noise_rps_rthz**2 * dt)[:, None, None] * (V @ np.swapaxes(V, 1, 2))
         FPF = F @ self.P @ np.swapaxes(F, 1, 2)
+        V = rot.skew(Xp).reshape(B, 6, 3)                                     # [[g]x; [H]x]
+        Pp = (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
         # --- measurement noise
-        a_std, m_std = self._base_std(dt)
-        a_std = np.broadcast_to(a_std, (self.n,)).copy()
-        m_std = np.broadcast_to(m_std, (self.n,)).copy()
-        flags = np.zeros(self.n, dtype=np.uint8)
+        a_base, m_base = self._base_std(dt)
+        z = np.concatenate([acc, mag], axis=1)
+        nu = z - x_pred
         if p.adaptive:
-            a_dev = np.linalg.norm(acc - g, axis=-1)
-            a_std = np.sqrt(a_std**2 + (p.acc_reject_gain * a_dev) ** 2)
-            hn = np.linalg.norm(mag, axis=-1)
-            an = np.linalg.norm(acc, axis=-1)
+            g = x_pred[:, :3]
+            a_dev = np.sqrt(((acc - g) ** 2).sum(-1))
+            a_std = np.sqrt(a_base**2 + (p.acc_reject_gain * a_dev) ** 2)
+            hn = np.sqrt((mag * mag).sum(-1))
+            an = np.sqrt((acc * acc).sum(-1))
             dip = np.degrees(np.arcsin(np.clip(-(acc * mag).sum(-1) / (an * hn + 1e-12), -1, 1)))
             n_dev = np.abs(hn - self.field_norm)
             d_dev = np.abs(dip - self.field_dip)
-            m_std = np.sqrt(m_std**2 + (p.mag_reject_gain * n_dev) ** 2
-                            + (p.mag_dip_reject_gain * d_dev) ** 2)
-            base_a, base_m = self._base_std(dt)
-            flags |= np.where(a_std > p.flag_ratio * base_a, FLAG_ACC, 0).astype(np.uint8)
-            mag_bad = m_std > p.flag_ratio * base_m
-            flags |= np.where(mag_bad, FLAG_MAG, 0).astype(np.uint8)
+            m_std = np.sqrt(m_base**2 + (p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
+            mag_bad = m_std > p.flag_ratio * m_base
+            flags = ((a_std > p.flag_ratio * a_base) * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
             # learn the undisturbed field slowly, only while it looks undisturbed and acc is quiet
-            k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0)
+            k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0) * run
             self.field_norm += k * (hn - self.field_norm)
             self.field_dip += k * (dip - self.field_dip)
-        R_diag = np.concatenate([np.repeat(a_std[:, None] ** 2, 3, 1), np.repeat(m_std[:, None] ** 2, 3, 1)],
-                                axis=1)
-        x_pred = np.concatenate([g, h], axis=1)
-        nu = np.concatenate([acc, mag], axis=1) - x_pred
+        else:
+            a_std = np.broadcast_to(a_base, (B,))
+            m_std = np.broadcast_to(m_base, (B,))
+            flags = self._noflags
+        r2 = np.empty((B, 6))
+        r2[:, :3] = (a_std**2)[:, None]
+        r2[:, 3:] = (m_std**2)[:, None]
         if p.fading:
             # innovation-based fading factor: lambda = tr(nu nu^T - R) / tr(F P F^T + Q), clipped
-            num = (nu**2 - R_diag).sum(-1)
-            den = np.trace(FPF + Q, axis1=1, axis2=2)
+            num = (nu * nu - r2).sum(-1)
+            den = np.trace(FPF, axis1=1, axis2=2) + np.trace(Pp, axis1=1, axis2=2)
             lam = np.clip(num / np.maximum(den, 1e-12), 1.0, p.fading_max)
-            flags |= np.where(lam > 1.0 + 1e-9, FLAG_FADING, 0).astype(np.uint8)
+            flags = flags | ((lam > 1.0 + 1e-9) * FLAG_FADING).astype(np.uint8)
+            Pp += FPF * lam[:, None, None]
         else:
-            lam = np.ones(self.n)
-        Pp = lam[:, None, None] * FPF + Q
-        # --- update with the identity measurement
-        S = Pp + R_diag[:, :, None] * self._eye6
-        K = np.swapaxes(np.linalg.solve(S, Pp), 1, 2)      # P S^-1 (both symmetric)
-        x_new = x_pred + np.einsum("bij,bj->bi", K, nu)
+            lam = self._ones
+            Pp += FPF
+        # --- update with the identity measurement: K = P (P + R)^-1, both symmetric
+        S = Pp.copy()
+        S[:, self._d6, self._d6] += r2
+        K = np.swapaxes(np.linalg.solve(S, Pp), 1, 2)
+        x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
         P_new = Pp - K @ Pp
         P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
-        r = run[:, None]
-        self.x = np.where(r, x_new, self.x)
-        self.P = np.where(r[:, :, None], P_new, self.P)
-        self.r_acc = np.where(run, a_std, self.r_acc)
-        self.r_mag = np.where(run, m_std, self.r_mag)
-        self.lam = np.where(run, lam, self.lam)
-        self.flags = np.where(run, flags, self.flags)
+        if run.all():
+            self.x, self.P = x_new, P_new
+            self.r_acc, self.r_mag, self.lam, self.flags = a_std, m_std, lam, flags
+        else:
+            self.x[run] = x_new[run]
+            self.P[run] = P_new[run]
+            self.r_acc = np.where(run, a_std, self.r_acc)
+            self.r_mag = np.where(run, m_std, self.r_mag)
+            self.lam = np.where(run, lam, self.lam)
+            self.flags = np.where(run, flags, self.flags)
 
     def matrix(self, dt_ahead=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""

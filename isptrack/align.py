@@ -1,0 +1,150 @@
+"""Clock alignment: map each device's clock (t_us, wrapping at 2^32) to host monotonic time.
+
+The host stamps every read with its receive time r. A sample taken at host instant s arrives at
+r = s + delay with delay >= 0, so the true mapping is the *lower envelope* of the (device time, r)
+cloud, not its mean. Per device we keep, for windows of ``window_s`` device-seconds, the smallest
+r - t_dev seen; a line fitted through the last ``history`` window minima gives offset and drift. Bursty
+delivery (a USB latency timer holding bytes for 16 ms) only lifts points above the envelope, so it
+does not bias the estimate. A restart (time jumps back, INFO changes) starts a new epoch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+WRAP_US = 1 << 32
+
+
+@dataclass
+class ClockParams:
+    window_s: float = 0.5       # device-time window whose minimum delay is one envelope point
+    history: int = 60           # envelope points kept for the line fit (30 s at the default window)
+    min_points: int = 3         # below this, drift is taken as 0
+
+
+class ClockAligner:
+    """Online device-to-host time mapping of one device. Times in ns (host) and us (device).
+
+    Diagnostics: ``offset_ns`` (host minus device time at the newest sample), ``drift_ppm``,
+    ``epochs`` (restarts seen), ``points`` (envelope points in the fit).
+    """
+
+    def __init__(self, params: ClockParams = ClockParams()):
+        self.p = params
+        self.epochs = 0
+        self._reset()
+
+    def _reset(self):
+        self._last_raw: int | None = None
+        self._wraps = 0
+        self._win: int | None = None          # index of the open window
+        self._win_min = np.inf
+        self._win_t = 0.0
+        self._pts_t: list[float] = []          # device time (ns) of each closed window's minimum
+        self._pts_y: list[float] = []          # r - t_dev (ns) there
+        self._a = None                         # fitted y = a + d * (t - t_ref)
+        self._d = 0.0
+        self._t_ref = 0.0
+        self._last_host = -np.inf
+        self.offset_ns = 0.0
+        self.drift_ppm = 0.0
+        self.points = 0
+
+    def restart(self):
+        """The device restarted: forget the old epoch."""
+        self.epochs += 1
+        self._reset()
+
+    def unwrap(self, t_us: np.ndarray) -> np.ndarray:
+        """Raw u32 device times -> continuous int64 microseconds of this epoch."""
+        t = np.asarray(t_us, dtype=np.int64)
+        if len(t) == 0:
+            return t
+        prev = t[0] if self._last_raw is None else self._last_raw
+        d = np.diff(t, prepend=prev)
+        wraps = self._wraps + np.cumsum(d < -(WRAP_US // 2))
+        self._wraps = int(wraps[-1])
+        self._last_raw = int(t[-1])
+        return t + wraps * WRAP_US
+
+    def update(self, t_us: np.ndarray, r_ns: np.ndarray | int, restart: np.ndarray | None = None) -> np.ndarray:
+        """Feed samples (raw device t_us (n,), receive times r_ns) and return their host times (n,) ns.
+
+        ``restart`` marks samples that begin a new epoch (from the decoder); the batch is split there.
+        """
+        t_us = np.asarray(t_us, dtype=np.int64)
+        r = np.broadcast_to(np.asarray(r_ns, dtype=np.float64), t_us.shape)
+        if restart is not None and restart.any():
+            cut = np.flatnonzero(restart)
+            out = []
+            start = 0
+            for c in list(cut) + [len(t_us)]:
+                if c > start:
+                    out.append(self._update(t_us[start:c], r[start:c]))
+                if c < len(t_us):
+                    self.restart()
+                start = c
+            return np.concatenate(out) if out else np.zeros(0)
+        return self._update(t_us, r)
+
+    def _update(self, t_us, r):
+        if len(t_us) == 0:
+            return np.zeros(0)
+        tdev = self.unwrap(t_us).astype(np.float64) * 1e3          # ns
+        y = r - tdev
+        win = np.floor(tdev / (self.p.window_s * 1e9)).astype(np.int64)
+        # close windows crossed by this batch
+        changed = False
+        for w in np.unique(win).tolist():
+            sel = win == w
+            k = int(np.argmin(np.where(sel, y, np.inf)))
+            if self._win is not None and w != self._win:
+                if w < self._win:
+                    continue
+                self._close()
+                changed = True
+            if self._win != w:
+                self._win = w
+                self._win_min = np.inf
+            if y[k] < self._win_min:
+                self._win_min = float(y[k])
+                self._win_t = float(tdev[k])
+        if changed or self._a is None:
+            self._fit()
+        host = tdev + self._line(tdev)
+        host = np.minimum(host, r)                   # a sample cannot be taken after it was received
+        host = np.maximum.accumulate(np.maximum(host, self._last_host))
+        self._last_host = float(host[-1])
+        self.offset_ns = float(host[-1] - tdev[-1])
+        return host
+
+    def _close(self):
+        self._pts_t.append(self._win_t)
+        self._pts_y.append(self._win_min)
+        if len(self._pts_t) > self.p.history:
+            del self._pts_t[0], self._pts_y[0]
+
+    def _fit(self):
+        t = np.array(self._pts_t + ([self._win_t] if np.isfinite(self._win_min) else []))
+        y = np.array(self._pts_y + ([self._win_min] if np.isfinite(self._win_min) else []))
+        self.points = len(t)
+        if len(t) == 0:
+            return
+        if len(self._pts_t) < self.p.min_points:
+            self._a, self._d, self._t_ref = float(y.min()), 0.0, 0.0
+        else:
+            # the open window is still filling: fit the closed ones only
+            t = np.array(self._pts_t)
+            y = np.array(self._pts_y)
+            self._t_ref = float(t.mean())
+            d, a = np.polyfit(t - self._t_ref, y, 1)
+            # lower envelope: lower the line onto the lowest points (robust to a few raised minima)
+            res = y - (a + d * (t - self._t_ref))
+            a += float(np.percentile(res, 10))
+            self._a, self._d = float(a), float(d)
+        self.drift_ppm = -self._d * 1e6
+
+    def _line(self, tdev):
+        return self._a + self._d * (tdev - self._t_ref)

@@ -1,0 +1,154 @@
+"""Message schemas of the zenoh contract, version 1 (DESIGN.md; field by field in docs/messages.md).
+
+Stream payloads are msgpack (``application/msgpack``), replies meant for people are JSON. The daemon
+builds plain dicts on its hot path (:func:`frame_dict`, no validation per tick); consumers validate
+with the pydantic models here: ``Frame.model_validate(msgpack.unpackb(payload))``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, model_validator
+
+VERSION = 1
+MSGPACK = "application/msgpack"
+JSON = "application/json"
+
+
+def key(subject: str, *parts: str) -> str:
+    return "/".join(("body", subject) + parts)
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    v: Literal[1]
+
+
+class Frame(_Msg):
+    """``body/<subject>/frame``: the whole body at one instant. S segments, J joints.
+
+    Units: t_ns host monotonic ns of the sample instant, t_wall_ns UTC ns of that instant; q unit
+    quaternion [w, x, y, z] segment -> world (east-north-up); positions in m, world frame; angle in rad
+    in [0, pi]; axis a unit vector in the parent segment's frame.
+    """
+
+    subject: str
+    tick: int
+    t_ns: int
+    t_wall_ns: int
+    segments: list[str]
+    q: list[list[float]]
+    p_prox: list[list[float]]
+    p_dist: list[list[float]]
+    valid: list[bool]
+    flags: list[int]
+    joints: list[str]
+    parent: list[str]
+    child: list[str]
+    angle: list[float]
+    axis: list[list[float]]
+    joint_valid: list[bool]
+    limit: list[bool]
+
+    @model_validator(mode="after")
+    def _shapes(self):
+        S, J = len(self.segments), len(self.joints)
+        for name in ("q", "p_prox", "p_dist", "valid", "flags"):
+            if len(getattr(self, name)) != S:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries for {S} segments")
+        for name in ("parent", "child", "angle", "axis", "joint_valid", "limit"):
+            if len(getattr(self, name)) != J:
+                raise ValueError(f"{name} has {len(getattr(self, name))} entries for {J} joints")
+        if any(len(x) != 4 for x in self.q) or any(len(x) != 3 for x in self.axis):
+            raise ValueError("q must be 4-vectors and axis 3-vectors")
+        return self
+
+    def joint(self, name: str) -> tuple[float, np.ndarray]:
+        i = self.joints.index(name)
+        return self.angle[i], np.array(self.axis[i])
+
+
+class JointMsg(_Msg):
+    """``body/<subject>/joint/<joint>``."""
+
+    tick: int
+    t_ns: int
+    parent: str
+    child: str
+    angle: float
+    axis: list[float]
+    valid: bool
+    limit: bool
+
+
+class SegmentMsg(_Msg):
+    """``body/<subject>/segment/<segment>``."""
+
+    tick: int
+    t_ns: int
+    q: list[float]
+    p_prox: list[float]
+    p_dist: list[float]
+    valid: bool
+    flags: int
+
+
+class IspStatus(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    segment: str
+    rate_hz: float
+    lost: int
+    corrupt: int
+    offset_ms: float
+    drift_ppm: float
+    valid: bool
+
+
+class Status(_Msg):
+    """``body/<subject>/status`` at 1 Hz: compact health."""
+
+    subject: str
+    state: str
+    t_wall_ns: int
+    loop_hz: float
+    overruns: int
+    skipped: int
+    isp: list[IspStatus]
+
+
+class Health(BaseModel):
+    """``body/<subject>/health`` reply (JSON)."""
+
+    model_config = ConfigDict(extra="allow")
+    v: Literal[1]
+    subject: str
+    state: Literal["starting", "running", "degraded", "stopping"]
+    version: str
+    uptime_s: float
+    isp: list[dict]
+    loop: dict
+    zenoh: dict
+    calibration: dict
+
+
+def frame_dict(subject: str, tick: int, t_ns: int, t_wall_ns: int, segments: list[str], joints: list[str],
+               parent: list[str], child: list[str], q: np.ndarray, p_prox: np.ndarray, p_dist: np.ndarray,
+               valid: np.ndarray, flags: np.ndarray, angle: np.ndarray, axis: np.ndarray,
+               joint_valid: np.ndarray, limit: np.ndarray) -> dict:
+    """A frame as the plain dict the daemon packs (fields as :class:`Frame`)."""
+    return {"v": VERSION, "subject": subject, "tick": tick, "t_ns": t_ns, "t_wall_ns": t_wall_ns,
+            "segments": segments, "q": q.tolist(), "p_prox": p_prox.tolist(), "p_dist": p_dist.tolist(),
+            "valid": valid.tolist(), "flags": flags.tolist(), "joints": joints, "parent": parent,
+            "child": child, "angle": angle.tolist(), "axis": axis.tolist(),
+            "joint_valid": joint_valid.tolist(), "limit": limit.tolist()}
+
+
+def pack(obj: dict) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(data: bytes) -> dict:
+    return msgpack.unpackb(data, raw=False)

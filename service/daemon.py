@@ -1,0 +1,415 @@
+"""isptrackd: serial ports -> fusion loop -> zenoh.
+
+Threads: the I/O thread (service.ports) reads and timestamps; the main thread runs the fixed-rate loop
+(absolute deadlines) and publishes; zenoh's own threads answer queries from snapshots the loop keeps.
+The loop never waits on I/O: it drains what the I/O thread buffered and moves on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from urllib.parse import parse_qs
+
+import numpy as np
+import zenoh
+
+import isptrack
+from isptrack import config as cfgmod
+from isptrack import messages as msg
+from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibration
+from isptrack.fusion import FLAG_ACC, FLAG_MAG
+from isptrack.fusion.zhu2004 import Zhu2004Params
+from isptrack.tracker import Tracker
+from service import systemd
+from service.ports import PortManager
+from service.zsession import make_config
+
+log = logging.getLogger("isptrackd")
+
+
+class LoopStats:
+    """Timing of the fixed-rate loop, for health: lateness of each tick's start and its work time."""
+
+    def __init__(self, n: int = 2000):
+        self.late_us: deque[float] = deque(maxlen=n)
+        self.work_us: deque[float] = deque(maxlen=n)
+        self.ticks = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.t_first = 0
+        self.t_last = 0
+
+    def summary(self, rate_hz: float) -> dict:
+        late = np.array(self.late_us) if self.late_us else np.zeros(1)
+        work = np.array(self.work_us) if self.work_us else np.zeros(1)
+        span = (self.t_last - self.t_first) * 1e-9
+        return {"rate_hz": rate_hz, "measured_hz": (self.ticks - 1) / span if span > 0 else 0.0,
+                "ticks": self.ticks, "overruns": self.overruns, "skipped": self.skipped,
+                "jitter_us_p50": float(np.percentile(late, 50)), "jitter_us_p99": float(np.percentile(late, 99)),
+                "work_us_p50": float(np.percentile(work, 50)), "work_us_p99": float(np.percentile(work, 99))}
+
+
+def state_dir() -> Path:
+    return Path(os.environ.get("STATE_DIRECTORY", ".").split(":")[0])
+
+
+class Daemon:
+    def __init__(self, cfg: cfgmod.Config, source: str = ""):
+        self.cfg = cfg
+        self.source = source
+        self.subject = cfg.subject
+        self.stop_event = threading.Event()
+        self.state = "starting"
+        self.t_start = time.monotonic()
+        segs = cfg.segments()
+        self.segments = segs
+        self.seg_index = {s: i for i, s in enumerate(segs)}
+        geom = Geometry.from_height(cfg.body.height_m, cfg.body.lengths_m)
+        body = BodyModel(segs, geom, root=cfg.body.root)
+        f = cfg.fusion
+        params = Zhu2004Params(gyr_noise_rps_rthz=f.gyr_noise_rps_rthz, acc_noise_mps2_rthz=f.acc_noise_mps2_rthz,
+                               mag_noise_ut_rthz=f.mag_noise_ut_rthz)
+        if f.method == "zhu2004":
+            params = params.with_(adaptive=False, fading=False, acc_motion_std_mps2=1.0)
+        self.cal_path = Path(cfg.calibration.file)
+        if not self.cal_path.is_absolute():
+            self.cal_path = state_dir() / self.cal_path
+        cal = self._load_calibration()
+        self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
+                               params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
+                               loop_hz=cfg.loop.rate_hz)
+        self.ports = PortManager(cfg.isp)
+        self.loop_stats = LoopStats()
+        self.calib_requests: queue.Queue = queue.Queue()
+        self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
+                                       {"state": "none"})
+        self.health_snapshot: dict = {}
+        self.frame_static = dict(segments=segs, joints=body.joints,
+                                 parent=[segs[i] for i in body.joint_parent],
+                                 child=[segs[i] for i in body.joint_child])
+        self.session: zenoh.Session | None = None
+
+    # --- calibration persistence
+    def _load_calibration(self) -> MountCalibration | None:
+        try:
+            data = json.loads(self.cal_path.read_text())
+            cal = MountCalibration.from_dict(data)
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, KeyError) as e:
+            log.warning("ignoring unreadable calibration %s: %s", self.cal_path, e)
+            return None
+        if cal.segments != self.segments:
+            log.warning("calibration %s is for segments %s, not the configured ones: ignored", self.cal_path,
+                        cal.segments)
+            return None
+        log.info("loaded calibration from %s", self.cal_path)
+        return cal
+
+    def _save_calibration(self, cal: MountCalibration) -> str | None:
+        try:
+            self.cal_path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.cal_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(cal.to_dict(), indent=1))
+            os.replace(tmp, self.cal_path)
+            return None
+        except OSError as e:
+            log.error("cannot save calibration to %s: %s", self.cal_path, e)
+            return str(e)
+
+    # --- zenoh
+    def _zenoh_config(self) -> zenoh.Config:
+        z = self.cfg.zenoh
+        return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
+
+    def _declare(self, s: zenoh.Session):
+        sub = self.subject
+        kw = dict(encoding=msg.MSGPACK, congestion_control=zenoh.CongestionControl.DROP)
+        self.pub_frame = s.declare_publisher(msg.key(sub, "frame"), express=True,
+                                             priority=zenoh.Priority.REAL_TIME, **kw)
+        self.pub_status = s.declare_publisher(msg.key(sub, "status"), **kw)
+        self.pub_joint = ({j: s.declare_publisher(msg.key(sub, "joint", j), express=True, **kw)
+                           for j in self.frame_static["joints"]} if self.cfg.publish.joints else {})
+        self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), express=True, **kw)
+                             for g in self.segments} if self.cfg.publish.segments else {})
+        self.q_health = s.declare_queryable(msg.key(sub, "health"), self._on_health)
+        self.q_calib = (s.declare_queryable(msg.key(sub, "calibrate"), self._on_calibrate)
+                        if self.cfg.calibration.queryable else None)
+        self.token = s.liveliness().declare_token(msg.key(sub, "alive"))
+
+    def _undeclare(self):
+        for e in ([self.token, self.q_health, self.q_calib, self.pub_frame, self.pub_status]
+                  + list(self.pub_joint.values()) + list(self.pub_segment.values())):
+            if e is None:
+                continue
+            try:
+                e.undeclare()
+            except Exception as ex:  # already gone with the session: nothing to do
+                log.debug("undeclare: %s", ex)
+
+    def _on_health(self, q: zenoh.Query) -> None:
+        try:
+            q.reply(q.key_expr, json.dumps(self.health_snapshot or self._health()), encoding=msg.JSON)
+        except Exception as e:
+            log.warning("health query failed: %s", e)
+
+    def _on_calibrate(self, q: zenoh.Query) -> None:
+        try:
+            params = {k: v[-1] for k, v in parse_qs(str(q.parameters), keep_blank_values=True).items()}
+            known = {"procedure", "heading_deg"}
+            bad = set(params) - known
+            if bad:
+                raise ValueError(f"unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
+            proc = params.get("procedure", "npose")
+            if proc != "npose":
+                raise ValueError(f"unknown procedure {proc!r}: this daemon knows 'npose'")
+            heading = params.get("heading_deg")
+            heading_rad = None if heading in (None, "") else float(np.radians(float(heading)))
+            if heading_rad is not None and not np.isfinite(heading_rad):
+                raise ValueError("heading_deg must be a finite number")
+        except ValueError as e:
+            q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
+            return
+        done = threading.Event()
+        box: dict = {}
+        self.calib_requests.put((heading_rad, done, box))
+        if not done.wait(5.0):
+            q.reply_err(json.dumps({"ok": False, "error": "daemon busy: calibration not run"}),
+                        encoding=msg.JSON)
+            return
+        if box.get("ok"):
+            q.reply(q.key_expr, json.dumps(box), encoding=msg.JSON)
+        else:
+            q.reply_err(json.dumps(box), encoding=msg.JSON)
+
+    # --- calibration in the loop thread
+    def _calibrate(self, heading_rad=None) -> dict:
+        try:
+            cal = self.tracker.calibrate(heading_rad)
+        except CalibrationError as e:
+            return {"ok": False, "error": str(e)}
+        err = self._save_calibration(cal)
+        res = {"ok": True, "heading_deg": float(np.degrees(cal.heading_rad)),
+               "spread_deg": cal.residual_deg, "file": str(self.cal_path), "saved": err is None,
+               "t_wall_ns": time.time_ns()}
+        if err:
+            res["save_error"] = err
+        self.last_calibration = {"state": "calibrated", **res}
+        log.info("N-pose calibration done (heading %.1f deg)", res["heading_deg"])
+        return res
+
+    # --- health
+    def _isp_health(self, res=None) -> list[dict]:
+        out = []
+        tr = self.tracker
+        now = time.monotonic_ns()
+        for p, d in self.ports.device_stats():
+            i = self.seg_index[d.segment]
+            c = p.decoder.counters
+            flags = int(tr.filter.flags[i])
+            age = (now - tr.last_ns[i]) / 1e9 if tr.last_ns[i] >= 0 else None
+            ignoring = [n for b, n in ((FLAG_ACC, "accelerometer"), (FLAG_MAG, "magnetometer")) if flags & b]
+            out.append({
+                "segment": d.segment, "port": p.url, "device": d.device, "serial": d.serial,
+                "open": p.is_open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
+                "lost": c.lost_samples + c.dropped_no_info + self.ports.buffers[d.segment].dropped,
+                "corrupt": c.crc_errors + c.malformed + c.bad_length,
+                "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
+                "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
+                "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
+                "ignoring": ignoring, "last_error": p.last_error or None,
+            })
+        return out
+
+    def _health(self, res=None) -> dict:
+        isp = self._isp_health(res)
+        z = self.cfg.zenoh
+        state = self.state
+        if state == "running" and any(not x["valid"] or x["ignoring"] for x in isp):
+            state = "degraded"
+        return {"v": 1, "subject": self.subject, "state": state, "version": isptrack.__version__,
+                "uptime_s": time.monotonic() - self.t_start, "isp": isp,
+                "loop": self.loop_stats.summary(self.cfg.loop.rate_hz),
+                "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
+                "calibration": self.last_calibration, "config": self.source}
+
+    # --- the loop
+    def _publish(self, res, t_wall_ns: int) -> None:
+        p = res.pose
+        jv = res.valid[self.tracker.body.joint_parent] & res.valid[self.tracker.body.joint_child]
+        st = self.frame_static
+        fr = msg.frame_dict(self.subject, res.tick, res.t_ns, t_wall_ns, st["segments"], st["joints"],
+                            st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
+                            p.joint_angle, p.joint_axis, jv, p.joint_limit)
+        self.pub_frame.put(msg.pack(fr))
+        if self.pub_joint:
+            for j, (name, pub) in enumerate(self.pub_joint.items()):
+                pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "parent": st["parent"][j],
+                                  "child": st["child"][j], "angle": fr["angle"][j], "axis": fr["axis"][j],
+                                  "valid": fr["joint_valid"][j], "limit": fr["limit"][j]}))
+        if self.pub_segment:
+            for i, (name, pub) in enumerate(self.pub_segment.items()):
+                pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "q": fr["q"][i],
+                                  "p_prox": fr["p_prox"][i], "p_dist": fr["p_dist"][i],
+                                  "valid": fr["valid"][i], "flags": fr["flags"][i]}))
+
+    def _status(self, health: dict) -> None:
+        isp = [{"segment": x["segment"], "rate_hz": x["rate_hz"], "lost": x["lost"], "corrupt": x["corrupt"],
+                "offset_ms": x["clock_offset_ms"], "drift_ppm": x["clock_drift_ppm"], "valid": x["valid"]}
+               for x in health["isp"]]
+        lp = health["loop"]
+        self.pub_status.put(msg.pack({"v": 1, "subject": self.subject, "state": health["state"],
+                                      "t_wall_ns": time.time_ns(), "loop_hz": lp["measured_hz"],
+                                      "overruns": lp["overruns"], "skipped": lp["skipped"], "isp": isp}))
+
+    def run_loop(self) -> None:
+        cfg = self.cfg
+        period = int(round(1e9 / cfg.loop.rate_hz))
+        delay = int(cfg.loop.delay_ms * 1e6)
+        status_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.status_hz)))
+        wd = systemd.watchdog_interval_s()
+        next_wd = 0.0
+        auto_cal = cfg.calibration.on_start and not self.tracker.calibrated
+        next_auto = time.monotonic() + 1.0
+        buffers = [(self.seg_index[s], b) for s, b in self.ports.buffers.items()]
+        ls = self.loop_stats
+        t0 = time.monotonic_ns()
+        # monotonic -> wall clock, fixed at start (the frame's wall time is that of its sample instant)
+        wall_off = time.time_ns() - time.monotonic_ns()
+        k = 0
+        while not self.stop_event.is_set():
+            deadline = t0 + k * period
+            wait = (deadline - time.monotonic_ns()) / 1e9
+            if wait > 0 and self.stop_event.wait(wait):
+                break
+            start = time.monotonic_ns()
+            for i, b in buffers:
+                self.tracker.push(i, b.drain())
+            t_inst = deadline - delay
+            res = self.tracker.tick(t_inst)
+            try:
+                self._publish(res, t_inst + wall_off)
+            except Exception as e:  # zenoh refusing a put must not stop the loop
+                log.warning("publish failed: %s", e)
+            if self.state == "starting" and res.valid.all():
+                self.state = "running"
+                log.info("all %d ISPs streaming: running", len(self.segments))
+            self._handle_calibration(res, auto_cal and time.monotonic() >= next_auto)
+            if auto_cal and time.monotonic() >= next_auto:
+                next_auto = time.monotonic() + 0.5
+                auto_cal = not self.tracker.calibrated
+            if k % status_every == 0:
+                health = self._health(res)
+                self.health_snapshot = health
+                try:
+                    self._status(health)
+                except Exception as e:
+                    log.warning("status publish failed: %s", e)
+                systemd.notify(f"STATUS={health['state']}: {sum(x['valid'] for x in health['isp'])}/"
+                               f"{len(health['isp'])} ISPs, loop {health['loop']['measured_hz']:.0f} Hz")
+            end = time.monotonic_ns()
+            ls.late_us.append((start - deadline) / 1e3)
+            ls.work_us.append((end - start) / 1e3)
+            ls.ticks += 1
+            ls.t_first = ls.t_first or start
+            ls.t_last = start
+            if wd and time.monotonic() >= next_wd:
+                systemd.notify("WATCHDOG=1")
+                next_wd = time.monotonic() + wd
+            k += 1
+            if end > t0 + k * period:      # overrun: stay on the grid, skip the missed slots
+                ls.overruns += 1
+                k_new = (end - t0) // period + 1
+                ls.skipped += int(k_new - k)
+                k = int(k_new)
+
+    def _handle_calibration(self, res, auto: bool) -> None:
+        while True:
+            try:
+                heading, done, box = self.calib_requests.get_nowait()
+            except queue.Empty:
+                break
+            box.update(self._calibrate(heading))
+            done.set()
+        if auto and res.valid.all() and self.tracker.window.full():
+            try:
+                self.tracker.calibrate()
+            except CalibrationError:
+                return
+            cal = self.tracker.calibration
+            self.tracker.calibrated = False
+            self.tracker.calibration = cal
+            self._calibrate(cal.heading_rad)
+
+    def run(self) -> int:
+        with zenoh.open(self._zenoh_config()) as s:
+            self.session = s
+            self._declare(s)
+            try:
+                self.ports.start()
+                systemd.notify("READY=1")
+                log.info("isptrackd %s: subject %r, %d ISPs, loop %.0f Hz, zenoh %s %s", isptrack.__version__,
+                         self.subject, len(self.segments), self.cfg.loop.rate_hz, self.cfg.zenoh.mode,
+                         self.cfg.zenoh.listen)
+                self.run_loop()
+            finally:
+                self.state = "stopping"
+                systemd.notify("STOPPING=1")
+                self.ports.stop()
+                self._undeclare()
+        log.info("stopped")
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="isptrackd", description="isptrack motion-capture daemon")
+    ap.add_argument("--config", default=None,
+                    help="configuration file (default: the embedded one, simulated ISPs)")
+    ap.add_argument("--check-config", metavar="FILE", default=None,
+                    help="validate FILE, print it (or its errors) and exit")
+    ap.add_argument("--log-level", default=os.environ.get("ISPTRACK_LOG", "INFO"))
+    args = ap.parse_args(argv)
+    systemd.setup_logging(args.log_level)
+    if args.check_config:
+        try:
+            cfg = cfgmod.load(args.check_config)
+        except cfgmod.ConfigError as e:
+            print(e, file=sys.stderr)
+            return cfgmod.EX_CONFIG
+        print(json.dumps(cfg.model_dump(), indent=2))
+        return 0
+    path = args.config or str(cfgmod.default_path())
+    try:
+        cfg = cfgmod.load(path)
+        daemon = Daemon(cfg, path)
+    except cfgmod.ConfigError as e:
+        log.error("%s", e)
+        return cfgmod.EX_CONFIG
+    except ValueError as e:  # e.g. a segment subset that is not one tree
+        log.error("invalid configuration %s: isp: %s", path, e)
+        return cfgmod.EX_CONFIG
+
+    def on_signal(signum, frame):
+        log.info("signal %d: stopping", signum)
+        daemon.stop_event.set()
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        return daemon.run()
+    except zenoh.ZError as e:
+        log.error("zenoh: %s", e)
+        return 69  # EX_UNAVAILABLE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""The port multiplexer: one I/O thread reads every configured serial port with ``selectors``.
+
+Each read is stamped with ``time.monotonic_ns()``, decoded (isptrack.protocol), mapped to host time
+(isptrack.align) and appended to the segment's bounded :class:`SampleBuffer`, which the fusion loop
+drains. A port that fails to open, disappears or errors is closed and reopened with capped backoff;
+the other ports carry on, and nothing raises out of the thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import selectors
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import serial
+
+from isptrack.align import ClockAligner
+from isptrack.config import IspConfig
+from isptrack.protocol import make_decoder
+
+log = logging.getLogger("isptrack.ports")
+
+if "service.urlhandler" not in serial.protocol_handler_packages:
+    serial.protocol_handler_packages.append("service.urlhandler")
+
+BACKOFF_MIN_S = 0.05
+BACKOFF_MAX_S = 0.5
+
+
+class SampleBuffer:
+    """Bounded FIFO of samples of one segment: rows [t_host_ns, gyr3, acc3, mag3] (float64).
+
+    The I/O thread appends, the loop drains; when full, the oldest rows are dropped and counted.
+    """
+
+    def __init__(self, capacity: int = 8192):
+        self.cap = capacity
+        self._a = np.zeros((capacity, 10))
+        self._n = 0
+        self._lock = threading.Lock()
+        self.dropped = 0
+        self.total = 0
+
+    def push(self, rows: np.ndarray) -> None:
+        n = len(rows)
+        if n == 0:
+            return
+        with self._lock:
+            self.total += n
+            if n >= self.cap:
+                self.dropped += self._n + n - self.cap
+                self._a[:] = rows[-self.cap:]
+                self._n = self.cap
+                return
+            over = self._n + n - self.cap
+            if over > 0:
+                self._a[:self._n - over] = self._a[over:self._n]
+                self._n -= over
+                self.dropped += over
+            self._a[self._n:self._n + n] = rows
+            self._n += n
+
+    def drain(self) -> np.ndarray:
+        """Everything buffered, oldest first (a copy); the buffer is left empty."""
+        with self._lock:
+            out = self._a[:self._n].copy()
+            self._n = 0
+        return out
+
+    def __len__(self) -> int:
+        return self._n
+
+
+@dataclass
+class DeviceStats:
+    segment: str
+    device: int
+    aligner: ClockAligner = field(default_factory=ClockAligner)
+    samples: int = 0
+    last_rx_ns: int = 0
+    last_sample_ns: float = 0.0
+    serial: str | None = None
+    rate_hz: float = 0.0          # measured
+    _rate_n: int = 0
+    _rate_t: int = 0
+
+
+class Port:
+    """One serial line (one or several ISPs on it) and its decoder."""
+
+    def __init__(self, url: str, baud: int, protocol: str, isps: list[IspConfig]):
+        self.url = url
+        self.baud = baud
+        self.protocol = protocol
+        sens = {i.device: (i.acc_lsb, i.gyr_lsb, i.mag_lsb) for i in isps
+                if None not in (i.acc_lsb, i.gyr_lsb, i.mag_lsb)}
+        self.sensitivities = sens
+        self.decoder = make_decoder(protocol, sens)
+        self.devices = {i.device: DeviceStats(i.segment, i.device) for i in isps}
+        self.ser: serial.SerialBase | None = None
+        self.fd: int | None = None
+        self.backoff = BACKOFF_MIN_S
+        self.next_open = 0.0
+        self.opens = 0
+        self.reconnects = 0
+        self.errors = 0
+        self.unknown_device = 0
+        self.last_error = ""
+        self.bytes = 0
+
+    @property
+    def is_open(self) -> bool:
+        return self.ser is not None
+
+    def stats(self) -> dict:
+        c = self.decoder.counters
+        return {"url": self.url, "open": self.is_open, "bytes": self.bytes, "frames": c.frames,
+                "errors": self.errors, "reconnects": self.reconnects, "last_error": self.last_error,
+                "unknown_device": self.unknown_device, "decoder": c.as_dict()}
+
+
+class PortManager:
+    """Owns the ports and the I/O thread. ``buffers[segment]`` are what the loop drains."""
+
+    def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192):
+        by_port: dict[str, list[IspConfig]] = {}
+        for i in isps:
+            by_port.setdefault(i.port, []).append(i)
+        self.ports = [Port(url, g[0].baud, g[0].protocol, g) for url, g in by_port.items()]
+        self.buffers = {i.segment: SampleBuffer(buffer_capacity) for i in isps}
+        self._sel = selectors.DefaultSelector()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, None)
+
+    # --- lifecycle
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="isptrack-io", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout)
+        for p in self.ports:
+            self._close(p, reopen=False)
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def device_stats(self):
+        for p in self.ports:
+            for d in p.devices.values():
+                yield p, d
+
+    # --- the I/O thread
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._iterate()
+            except Exception:  # never let the I/O thread die
+                log.exception("unexpected error in the I/O thread")
+                time.sleep(0.05)
+
+    def _iterate(self) -> None:
+        now = time.monotonic()
+        timeout = 0.2
+        for p in self.ports:
+            if p.ser is None:
+                if now >= p.next_open:
+                    self._open(p)
+                if p.ser is None:
+                    timeout = min(timeout, max(0.0, p.next_open - now))
+        events = self._sel.select(timeout)
+        t_rx = time.monotonic_ns()
+        for key, _ in events:
+            p = key.data
+            if p is None:
+                try:
+                    os.read(self._wake_r, 64)
+                except OSError:
+                    pass
+                continue
+            self._read(p, t_rx)
+
+    def _open(self, p: Port) -> None:
+        try:
+            ser = serial.serial_for_url(p.url, baudrate=p.baud, timeout=0)
+            fd = ser.fileno()
+        except Exception as e:  # SerialException, OSError, ValueError: all mean "not now"
+            p.last_error = str(e)
+            p.next_open = time.monotonic() + p.backoff
+            if p.backoff == BACKOFF_MIN_S or p.opens == 0:
+                log.warning("cannot open %s: %s (retrying)", p.url, e)
+            p.backoff = min(BACKOFF_MAX_S, p.backoff * 2)
+            return
+        p.ser, p.fd = ser, fd
+        if p.opens:
+            p.reconnects += 1
+            log.info("reopened %s", p.url)
+        else:
+            log.info("opened %s", p.url)
+        p.opens += 1
+        p.backoff = BACKOFF_MIN_S
+        # a replugged line may start mid-frame and its devices may have restarted
+        p.decoder = make_decoder(p.protocol, p.sensitivities)
+        for d in p.devices.values():
+            d.aligner.restart()
+        self._sel.register(fd, selectors.EVENT_READ, p)
+
+    def _close(self, p: Port, reopen: bool = True) -> None:
+        if p.ser is None:
+            return
+        try:
+            self._sel.unregister(p.fd)
+        except (KeyError, ValueError, OSError):
+            pass
+        try:
+            p.ser.close()
+        except Exception:
+            pass
+        p.ser = p.fd = None
+        p.next_open = time.monotonic() + (p.backoff if reopen else 1e9)
+
+    def _read(self, p: Port, t_rx: int) -> None:
+        try:
+            data = os.read(p.fd, 65536)
+            if not data:
+                raise OSError("end of file: device disconnected")
+        except BlockingIOError:
+            return
+        except Exception as e:  # unplugged: EIO on a pty, SerialException on hardware
+            p.errors += 1
+            p.last_error = str(e)
+            log.warning("port %s failed: %s (reopening)", p.url, e)
+            self._close(p)
+            return
+        p.bytes += len(data)
+        try:
+            out = p.decoder.feed(data)
+        except Exception:
+            log.exception("decoder failed on %s", p.url)
+            p.decoder = make_decoder(p.protocol, p.sensitivities)
+            return
+        for info in out.infos:
+            d = p.devices.get(info.dev)
+            if d is not None:
+                d.serial = info.serial
+        s = out.samples
+        if not len(s):
+            return
+        for dev in np.unique(s.dev).tolist():
+            d = p.devices.get(dev)
+            sel = s.dev == dev
+            if d is None:
+                p.unknown_device += int(sel.sum())
+                continue
+            host = d.aligner.update(s.t_us[sel], t_rx, s.restart[sel])
+            rows = np.empty((len(host), 10))
+            rows[:, 0] = host
+            rows[:, 1:4] = s.gyr[sel]
+            rows[:, 4:7] = s.acc[sel]
+            rows[:, 7:10] = s.mag[sel]
+            self.buffers[d.segment].push(rows)
+            d.samples += len(host)
+            d.last_rx_ns = t_rx
+            d.last_sample_ns = float(host[-1])
+            if d._rate_t == 0:
+                d._rate_t = t_rx
+            d._rate_n += len(host)
+            if t_rx - d._rate_t >= 1_000_000_000:
+                d.rate_hz = d._rate_n * 1e9 / (t_rx - d._rate_t)
+                d._rate_n, d._rate_t = 0, t_rx

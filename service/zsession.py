@@ -1,0 +1,46 @@
+"""Zenoh session configuration shared by the daemon and every command-line tool.
+
+Every tool takes the options of zenoh's own examples: ``--mode``, ``--connect``, ``--listen``,
+``--config``. See ZENOH-NOTES (shared/) for the facts this relies on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import zenoh
+
+
+def add_zenoh_args(ap: argparse.ArgumentParser, default_mode: str = "client",
+                   default_connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)) -> None:
+    g = ap.add_argument_group("zenoh")
+    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], default=default_mode,
+                   help=f"zenoh session mode (default {default_mode})")
+    g.add_argument("-e", "--connect", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to connect to, repeatable (default {', '.join(default_connect)})")
+    g.add_argument("-l", "--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on, repeatable")
+    g.add_argument("-c", "--config", dest="zenoh_config", default=None, metavar="FILE",
+                   help="zenoh json5 configuration file (the options above override it)")
+    ap.set_defaults(_default_connect=list(default_connect))
+
+
+def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
+                config_file: str | None = None, multicast_scouting: bool = False) -> zenoh.Config:
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if mode == "router":
+        conf.insert_json5("scouting/delay", json.dumps(0))
+    return conf
+
+
+def config_from_args(args) -> zenoh.Config:
+    connect = args.connect if args.connect is not None else (
+        args._default_connect if args.mode != "router" and not args.zenoh_config else None)
+    return make_config(args.mode, args.listen, connect, args.zenoh_config)
