@@ -20,7 +20,7 @@ WRAP_US = 1 << 32
 @dataclass
 class ClockParams:
     window_s: float = 0.5       # device-time window whose minimum delay is one envelope point
-    history: int = 60           # envelope points kept for the line fit (30 s at the default window)
+    history: int = 120          # envelope points kept for the line fit (60 s at the default window)
     min_points: int = 3         # below this, drift is taken as 0
 
 
@@ -135,16 +135,35 @@ class ClockAligner:
         if len(self._pts_t) < self.p.min_points:
             self._a, self._d, self._t_ref = float(y.min()), 0.0, 0.0
         else:
-            # the open window is still filling: fit the closed ones only
-            t = np.array(self._pts_t)
-            y = np.array(self._pts_y)
-            self._t_ref = float(t.mean())
-            d, a = np.polyfit(t - self._t_ref, y, 1)
-            # lower envelope: lower the line onto the lowest points (robust to a few raised minima)
-            res = y - (a + d * (t - self._t_ref))
-            a += float(np.percentile(res, 10))
-            self._a, self._d = float(a), float(d)
+            self._a, self._d, self._t_ref = lower_envelope_line(np.array(self._pts_t), np.array(self._pts_y))
         self.drift_ppm = -self._d * 1e6
 
     def _line(self, tdev):
         return self._a + self._d * (tdev - self._t_ref)
+
+
+def lower_envelope_line(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """The line below every point (t_i, y_i) that is closest to them in sum: the edge of their lower
+    convex hull above the mean of t (a linear programme whose optimum is that edge).
+
+    Returns (a, d, t_ref) with line(t) = a + d (t - t_ref). Points must be sorted by t.
+    """
+    t_ref = float(t.mean())
+    tt = t - t_ref
+    hull: list[int] = []
+    for i in range(len(tt)):   # Andrew's monotone chain, lower half
+        while len(hull) >= 2:
+            o, a = hull[-2], hull[-1]
+            cross = (tt[a] - tt[o]) * (y[i] - y[o]) - (y[a] - y[o]) * (tt[i] - tt[o])
+            if cross <= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    if len(hull) == 1:
+        return float(y[hull[0]]), 0.0, t_ref
+    for a, b in zip(hull[:-1], hull[1:]):
+        if tt[b] >= 0.0:
+            break
+    d = (y[b] - y[a]) / (tt[b] - tt[a]) if tt[b] != tt[a] else 0.0
+    return float(y[a] - d * tt[a]), float(d), t_ref

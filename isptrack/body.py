@@ -190,12 +190,12 @@ class BodyModel:
             prox[lev] = prox[par] + np.einsum("nij,nj->ni", R_world_seg[par], self.offset[lev])
         dist = prox + np.einsum("nij,nj->ni", R_world_seg, self.distal)
         if self.pin is not None or self.anchor == "stance_foot":
-            shift = self._anchor_shift(dist)
+            shift = self._anchor_shift(prox, dist)
             prox += shift
             dist += shift
         return prox, dist
 
-    def _anchor_shift(self, dist: np.ndarray) -> np.ndarray:
+    def _anchor_shift(self, prox: np.ndarray, dist: np.ndarray) -> np.ndarray:
         feet = [self.index[f] for f in ("foot_l", "foot_r") if f in self.index]
         if not feet:
             return np.zeros(3)
@@ -203,14 +203,16 @@ class BodyModel:
             i = self.index[self.pin]
             home = _npose_positions(self.geometry, distal=True)[self.pin]
             return home - dist[i]
-        low = feet[int(np.argmin(dist[feet, 2]))]
+        # stance foot: the one whose ankle is lower (1 cm hysteresis); it stays where it is on the floor
         if self._anchor_state is None:
-            self._anchor_state = (low, dist[low].copy())
+            low = feet[int(np.argmin(prox[feet, 2]))]
+            self._anchor_state = (low, prox[low].copy())
         held, where = self._anchor_state
-        shift = where - dist[held]
-        if low != held:  # contact moved to the other foot: it stays where it is now
-            self._anchor_state = (low, dist[low] + shift)
-        shift[2] = 0.0 if self.pin is None else shift[2]
+        shift = where - prox[held]
+        other = feet[0] if feet[-1] == held else feet[-1]
+        if other != held and prox[other, 2] < prox[held, 2] - 0.01:
+            self._anchor_state = (other, prox[other] + shift)
+        shift[2] = 0.0
         return shift
 
     def pose(self, R_world_seg: np.ndarray) -> Pose:
@@ -267,9 +269,10 @@ class MountCalibration:
 
 
 def heading_of(R_world_seg: np.ndarray) -> np.ndarray:
-    """Heading (rad, counter-clockwise from north about up) of each segment's forward (y) axis."""
-    f = R_world_seg[..., :, 1]
-    return np.arctan2(-f[..., 0], f[..., 1])
+    """Heading (rad, counter-clockwise from north about up): the twist about the world's vertical of
+    R = R_z(heading) R_tilt, exact whatever the tilt (a rotation about a horizontal axis)."""
+    q = rot.quat_from_matrix(R_world_seg)
+    return 2.0 * np.arctan2(q[..., 3], q[..., 0])
 
 
 def calibrate_npose(segments: list[str], R_world_sensor: np.ndarray, gyr: np.ndarray,

@@ -117,6 +117,7 @@ class Counters:
     crc_errors: int = 0        # candidate frames whose CRC failed (binary) / bad checksums (ascii)
     bad_length: int = 0        # LEN of 0 or > 250, or a known type with the wrong LEN
     resyncs: int = 0           # times bytes were skipped to find the next SYNC
+    false_sync: int = 0        # incomplete candidates proven false by a valid frame inside their range
     bytes_discarded: int = 0
     unknown_types: int = 0
     malformed: int = 0         # ascii: wrong field count, unparsable number, overlong line
@@ -305,7 +306,16 @@ class BinaryDecoder:
                     continue
                 end = i + 5 + length
                 if end > n:
-                    break
+                    # incomplete: wait for it, unless a complete valid frame starts inside its range,
+                    # which proves this SYNC false (so a false SYNC with a large LEN cannot hold back
+                    # the frames behind it until 255 bytes have arrived)
+                    j = self._valid_frame_after(buf, mv, i + 1, n)
+                    if j < 0:
+                        break
+                    c.false_sync += 1
+                    discarded += j - i
+                    p = j
+                    continue
                 if crc_hqx(mv[i + 2:end - 2], 0xFFFF) != buf[end - 2] | (buf[end - 1] << 8):
                     c.crc_errors += 1
                     discarded += 1
@@ -337,6 +347,19 @@ class BinaryDecoder:
             self._t.convert(np.array(raw, dtype=np.int64), False, out, batches)
         out.samples = SampleBatch.concat(batches)
         return out
+
+    @staticmethod
+    def _valid_frame_after(buf, mv, start: int, n: int) -> int:
+        """Offset of the first complete, CRC-valid frame at or after ``start``, or -1."""
+        j = buf.find(SYNC, start)
+        while 0 <= j and j + 3 <= n:
+            length = buf[j + 2]
+            end = j + 5 + length
+            if 0 < length <= MAX_LEN and end <= n and \
+                    crc_hqx(mv[j + 2:end - 2], 0xFFFF) == buf[end - 2] | (buf[end - 1] << 8):
+                return j
+            j = buf.find(SYNC, j + 1)
+        return -1
 
     def _info(self, payload, out: Decoded) -> None:
         _, dev, serial, fmaj, fmin, rate, a, g, m = _INFO.unpack(payload)

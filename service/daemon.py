@@ -235,7 +235,7 @@ class Daemon:
         isp = self._isp_health(res)
         z = self.cfg.zenoh
         state = self.state
-        if state == "running" and any(not x["valid"] or x["ignoring"] for x in isp):
+        if state == "running" and any(not x["valid"] or "magnetometer" in x["ignoring"] for x in isp):
             state = "degraded"
         return {"v": 1, "subject": self.subject, "state": state, "version": isptrack.__version__,
                 "uptime_s": time.monotonic() - self.t_start, "isp": isp,

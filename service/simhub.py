@@ -22,7 +22,7 @@ from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, Faults, Sen
 
 log = logging.getLogger("isptrack.sim")
 
-PERIOD_S = 0.002
+PERIOD_S = 0.004
 
 
 @dataclass

@@ -96,7 +96,7 @@ class Walk(Motion):
         for side, sgn, off in (("r", 1.0, 0.0), ("l", -1.0, np.pi)):
             p = ph + off
             out[f"thigh_{side}"] = v(0.1 + 0.35 * np.sin(p), 0.0, 0.05 * sgn * np.sin(p))
-            knee = 0.1 + 0.6 * (1 - np.cos(p + 0.6)) / 2
+            knee = 0.1 + 0.6 * (1 + np.cos(p + 0.3)) / 2   # flexed in swing (thigh moving forward)
             out[f"shank_{side}"] = v(-knee, 0.0, 0.0)
             out[f"foot_{side}"] = v(0.2 * np.sin(p - 0.5), 0.0, 0.0)
             out[f"upper_arm_{side}"] = v(-0.3 * np.sin(p), -sgn * 0.1, 0.0)

@@ -1,0 +1,56 @@
+"""Clock alignment accuracy under the simulator's worst realistic timing.
+
+15 devices at 100-1000 Hz, +-100 ppm drift, arbitrary clock origins, delivered by a USB latency timer
+in 16 ms chunks plus 0-0.3 ms scheduling noise. Prints, per case, the error of the recovered sample
+instants against the truth (p50, p99, max) after a 30 s warm-up (and the worst error during that warm-up). Target: within 0.5 ms.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from isptrack.align import ClockAligner
+
+
+def run(rate_hz: float, drift_ppm: float, burst_ms: float, seconds: float = 60.0, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = int(seconds * rate_hz)
+    s = np.arange(n) / (rate_hz * (1 + drift_ppm * 1e-6)) + rng.normal(0, 20e-6, n)  # true instants, s
+    t_us = (12345678 + np.floor(s * (1 + drift_ppm * 1e-6) * 1e6)).astype(np.int64) % (1 << 32)
+    # delivery: every burst_ms the adapter releases what it holds; then 0-0.3 ms until the host reads
+    if burst_ms:
+        release = (np.floor(s / (burst_ms * 1e-3)) + 1) * burst_ms * 1e-3
+    else:
+        release = s
+    recv = release + rng.uniform(0, 0.3e-3, n) + 0.05e-3
+    host0 = 1_000_000_000_000
+    a = ClockAligner()
+    est = np.empty(n)
+    # feed in the chunks the host would read
+    edges = np.flatnonzero(np.diff(release) > 0) + 1
+    for lo, hi in zip(np.r_[0, edges], np.r_[edges, n]):
+        r_ns = host0 + recv[hi - 1] * 1e9
+        est[lo:hi] = a.update(t_us[lo:hi], r_ns)
+    err_ms = (est - (host0 + s * 1e9)) / 1e6
+    e = np.abs(err_ms[s > 30.0])
+    early = np.abs(err_ms[(s > 2.0) & (s <= 30.0)])
+    return np.percentile(e, 50), np.percentile(e, 99), e.max(), a.drift_ppm, early.max()
+
+
+def main():
+    print("errors of recovered sample instants after 30 s; 'early' is the worst in 2-30 s")
+    print(f"{'rate':>6} {'drift':>7} {'burst':>6} | {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} | drift est"
+          f" | early ms")
+    worst = 0.0
+    for rate in (100.0, 1000.0):
+        for drift in (-100.0, 0.0, 100.0):
+            for burst in (0.0, 1.0, 16.0):
+                p50, p99, mx, d, early = run(rate, drift, burst, seconds=90.0)
+                worst = max(worst, mx)
+                print(f"{rate:6.0f} {drift:+7.0f} {burst:6.0f} | {p50:7.3f} {p99:7.3f} {mx:7.3f} | {d:+8.1f} ppm"
+                      f" | {early:7.3f}")
+    print(f"worst error after 30 s: {worst:.3f} ms (target 0.5 ms): {'PASS' if worst <= 0.5 else 'FAIL'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,306 @@
+"""``isptrack``: the command-line tools around the daemon.
+
+    isptrack decode FILE|-          decode a capture of a serial line: one JSON object per message
+    isptrack sim --dir DIR          simulated ISPs on pseudo-terminals (ports DIR/<segment>)
+    isptrack echo KEYEXPR           every zenoh message under KEYEXPR as a JSON line
+    isptrack health                 the daemon's health report; exit 0 only when running and healthy
+    isptrack watch                  live terminal view of joint angles, rates and validity
+
+Zenoh tools take ``--mode/--connect/--listen/--config`` like zenoh's own examples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+
+
+def _jsonable(obj):
+    if isinstance(obj, bytes):
+        return obj.hex()
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def cmd_decode(args) -> int:
+    from isptrack import protocol
+
+    lsb = None
+    if args.lsb:
+        try:
+            a, g, m = (float(x) for x in args.lsb.split(","))
+        except ValueError:
+            print("isptrack decode: --lsb wants ACC,GYR,MAG (three numbers)", file=sys.stderr)
+            return 2
+        lsb = {d: (a, g, m) for d in range(256)}
+    dec = protocol.make_decoder(args.protocol, lsb)
+    src = sys.stdin.buffer if args.file == "-" else open(args.file, "rb")
+    out = sys.stdout
+    try:
+        while True:
+            chunk = src.read(1 << 16)
+            if not chunk:
+                break
+            res = dec.feed(chunk)
+            for info in res.infos:
+                out.write(json.dumps({"type": "info", **info.__dict__}) + "\n")
+            s = res.samples
+            for k in range(len(s)):
+                out.write(json.dumps({"type": "sample", "dev": int(s.dev[k]), "seq": int(s.seq[k]),
+                                      "t_us": int(s.t_us[k]), "acc": s.acc[k].round(6).tolist(),
+                                      "gyr": s.gyr[k].round(6).tolist(),
+                                      "mag": s.mag[k].round(4).tolist()}) + "\n")
+    except BrokenPipeError:
+        return 0
+    finally:
+        if src is not sys.stdin.buffer:
+            src.close()
+    out.write(json.dumps({"type": "counters", **dec.counters.as_dict()}) + "\n")
+    return 0
+
+
+def cmd_sim(args) -> int:
+    from isptrack.body import SEGMENTS
+    from service import simpty
+    from service.simhub import SimOptions
+
+    segs = list(SEGMENTS) if not args.segments else args.segments.split(",")
+    bad = [s for s in segs if s not in SEGMENTS]
+    if bad:
+        print(f"isptrack sim: unknown segments {bad}", file=sys.stderr)
+        return 2
+    rates = {}
+    for item in (args.rates.split(",") if args.rates else []):
+        seg, _, r = item.partition("=")
+        rates[seg] = float(r)
+    unplug = []
+    for item in args.unplug or []:
+        seg, at, dur = item.split(":")
+        unplug.append((seg, float(at), float(dur)))
+    o = SimOptions(motion=args.motion, rate=args.rate, seed=args.seed, hold=args.hold, heading=args.heading,
+                   protocol=args.protocol, drift_ppm=args.drift_ppm, noise=not args.ideal, loss=args.loss,
+                   corrupt=args.corrupt, burst_ms=args.burst_ms)
+    return simpty.run(args.dir, o, segs, rates, args.truth, args.truth_hz, args.duration, unplug)
+
+
+def _session(args):
+    import zenoh
+
+    from service.zsession import config_from_args
+    return zenoh.open(config_from_args(args))
+
+
+def _decode_payload(sample) -> object:
+    from isptrack.messages import unpack
+
+    data = sample.payload.to_bytes()
+    enc = str(sample.encoding)
+    if "msgpack" in enc:
+        return unpack(data)
+    if "json" in enc:
+        return json.loads(data)
+    try:
+        return data.decode()
+    except UnicodeDecodeError:
+        return data.hex()
+
+
+def cmd_echo(args) -> int:
+    import zenoh
+
+    done = threading.Event()
+    count = {"n": 0}
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        line = json.dumps({"key": str(sample.key_expr), "kind": str(sample.kind),
+                           "payload": _jsonable(_decode_payload(sample))})
+        with lock:
+            try:
+                sys.stdout.write(line + "\n")
+                sys.stdout.flush()
+            except BrokenPipeError:
+                done.set()
+            count["n"] += 1
+            if args.count and count["n"] >= args.count:
+                done.set()
+    try:
+        with _session(args) as s:
+            sub = s.declare_subscriber(args.keyexpr, on_sample)
+            try:
+                done.wait(args.duration if args.duration else None)
+            except KeyboardInterrupt:
+                pass
+            sub.undeclare()
+    except zenoh.ZError as e:
+        print(f"isptrack echo: zenoh: {e}", file=sys.stderr)
+        return 69
+    return 0
+
+
+def cmd_health(args) -> int:
+    import zenoh
+
+    try:
+        with _session(args) as s:
+            replies = list(s.get(f"body/{args.subject}/health", timeout=args.timeout))
+    except zenoh.ZError as e:
+        print(f"isptrack health: zenoh: {e}", file=sys.stderr)
+        return 69
+    ok = [r.ok for r in replies if r.ok is not None]
+    if not ok:
+        print(f"isptrack health: no daemon answered for subject {args.subject!r}", file=sys.stderr)
+        return 3
+    h = json.loads(ok[0].payload.to_bytes())
+    if args.json:
+        print(json.dumps(h, indent=2))
+    else:
+        lp = h["loop"]
+        print(f"{h['subject']}: {h['state']}  (isptrack {h['version']}, up {h['uptime_s']:.0f} s)")
+        print(f"loop {lp['measured_hz']:.1f}/{lp['rate_hz']:.0f} Hz  jitter p50 {lp['jitter_us_p50']:.0f} us "
+              f"p99 {lp['jitter_us_p99']:.0f} us  overruns {lp['overruns']}")
+        print(f"calibration: {h['calibration'].get('state')}")
+        print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7}  ignoring")
+        for x in h["isp"]:
+            age = "-" if x["last_sample_age_s"] is None else f"{x['last_sample_age_s']:.3f}"
+            print(f"{x['segment']:<12} {'yes' if x['valid'] else 'NO':<3} {x['rate_hz']:>7.1f} {x['lost']:>6} "
+                  f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}p {age:>7}  {','.join(x['ignoring'])}")
+    return 0 if h["state"] == "running" else 1
+
+
+def cmd_watch(args) -> int:
+    import zenoh
+
+    from isptrack.messages import unpack
+    latest = {"frame": None, "status": None, "n": 0}
+    cond = threading.Condition()
+
+    def on_frame(sample):
+        with cond:
+            latest["frame"] = unpack(sample.payload.to_bytes())
+            latest["n"] += 1
+            cond.notify_all()
+
+    def on_status(sample):
+        latest["status"] = unpack(sample.payload.to_bytes())
+
+    shown = 0
+    try:
+        with _session(args) as s:
+            subs = [s.declare_subscriber(f"body/{args.subject}/frame", on_frame),
+                    s.declare_subscriber(f"body/{args.subject}/status", on_status)]
+            t_last, n_last = time.monotonic(), 0
+            try:
+                while not args.count or shown < args.count:
+                    with cond:
+                        cond.wait(1.0)
+                        fr = latest["frame"]
+                        n = latest["n"]
+                    now = time.monotonic()
+                    if fr is None or now - t_last < 1.0 / args.refresh:
+                        continue
+                    rate = (n - n_last) / (now - t_last)
+                    t_last, n_last = now, n
+                    shown += 1
+                    _draw(fr, latest["status"], rate, clear=not args.count)
+            except KeyboardInterrupt:
+                pass
+            for sub in subs:
+                sub.undeclare()
+    except zenoh.ZError as e:
+        print(f"isptrack watch: zenoh: {e}", file=sys.stderr)
+        return 69
+    return 0
+
+
+def _draw(fr, status, rate, clear=True):
+    lines = [f"subject {fr['subject']}  tick {fr['tick']}  {rate:.0f} frames/s"]
+    if status:
+        lines.append(f"state {status['state']}  loop {status['loop_hz']:.1f} Hz  overruns {status['overruns']}")
+    lines.append(f"{'joint':<11} {'angle':>7}  {'axis (parent frame)':<22} ok")
+    for j, name in enumerate(fr["joints"]):
+        ax = " ".join(f"{a:+.2f}" for a in fr["axis"][j])
+        ok = "yes" if fr["joint_valid"][j] else "NO"
+        lim = " LIMIT" if fr["limit"][j] else ""
+        lines.append(f"{name:<11} {np.degrees(fr['angle'][j]):7.1f}  {ax:<22} {ok}{lim}")
+    if status:
+        lines.append(f"{'ISP':<12} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8}")
+        for x in status["isp"]:
+            lines.append(f"{x['segment']:<12} {x['rate_hz']:>7.1f} {x['lost']:>6} {x['corrupt']:>5} "
+                         f"{x['drift_ppm']:>7.1f}p{'' if x['valid'] else '  INVALID'}")
+    out = ("\x1b[H\x1b[2J" if clear else "") + "\n".join(lines) + "\n"
+    sys.stdout.write(out)
+    sys.stdout.flush()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from service.systemd import setup_logging
+    from service.zsession import add_zenoh_args
+
+    ap = argparse.ArgumentParser(prog="isptrack", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("decode", help="decode a capture of ISP bytes (file or - for stdin)")
+    p.add_argument("file")
+    p.add_argument("--protocol", choices=["binary", "ascii"], default="binary")
+    p.add_argument("--lsb", help="ACC,GYR,MAG sensitivities for captures that hold no INFO")
+    p.set_defaults(fn=cmd_decode)
+
+    p = sub.add_parser("sim", help="simulated ISPs on pseudo-terminals")
+    p.add_argument("--dir", required=True, help="where the port links DIR/<segment> are made")
+    p.add_argument("--motion", default="walk")
+    p.add_argument("--rate", type=float, default=100.0, help="sample rate of every ISP, Hz")
+    p.add_argument("--rates", help="per-segment rates, e.g. head=50,hand_r=200")
+    p.add_argument("--segments", help="comma-separated subset (default: all 15)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hold", type=float, default=3.0, help="seconds of still N-pose before moving")
+    p.add_argument("--heading", type=float, default=0.0, help="subject heading, deg from north")
+    p.add_argument("--protocol", choices=["binary", "ascii"], default="binary")
+    p.add_argument("--drift-ppm", type=float, default=None, help="clock drift of every ISP (default random)")
+    p.add_argument("--ideal", action="store_true", help="noise-free sensors")
+    p.add_argument("--loss", type=float, default=0.0, help="frame loss probability")
+    p.add_argument("--corrupt", type=float, default=0.0, help="per-byte corruption probability")
+    p.add_argument("--burst-ms", type=float, default=0.0, help="deliver bytes in chunks this far apart")
+    p.add_argument("--unplug", action="append", metavar="SEG:AT:DUR", help="unplug SEG at AT s for DUR s")
+    p.add_argument("--truth", help="write the ground truth here (msgpack stream)")
+    p.add_argument("--truth-hz", type=float, default=100.0)
+    p.add_argument("--duration", type=float, default=None)
+    p.set_defaults(fn=cmd_sim)
+
+    p = sub.add_parser("echo", help="print every message under KEYEXPR as a JSON line")
+    p.add_argument("keyexpr", nargs="?", default="body/**")
+    p.add_argument("--count", type=int, default=0, help="stop after N messages")
+    p.add_argument("--duration", type=float, default=0, help="stop after S seconds")
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_echo)
+
+    p = sub.add_parser("health", help="query the daemon's health")
+    p.add_argument("--subject", default="s1")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--timeout", type=float, default=3.0)
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_health)
+
+    p = sub.add_parser("watch", help="live view of joint angles, rates and validity")
+    p.add_argument("--subject", default="s1")
+    p.add_argument("--refresh", type=float, default=5.0, help="screen updates per second")
+    p.add_argument("--count", type=int, default=0, help="print N views and stop (no screen clearing)")
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_watch)
+
+    args = ap.parse_args(argv)
+    setup_logging("WARNING" if args.cmd != "sim" else "INFO")
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

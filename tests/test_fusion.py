@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+
+from isptrack import fusion
+from isptrack import rotations as rot
+from isptrack.fusion import FLAG_MAG
+from isptrack.sim.motion import make_motion
+from isptrack.sim.sensors import DeviceParams, Disturbance, EmulatedIsp, SensorParams
+
+I15 = np.repeat(np.eye(3)[None], 15, 0)
+
+
+def record(motion, params, rate=100.0, dur=20.0, dist=()):
+    e = EmulatedIsp(make_motion(motion, hold_s=1.0), "upper_trunk", DeviceParams(rate_hz=rate), params,
+                    mounts=I15, disturbances=dist)
+    _, t = e.pending(dur)
+    acc, gyr, mag = e.measure(t)
+    R, _, _ = e.truth(t)
+    return t, gyr, acc, mag, rot.quat_from_matrix(R)
+
+
+def errors(q, qt):
+    qe = rot.quat_mul(q, rot.quat_conj(qt))
+    w, z = np.abs(qe[:, 0]), qe[:, 3]
+    tot = np.degrees(2 * np.arccos(np.clip(w, 0, 1)))
+    inc = np.degrees(2 * np.arccos(np.clip(np.sqrt(w * w + z * z), 0, 1)))
+    return tot, inc
+
+
+@pytest.mark.parametrize("method", fusion.METHODS)
+def test_every_method_tracks_the_noise_free_rotating_table(method):
+    t, gyr, acc, mag, qt = record("table", SensorParams.ideal())
+    q = fusion.estimate(gyr, acc, mag, 100.0, method)
+    assert q.shape == (len(t), 4)
+    tot, _ = errors(q, qt)
+    limit = 1.5 if method == "accmag" else 0.3     # accmag sees the table's centripetal acceleration
+    assert np.sqrt(np.mean(tot[t > 2] ** 2)) < limit
+
+
+def test_gyro_integration_is_exact_on_ideal_data_and_kalman_filters_correct_bias():
+    t, gyr, acc, mag, qt = record("random", SensorParams.ideal(gyr_bias=np.radians(0.5)), dur=30)
+    tot_g, _ = errors(fusion.estimate(gyr, acc, mag, 100.0, "gyro"), qt)
+    tot_k, _ = errors(fusion.estimate(gyr, acc, mag, 100.0, "zhu2004_fading"), qt)
+    assert tot_g[-1] > 5.0             # 0.5 deg/s bias integrates into degrees of drift
+    assert np.sqrt(np.mean(tot_k[t > 5] ** 2)) < 3.0
+
+
+def test_online_and_batch_agree_and_dt_ahead_propagates():
+    t, gyr, acc, mag, qt = record("wave", SensorParams(), dur=5)
+    qb = fusion.estimate(gyr, acc, mag, 100.0, "zhu2004")
+    f = fusion.make_filter("zhu2004", 2)
+    for k in range(len(t)):
+        f.update(np.repeat(gyr[k:k + 1], 2, 0), np.repeat(acc[k:k + 1], 2, 0), np.repeat(mag[k:k + 1], 2, 0),
+                 np.full(2, 0.01), mask=np.array([True, k % 2 == 0]))
+    np.testing.assert_allclose(f.quat()[0], qb[-1], atol=1e-12)
+    assert not np.allclose(f.quat()[1], qb[-1], atol=1e-6)      # masked segment kept its own state
+    q0 = f.quat()[0]
+    q1 = f.quat(np.array([0.05, 0.05]))[0]
+    R_pred = rot.matrix_from_quat(q0) @ rot.rotvec_to_matrix(f.last_gyr[0] * 0.05)
+    np.testing.assert_allclose(rot.matrix_from_quat(q1), R_pred, atol=1e-9)
+
+
+def test_fading_variant_flags_magnetic_disturbance_and_keeps_inclination():
+    dist = (Disturbance("upper_trunk", 8.0, 14.0, (25.0, 10.0, 0.0)),)
+    t, gyr, acc, mag, qt = record("table", SensorParams(mag_hard=0, mag_soft=0), dur=20, dist=dist)
+    q, flags = fusion.estimate(gyr, acc, mag, 100.0, "zhu2004_fading", return_flags=True)
+    on = (t > 8.2) & (t < 14)
+    assert (flags[on] & FLAG_MAG).mean() > 0.9 and (flags[t < 7] & FLAG_MAG).mean() < 0.05
+    qp = fusion.estimate(gyr, acc, mag, 100.0, "zhu2004")
+    tot_f, inc_f = errors(q, qt)
+    tot_p, _ = errors(qp, qt)
+    assert tot_f[on].max() < tot_p[on].max()
+    assert inc_f[on].max() < 2.0
+
+
+def test_unknown_method():
+    with pytest.raises(ValueError):
+        fusion.make_filter("kalman9000", 1)
