@@ -22,6 +22,7 @@ class ClockParams:
     window_s: float = 0.5       # device-time window whose minimum delay is one envelope point
     history: int = 120          # envelope points kept for the line fit (60 s at the default window)
     min_points: int = 3         # below this, drift is taken as 0
+    max_drift_ppm: float = 150.0  # fitted drift is clipped to this (PROTOCOL.md: crystals within 100 ppm)
 
 
 class ClockAligner:
@@ -135,7 +136,15 @@ class ClockAligner:
         if len(self._pts_t) < self.p.min_points:
             self._a, self._d, self._t_ref = float(y.min()), 0.0, 0.0
         else:
-            self._a, self._d, self._t_ref = lower_envelope_line(np.array(self._pts_t), np.array(self._pts_y))
+            t = np.array(self._pts_t)
+            y = np.array(self._pts_y)
+            a, d, t_ref = lower_envelope_line(t, y)
+            # a crystal within spec drifts +-100 ppm: a steeper fit is noise over a short span
+            lim = self.p.max_drift_ppm * 1e-6
+            if abs(d) > lim:
+                d = float(np.clip(d, -lim, lim))
+                a = float(np.min(y - d * (t - t_ref)))
+            self._a, self._d, self._t_ref = a, d, t_ref
         self.drift_ppm = -self._d * 1e6
 
     def _line(self, tdev):

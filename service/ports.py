@@ -111,6 +111,8 @@ class Port:
         self.unknown_device = 0
         self.last_error = ""
         self.bytes = 0
+        self.opened_ns = 0
+        self.first_rx_after_open_ns = 0
 
     @property
     def is_open(self) -> bool:
@@ -207,6 +209,8 @@ class PortManager:
             p.backoff = min(BACKOFF_MAX_S, p.backoff * 2)
             return
         p.ser, p.fd = ser, fd
+        p.opened_ns = time.monotonic_ns()
+        p.first_rx_after_open_ns = 0
         if p.opens:
             p.reconnects += 1
             log.info("reopened %s", p.url)
@@ -248,6 +252,8 @@ class PortManager:
             self._close(p)
             return
         p.bytes += len(data)
+        if not p.first_rx_after_open_ns:
+            p.first_rx_after_open_ns = t_rx
         try:
             out = p.decoder.feed(data)
         except Exception:

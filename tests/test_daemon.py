@@ -1,0 +1,257 @@
+"""isptrackd end to end: a pty simulator process, the daemon process, and zenoh consumers in this and
+other processes (client mode), all real."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from isptrack import rotations as rot
+from isptrack.body import SEGMENTS, BodyModel
+from isptrack.messages import Frame, Health, Status
+from isptrack.sim.motion import make_motion
+from service.simpty import read_truth
+from tests.conftest import ROOT, tool
+
+RATES = {s: (50, 100, 200)[i % 3] for i, s in enumerate(SEGMENTS)}
+LOOP_HZ = 50
+UNPLUG = ("hand_l", 16.0, 3.0)
+HOLD = 7.0
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def client(endpoint):
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
+def write_config(path, portdir, endpoint, **loop):
+    lines = [f'subject = "s1"', "[loop]", f"rate_hz = {loop.get('rate_hz', LOOP_HZ)}", "delay_ms = 20",
+             "[zenoh]", 'mode = "router"', f'listen = ["{endpoint}"]',
+             "[calibration]", "on_start = true", "still_s = 1.0"]
+    for s in SEGMENTS:
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "{portdir}/{s}"']
+    path.write_text("\n".join(lines) + "\n")
+
+
+class Run:
+    """A simulator and a daemon running, and every frame this process received."""
+
+    def __init__(self, tmp):
+        self.tmp = tmp
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        env = dict(os.environ, STATE_DIRECTORY=str(tmp / "state"))
+        env.pop("NOTIFY_SOCKET", None)
+        self.env = env
+        rates = ",".join(f"{k}={v}" for k, v in RATES.items())
+        self.truth = tmp / "truth.bin"
+        self.sim = subprocess.Popen(
+            [tool("isptrack"), "sim", "--dir", str(tmp / "ports"), "--motion", "walk", "--ideal", "--hold", str(HOLD),
+             "--rates", rates, "--truth", str(self.truth), "--unplug", ":".join(map(str, UNPLUG))],
+            env=env, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 20
+        while not all((tmp / "ports" / s).exists() for s in SEGMENTS):
+            assert time.monotonic() < deadline, "simulator did not start"
+            time.sleep(0.05)
+        cfg = tmp / "config.toml"
+        write_config(cfg, tmp / "ports", self.endpoint)
+        self.daemon = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, cwd=tmp,
+                                       stderr=open(tmp / "daemon.log", "wb"))
+        self.frames = []
+        self.alive = []
+        self.session = None
+        deadline = time.monotonic() + 30
+        while self.session is None:
+            try:
+                self.session = client(self.endpoint)
+            except zenoh.ZError:
+                assert time.monotonic() < deadline and self.daemon.poll() is None, self.log()
+                time.sleep(0.2)
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber("body/s1/frame", self._on_frame)
+        self.status = []
+        self.sub_status = self.session.declare_subscriber("body/s1/status",
+                                                          lambda s: self.status.append(s.payload.to_bytes()))
+        self.live = self.session.liveliness().declare_subscriber(
+            "body/s1/alive", lambda s: self.alive.append((str(s.kind), time.monotonic())), history=True)
+
+    def _on_frame(self, sample):
+        with self.lock:
+            self.frames.append((time.monotonic_ns(), sample.payload.to_bytes(), str(sample.encoding)))
+
+    def log(self):
+        return (self.tmp / "daemon.log").read_text(errors="replace")[-3000:]
+
+    def sim_time(self):
+        header, _ = read_truth(str(self.truth))
+        return (time.monotonic_ns() - header["t0_ns"]) / 1e9
+
+    def wait_sim(self, t):
+        while self.sim_time() < t:
+            assert self.daemon.poll() is None, self.log()
+            time.sleep(0.1)
+
+    def health(self):
+        replies = list(self.session.get("body/s1/health", timeout=5.0))
+        assert replies and replies[0].ok is not None
+        return json.loads(replies[0].ok.payload.to_bytes())
+
+    def close(self):
+        for e in (self.sub, self.sub_status, self.live):
+            e.undeclare()
+        self.session.close()
+        for p in (self.daemon, self.sim):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    r = Run(tmp_path_factory.mktemp("daemon"))
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def decoded(run, t_from=None):
+    with run.lock:
+        fr = list(run.frames)
+    out = [msgpack.unpackb(p) for _, p, _ in fr]
+    return out
+
+
+def test_frames_at_loop_rate_valid_schema(run):
+    run.wait_sim(HOLD + 1.0)
+    n0 = len(run.frames)
+    time.sleep(4.0)
+    n1 = len(run.frames)
+    rate = (n1 - n0) / 4.0
+    assert 0.85 * LOOP_HZ < rate < 1.15 * LOOP_HZ, rate
+    _, payload, enc = run.frames[-1]
+    assert "msgpack" in enc
+    f = Frame.model_validate(msgpack.unpackb(payload))
+    assert f.v == 1 and f.segments == list(SEGMENTS) and len(f.joints) == 14
+    ticks = [x["tick"] for x in decoded(run)[-100:]]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))      # every tick, in order
+    assert all(np.isclose(np.linalg.norm(q), 1) for q in f.q)
+
+
+def test_health_and_status(run):
+    run.wait_sim(HOLD + 1.0)
+    h = Health.model_validate(run.health())
+    assert h.state in ("running", "degraded") and len(h.isp) == 15
+    assert h.calibration["state"] == "calibrated", h.calibration
+    by = {x["segment"]: x for x in h.isp}
+    for s, r in RATES.items():
+        assert abs(by[s]["rate_hz"] - r) < 0.1 * r, (s, by[s]["rate_hz"])
+        assert by[s]["corrupt"] == 0
+        assert abs(by[s]["clock_drift_ppm"]) <= 150
+    assert h.loop["overruns"] <= h.loop["ticks"] * 0.05
+    assert run.status, "no status published"
+    st = Status.model_validate(msgpack.unpackb(run.status[-1]))
+    assert st.subject == "s1" and len(st.isp) == 15
+    assert ("SampleKind.PUT" in run.alive[0][0]) or ("PUT" in run.alive[0][0])
+
+
+def test_joint_angles_match_truth_at_the_tick_instant(run):
+    run.wait_sim(HOLD + 6.0)
+    header, _ = read_truth(str(run.truth))
+    motion = make_motion(header["motion"], hold_s=header["hold"], heading_deg=header["heading"], seed=header["seed"])
+    frames = [f for f in decoded(run) if (f["t_ns"] - header["t0_ns"]) / 1e9 > HOLD + 1.5]
+    frames = [f for f in frames if (f["t_ns"] - header["t0_ns"]) / 1e9 < UNPLUG[1] - 0.5][-150:]
+    assert len(frames) > 100
+    t = np.array([(f["t_ns"] - header["t0_ns"]) / 1e9 for f in frames])
+    R_true, _ = motion.frames(t)
+    body = BodyModel(list(SEGMENTS))
+    errs = []
+    for k, f in enumerate(frames):
+        q_pc, _, _ = body.joint_angles(R_true[k])
+        R_pc_true = rot.matrix_from_quat(q_pc)
+        R_pc = rot.rot_axis_angle(np.array(f["axis"]), np.array(f["angle"]))
+        errs.append(np.degrees(rot.axis_angle_from_matrix(np.swapaxes(R_pc, -1, -2) @ R_pc_true)[1]))
+    errs = np.array(errs)
+    # at the arrival instant instead (delay_ms later), the error would be much larger at walking speed
+    assert np.median(errs) < 2.0 and np.percentile(errs, 95) < 5.0, (np.median(errs), np.percentile(errs, 95))
+
+
+def test_unplugged_isp_marks_only_its_segment_invalid_then_recovers(run):
+    seg, at, dur = UNPLUG
+    run.wait_sim(at + dur + 3.0)
+    header, _ = read_truth(str(run.truth))
+    i = SEGMENTS.index(seg)
+    during, after, others_bad = [], [], 0
+    for f in decoded(run):
+        ts = (f["t_ns"] - header["t0_ns"]) / 1e9
+        if at + 0.5 < ts < at + dur - 0.2:
+            during.append(f["valid"][i])
+            others_bad += sum(not v for j, v in enumerate(f["valid"]) if j != i)
+        if ts > at + dur + 2.0:
+            after.append(f["valid"][i])
+    assert during and not any(during)
+    assert others_bad == 0
+    assert after and all(after)
+    h = run.health()
+    x = [x for x in h["isp"] if x["segment"] == seg][0]
+    assert x["reconnects"] >= 1
+
+
+def test_calibrate_queryable_errors(run):
+    run.wait_sim(HOLD + 2.0)
+    r = list(run.session.get("body/s1/calibrate?procedure=juggle", timeout=5.0))
+    assert r and r[0].err is not None and "procedure" in json.loads(r[0].err.payload.to_bytes())["error"]
+    r = list(run.session.get("body/s1/calibrate?colour=blue", timeout=5.0))
+    assert r and r[0].err is not None
+    r = list(run.session.get("body/s1/calibrate", timeout=8.0))      # the subject is walking
+    assert r and r[0].err is not None and "moved" in json.loads(r[0].err.payload.to_bytes())["error"]
+
+
+def test_many_consumers_and_a_stalled_one(run):
+    run.wait_sim(HOLD + 1.0)
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "zclient.py"), run.endpoint, "--seconds", "6"]
+                              + (["--stall"] if k == 0 else []), stdout=subprocess.PIPE, text=True, cwd=ROOT)
+             for k in range(11)]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready"
+    h0 = run.health()["loop"]
+    outs = [json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1]) for p in procs]
+    h1 = run.health()["loop"]
+    for o in outs[1:]:
+        ticks = o["ticks"]
+        assert len(ticks) > 4 * LOOP_HZ
+        assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a consumer missed frames"
+    # the stalled consumer did not slow the daemon
+    assert h1["ticks"] - h0["ticks"] > 5 * LOOP_HZ
+    assert (h1["overruns"] - h0["overruns"]) <= 0.05 * (h1["ticks"] - h0["ticks"])
+
+
+def test_zz_sigterm_stops_cleanly_and_liveliness_goes(run):
+    run.wait_sim(UNPLUG[1] + UNPLUG[2] + 3.0)
+    t = time.monotonic()
+    run.daemon.send_signal(signal.SIGTERM)
+    rc = run.daemon.wait(10)
+    took = time.monotonic() - t
+    assert rc == 0, run.log()
+    assert took < 2.0, took
+    deadline = time.monotonic() + 5
+    while not any("DELETE" in k for k, _ in run.alive) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert any("DELETE" in k for k, _ in run.alive)
+    assert "stopped" in run.log()
