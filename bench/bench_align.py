@@ -2,7 +2,8 @@
 
 15 devices at 100-1000 Hz, +-100 ppm drift, arbitrary clock origins, delivered by a USB latency timer
 in 16 ms chunks plus 0-0.3 ms scheduling noise. Prints, per case, the error of the recovered sample
-instants against the truth (p50, p99, max) after a 30 s warm-up (and the worst error during that warm-up). Target: within 0.5 ms.
+instants against the truth (p50, p99, max) after a 30 s warm-up, and the worst error during that
+warm-up. Target: within 0.5 ms.
 """
 
 from __future__ import annotations

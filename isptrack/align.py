@@ -171,8 +171,10 @@ def lower_envelope_line(t: np.ndarray, y: np.ndarray) -> tuple[float, float, flo
         hull.append(i)
     if len(hull) == 1:
         return float(y[hull[0]]), 0.0, t_ref
-    for a, b in zip(hull[:-1], hull[1:]):
-        if tt[b] >= 0.0:
+    a, b = hull[-2], hull[-1]
+    for lo, hi in zip(hull[:-1], hull[1:]):
+        if tt[hi] >= 0.0:
+            a, b = lo, hi
             break
     d = (y[b] - y[a]) / (tt[b] - tt[a]) if tt[b] != tt[a] else 0.0
     return float(y[a] - d * tt[a]), float(d), t_ref

@@ -28,7 +28,7 @@ from isptrack import config as cfgmod
 from isptrack import messages as msg
 from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibration
 from isptrack.fusion import FLAG_ACC, FLAG_MAG
-from isptrack.fusion.zhu2004 import Zhu2004Params
+from isptrack.fusion.zhu2004 import BiasParams, Zhu2004Params
 from isptrack.tracker import Tracker
 from service import systemd
 from service.ports import PortManager
@@ -77,10 +77,10 @@ class Daemon:
         geom = Geometry.from_height(cfg.body.height_m, cfg.body.lengths_m)
         body = BodyModel(segs, geom, root=cfg.body.root)
         f = cfg.fusion
-        params = Zhu2004Params(gyr_noise_rps_rthz=f.gyr_noise_rps_rthz, acc_noise_mps2_rthz=f.acc_noise_mps2_rthz,
-                               mag_noise_ut_rthz=f.mag_noise_ut_rthz)
-        if f.method == "zhu2004":
-            params = params.with_(adaptive=False, fading=False, acc_motion_std_mps2=1.0)
+        kw = dict(gyr_noise_rps_rthz=f.gyr_noise_rps_rthz, acc_noise_mps2_rthz=f.acc_noise_mps2_rthz,
+                  mag_noise_ut_rthz=f.mag_noise_ut_rthz)
+        params = {"zhu2004": Zhu2004Params.plain(**kw), "zhu2004_fading": Zhu2004Params(**kw),
+                  "zhu2004_bias": BiasParams(**kw)}.get(f.method)
         self.cal_path = Path(cfg.calibration.file)
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
@@ -253,12 +253,12 @@ class Daemon:
                             p.joint_angle, p.joint_axis, jv, p.joint_limit)
         self.pub_frame.put(msg.pack(fr))
         if self.pub_joint:
-            for j, (name, pub) in enumerate(self.pub_joint.items()):
+            for j, pub in enumerate(self.pub_joint.values()):
                 pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "parent": st["parent"][j],
                                   "child": st["child"][j], "angle": fr["angle"][j], "axis": fr["axis"][j],
                                   "valid": fr["joint_valid"][j], "limit": fr["limit"][j]}))
         if self.pub_segment:
-            for i, (name, pub) in enumerate(self.pub_segment.items()):
+            for i, pub in enumerate(self.pub_segment.values()):
                 pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "q": fr["q"][i],
                                   "p_prox": fr["p_prox"][i], "p_dist": fr["p_dist"][i],
                                   "valid": fr["valid"][i], "flags": fr["flags"][i]}))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from isptrack import rotations as rot
-from isptrack.body import (SEGMENTS, BodyModel, CalibrationError, Geometry, calibrate_npose)
+from isptrack.body import SEGMENTS, BodyModel, CalibrationError, Geometry, calibrate_npose
 from isptrack.sim.motion import ArmWall, make_motion
 from isptrack.sim.sensors import random_mounts
 

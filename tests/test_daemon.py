@@ -42,7 +42,7 @@ def client(endpoint):
 
 
 def write_config(path, portdir, endpoint, **loop):
-    lines = [f'subject = "s1"', "[loop]", f"rate_hz = {loop.get('rate_hz', LOOP_HZ)}", "delay_ms = 20",
+    lines = ['subject = "s1"', "[loop]", f"rate_hz = {loop.get('rate_hz', LOOP_HZ)}", "delay_ms = 20",
              "[zenoh]", 'mode = "router"', f'listen = ["{endpoint}"]',
              "[calibration]", "on_start = true", "still_s = 1.0"]
     for s in SEGMENTS:

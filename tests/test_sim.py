@@ -4,8 +4,17 @@ from isptrack import protocol as P
 from isptrack import rotations as rot
 from isptrack.body import SEGMENTS
 from isptrack.sim.motion import MOTIONS, ArmWall, derivatives, make_motion
-from isptrack.sim.sensors import (G, BodySim, DeviceParams, Disturbance, EmulatedIsp, Faults, SensorParams,
-                                  earth_field, mount_positions)
+from isptrack.sim.sensors import (
+    BodySim,
+    DeviceParams,
+    Disturbance,
+    EmulatedIsp,
+    Faults,
+    G,
+    SensorParams,
+    earth_field,
+    mount_positions,
+)
 
 
 def test_noise_free_gyro_integrates_to_truth_for_every_motion():

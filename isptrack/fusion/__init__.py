@@ -17,11 +17,20 @@ from __future__ import annotations
 import numpy as np
 
 from isptrack.fusion.baselines import AccMag, GyroIntegration
-from isptrack.fusion.zhu2004 import FLAG_ACC, FLAG_FADING, FLAG_MAG, Zhu2004, Zhu2004Params
+from isptrack.fusion.zhu2004 import (
+    FLAG_ACC,
+    FLAG_FADING,
+    FLAG_MAG,
+    BiasParams,
+    Zhu2004,
+    Zhu2004Bias,
+    Zhu2004Params,
+)
 
-METHODS = ("zhu2004", "zhu2004_fading", "gyro", "accmag")
+METHODS = ("zhu2004", "zhu2004_fading", "zhu2004_bias", "gyro", "accmag")
+DEFAULT = "zhu2004_bias"
 
-__all__ = ["METHODS", "make_filter", "estimate", "Zhu2004", "Zhu2004Params", "GyroIntegration", "AccMag",
+__all__ = ["METHODS", "make_filter", "estimate", "Zhu2004", "Zhu2004Params", "Zhu2004Bias", "BiasParams", "DEFAULT", "GyroIntegration", "AccMag",
            "FLAG_ACC", "FLAG_MAG", "FLAG_FADING"]
 
 
@@ -31,6 +40,8 @@ def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_h
         return Zhu2004(n, params or Zhu2004Params.plain(), rate_hz)
     if method == "zhu2004_fading":
         return Zhu2004(n, params or Zhu2004Params(), rate_hz)
+    if method == "zhu2004_bias":
+        return Zhu2004Bias(n, params or BiasParams(), rate_hz)
     if method == "gyro":
         return GyroIntegration(n)
     if method == "accmag":
@@ -38,7 +49,7 @@ def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_h
     raise ValueError(f"unknown fusion method {method!r} (known: {', '.join(METHODS)})")
 
 
-def estimate(gyr, acc, mag, rate_hz: float, method: str = "zhu2004_fading",
+def estimate(gyr, acc, mag, rate_hz: float, method: str = DEFAULT,
              params: Zhu2004Params | None = None, return_flags: bool = False):
     """Batch estimation over a recording: (N, 3) arrays (rad/s, m/s^2, uT) sampled at ``rate_hz`` ->
     (N, 4) quaternions sensor -> east-north-up, [w, x, y, z] (and (N,) flags when asked)."""

@@ -80,6 +80,7 @@ class Zhu2004:
         self.field_dip = np.zeros(n)
         self._F = np.zeros((n, 6, 6))
         self._d6 = np.arange(6)
+        self._d3 = np.arange(6, 9)
         self._noflags = np.zeros(n, dtype=np.uint8)
         self._ones = np.ones(n)
 
@@ -92,10 +93,9 @@ class Zhu2004:
 
     def _init(self, acc, mag, m):
         self.x[m, :3] = acc[m]
-        self.x[m, 3:] = mag[m]
+        self.x[m, 3:6] = mag[m]
         a, mm = self._base_std(1.0 / self.rate)
-        P0 = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
-        self.P[m] = P0
+        self.P[m, :6, :6] = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
         g = np.linalg.norm(acc[m], axis=-1) + 1e-12
         h = np.linalg.norm(mag[m], axis=-1) + 1e-12
         self.field_norm[m] = h
@@ -188,7 +188,7 @@ class Zhu2004:
 
     def matrix(self, dt_ahead=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""
-        g, h = self.x[:, :3], self.x[:, 3:]
+        g, h = self.x[:, :3], self.x[:, 3:6]
         if dt_ahead is not None:
             Phi = rot.rotvec_to_matrix(-self.last_gyr * np.asarray(dt_ahead, dtype=float)[..., None])
             g = np.einsum("bij,bj->bi", Phi, g)
@@ -197,3 +197,114 @@ class Zhu2004:
 
     def quat(self, dt_ahead=None) -> np.ndarray:
         return rot.quat_from_matrix(self.matrix(dt_ahead))
+
+
+@dataclass(frozen=True)
+class BiasParams(Zhu2004Params):
+    """Tunables of :class:`Zhu2004Bias` (the fading memory is off: the bias state removes the lag and
+    drift it was meant to cure)."""
+
+    fading: bool = False
+    bias_rw_rps_rts: float = 2e-4      # gyro bias random walk, rad/s/sqrt(s)
+    bias0_rps: float = 0.02            # initial bias uncertainty, rad/s (about 1 deg/s)
+
+
+class Zhu2004Bias(Zhu2004):
+    """The paper's filter with the gyro bias b as three more states: S = [g; H; b] (9,).
+
+    A world-fixed vector seen from the sensor obeys dv/dt = -(omega - b) x v, so over a sample interval
+    v <- Phi v with Phi = exp(-[(omega - b) dt]x), and a bias error db moves it by -Phi [v]x db dt: that
+    is the coupling that makes b observable from the accelerometer (tilt axes) and the magnetometer
+    (heading axis). The measurement stays the identity on [g; H]; the noise adapts as in the fading
+    variant. ``bias`` (B, 3) is the current estimate, rad/s.
+    """
+
+    def __init__(self, n: int, params: BiasParams = BiasParams(), rate_hz: float = 100.0):
+        super().__init__(n, params, rate_hz)
+        self.x = np.zeros((n, 9))
+        self.P = np.repeat(np.eye(9)[None], n, axis=0)
+        self._F = np.zeros((n, 9, 9))
+        self._F[:, 6:, 6:] = np.eye(3)
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self.x[:, 6:]
+
+    def _init(self, acc, mag, m):
+        self.P[m] = 0.0
+        super()._init(acc, mag, m)
+        self.x[m, 6:] = 0.0
+        self.P[m, 6:, 6:] = np.eye(3) * self.p.bias0_rps**2
+
+    def update(self, gyr, acc, mag, dt, mask=None):
+        p = self.p
+        B = self.n
+        gyr = np.asarray(gyr, dtype=float)
+        acc = np.asarray(acc, dtype=float)
+        mag = np.asarray(mag, dtype=float)
+        m = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        new = m & ~self.initialised
+        if new.any():
+            self._init(acc, mag, new)
+            self.last_gyr[new] = gyr[new]
+        run = m & ~new
+        if not run.any():
+            return
+        w = 0.5 * (gyr + self.last_gyr) - self.x[:, 6:]
+        self.last_gyr[m] = gyr[m]
+        dt = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
+        Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])
+        X = self.x[:, :6].reshape(B, 2, 3)
+        Xp = X @ np.swapaxes(Phi, 1, 2)
+        x_pred = np.concatenate([Xp.reshape(B, 6), self.x[:, 6:]], axis=1)
+        Vk = rot.skew(X)                                                      # [g_k]x, [H_k]x
+        F = self._F
+        F[:, :3, :3] = Phi
+        F[:, 3:6, 3:6] = Phi
+        F[:, :6, 6:] = (Phi[:, None] @ Vk).reshape(B, 6, 3) * (-dt)[:, None, None]
+        Pp = F @ self.P @ np.swapaxes(F, 1, 2)
+        V = rot.skew(Xp).reshape(B, 6, 3)
+        Pp[:, :6, :6] += (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
+        Pp[:, self._d3, self._d3] += (p.bias_rw_rps_rts**2 * dt)[:, None]
+        a_base, m_base = self._base_std(dt)
+        z = np.concatenate([acc, mag], axis=1)
+        nu = z - x_pred[:, :6]
+        g = x_pred[:, :3]
+        a_dev = np.sqrt(((acc - g) ** 2).sum(-1))
+        a_std = np.sqrt(a_base**2 + (p.acc_reject_gain * a_dev) ** 2)
+        hn = np.sqrt((mag * mag).sum(-1))
+        gn = np.sqrt((g * g).sum(-1))
+        dip = np.degrees(np.arcsin(np.clip(-(g * mag).sum(-1) / (gn * hn + 1e-12), -1, 1)))
+        n_dev = np.abs(hn - self.field_norm)
+        d_dev = np.abs(dip - self.field_dip)
+        m_std = np.sqrt(m_base**2 + (p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
+        mag_bad = m_std > p.flag_ratio * m_base
+        flags = ((a_std > p.flag_ratio * a_base) * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
+        k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0) * run
+        self.field_norm += k * (hn - self.field_norm)
+        self.field_dip += k * (dip - self.field_dip)
+        S = Pp[:, :6, :6].copy()
+        S[:, self._d6, self._d6] += np.concatenate([np.repeat((a_std**2)[:, None], 3, 1),
+                                                    np.repeat((m_std**2)[:, None], 3, 1)], axis=1)
+        K = np.swapaxes(np.linalg.solve(S, Pp[:, :6, :]), 1, 2)              # (B, 9, 6)
+        x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
+        P_new = Pp - K @ Pp[:, :6, :]
+        P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
+        if run.all():
+            self.x, self.P = x_new, P_new
+            self.r_acc, self.r_mag, self.flags = a_std, m_std, flags
+        else:
+            self.x[run] = x_new[run]
+            self.P[run] = P_new[run]
+            self.r_acc = np.where(run, a_std, self.r_acc)
+            self.r_mag = np.where(run, m_std, self.r_mag)
+            self.flags = np.where(run, flags, self.flags)
+
+    def matrix(self, dt_ahead=None) -> np.ndarray:
+        g, h = self.x[:, :3], self.x[:, 3:6]
+        if dt_ahead is not None:
+            w = self.last_gyr - self.x[:, 6:]
+            Phi = rot.rotvec_to_matrix(-w * np.asarray(dt_ahead, dtype=float)[..., None])
+            g = np.einsum("bij,bj->bi", Phi, g)
+            h = np.einsum("bij,bj->bi", Phi, h)
+        return rot.triad(g, h)
