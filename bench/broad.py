@@ -59,29 +59,35 @@ def main(argv=None):
     methods = a.methods.split(",")
     res = {m: [] for m in methods}
     secs = {m: 0.0 for m in methods}
-    print(f"{'trial':<44}" + "".join(f"{m:>16}" for m in methods) + "   (total RMSE, deg)")
+    trials = []
     for f in files:
         d = np.load(f)
-        rate = float(d["sampling_rate"])
-        gyr, acc, mag = (d[k].astype(float) for k in ("imu_gyr", "imu_acc", "imu_mag"))
-        q_opt = d["opt_quat"].astype(float)
-        mov = d["movement"].astype(bool)
+        trials.append((f.stem, float(d["sampling_rate"]),
+                       tuple(d[k].astype(float) for k in ("imu_gyr", "imu_acc", "imu_mag")),
+                       d["opt_quat"].astype(float), d["movement"].astype(bool)))
+    rates = {t[1] for t in trials}
+    estimates = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        if m == "vqf":
+            try:
+                estimates[m] = [run_vqf(*t[2], t[1]) for t in trials]
+            except ImportError:
+                print("vqf is not installed (pip install '.[bench]')", file=sys.stderr)
+                return 1
+        elif len(rates) == 1:   # every trial at once, one filter lane each
+            estimates[m] = fusion.estimate_many([t[2] for t in trials], trials[0][1], m)
+        else:
+            estimates[m] = [fusion.estimate(*t[2], t[1], m) for t in trials]
+        secs[m] = time.perf_counter() - t0
+    print(f"{'trial':<44}" + "".join(f"{m:>16}" for m in methods) + "   (total RMSE, deg)")
+    for i, (name, _, _, q_opt, mov) in enumerate(trials):
         row = []
         for m in methods:
-            t0 = time.perf_counter()
-            if m == "vqf":
-                try:
-                    q = run_vqf(gyr, acc, mag, rate)
-                except ImportError:
-                    print("vqf is not installed (pip install '.[bench]')", file=sys.stderr)
-                    return 1
-            else:
-                q = fusion.estimate(gyr, acc, mag, rate, m)
-            secs[m] += time.perf_counter() - t0
-            e = errors(q, q_opt, mov)
+            e = errors(estimates[m][i], q_opt, mov)
             res[m].append(e)
             row.append(e[0])
-        print(f"{f.stem:<44}" + "".join(f"{x:16.2f}" for x in row), flush=True)
+        print(f"{name:<44}" + "".join(f"{x:16.2f}" for x in row), flush=True)
     print()
     print(f"{'mean over trials':<24}{'total':>10}{'heading':>10}{'inclination':>13}{'worst/VQF':>11}{'cpu s':>8}")
     table = {}

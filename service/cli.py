@@ -4,6 +4,7 @@
     isptrack sim --dir DIR          simulated ISPs on pseudo-terminals (ports DIR/<segment>)
     isptrack echo KEYEXPR           every zenoh message under KEYEXPR as a JSON line
     isptrack health                 the daemon's health report; exit 0 only when running and healthy
+    isptrack calibrate              N-pose calibration of the packs' mounting on the body
     isptrack watch                  live terminal view of joint angles, rates and validity
 
 Zenoh tools take ``--mode/--connect/--listen/--config`` like zenoh's own examples.
@@ -176,6 +177,31 @@ def cmd_health(args) -> int:
     return 0 if h["state"] == "running" else 1
 
 
+def cmd_calibrate(args) -> int:
+    import zenoh
+
+    sel = f"body/{args.subject}/calibrate?procedure={args.procedure}"
+    if args.heading is not None:
+        sel += f"&heading_deg={args.heading}"
+    try:
+        with _session(args) as s:
+            replies = list(s.get(sel, timeout=args.timeout))
+    except zenoh.ZError as e:
+        print(f"isptrack calibrate: zenoh: {e}", file=sys.stderr)
+        return 69
+    if not replies:
+        print(f"isptrack calibrate: no daemon answered for subject {args.subject!r}", file=sys.stderr)
+        return 3
+    r = replies[0]
+    if r.ok is not None:
+        res = json.loads(r.ok.payload.to_bytes())
+        print(f"calibrated: subject heading {res['heading_deg']:.1f} deg, saved to {res['file']}")
+        return 0
+    res = json.loads(r.err.payload.to_bytes())
+    print(f"calibration refused: {res.get('error')}", file=sys.stderr)
+    return 1
+
+
 def cmd_watch(args) -> int:
     import zenoh
 
@@ -289,6 +315,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=3.0)
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_health)
+
+    p = sub.add_parser("calibrate", help="N-pose calibration: stand still in the N-pose, then run this")
+    p.add_argument("--subject", default="s1")
+    p.add_argument("--procedure", default="npose")
+    p.add_argument("--heading", type=float, default=None, help="subject heading, deg from north (default: "
+                   "from the lower-trunk pack)")
+    p.add_argument("--timeout", type=float, default=8.0)
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_calibrate)
 
     p = sub.add_parser("watch", help="live view of joint angles, rates and validity")
     p.add_argument("--subject", default="s1")

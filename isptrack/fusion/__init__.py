@@ -30,12 +30,18 @@ from isptrack.fusion.zhu2004 import (
 METHODS = ("zhu2004", "zhu2004_fading", "zhu2004_bias", "gyro", "accmag")
 DEFAULT = "zhu2004_bias"
 
-__all__ = ["METHODS", "make_filter", "estimate", "Zhu2004", "Zhu2004Params", "Zhu2004Bias", "BiasParams", "DEFAULT", "GyroIntegration", "AccMag",
-           "FLAG_ACC", "FLAG_MAG", "FLAG_FADING"]
+__all__ = ["METHODS", "DEFAULT", "make_filter", "estimate", "estimate_many", "Zhu2004", "Zhu2004Params", "Zhu2004Bias",
+           "BiasParams", "GyroIntegration", "AccMag", "FLAG_ACC", "FLAG_MAG", "FLAG_FADING"]
 
 
 def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_hz: float = 100.0):
-    """A filter for ``n`` segments. ``method``: one of :data:`METHODS`."""
+    """A filter for ``n`` segments. ``method``: one of :data:`METHODS`:
+
+    - ``zhu2004``: the paper's linear Kalman filter as printed (fixed noises);
+    - ``zhu2004_fading``: with the paper's proposed fading memory and adaptive measurement noise;
+    - ``zhu2004_bias`` (default): state [g; H; b] with the gyro bias, adaptive measurement noise;
+    - ``gyro``, ``accmag``: the paper's two comparison methods.
+    """
     if method == "zhu2004":
         return Zhu2004(n, params or Zhu2004Params.plain(), rate_hz)
     if method == "zhu2004_fading":
@@ -66,3 +72,26 @@ def estimate(gyr, acc, mag, rate_hz: float, method: str = DEFAULT,
         out[k] = f.quat()[0]
         flags[k] = f.flags[0]
     return (out, flags) if return_flags else out
+
+
+def estimate_many(recordings, rate_hz: float, method: str = DEFAULT, params: Zhu2004Params | None = None):
+    """:func:`estimate` over several recordings at once, one filter lane each (one numpy call per sample
+    index for all of them): ``recordings`` is a list of (gyr, acc, mag) arrays of shapes (N_i, 3); returns
+    the list of (N_i, 4) quaternions."""
+    n = len(recordings)
+    lens = np.array([len(r[0]) for r in recordings])
+    N = int(lens.max())
+    G = np.zeros((N, n, 3))
+    A = np.zeros((N, n, 3))
+    M = np.zeros((N, n, 3))
+    for i, (g, a, m) in enumerate(recordings):
+        G[:lens[i], i], A[:lens[i], i], M[:lens[i], i] = g, a, m
+    f = make_filter(method, n, params, rate_hz)
+    out = np.empty((N, n, 4))
+    dt = np.full(n, 1.0 / rate_hz)
+    full = lens == N
+    for k in range(N):
+        mask = None if full.all() else (k < lens)
+        f.update(G[k], A[k], M[k], dt, mask)
+        out[k] = f.quat()
+    return [out[:lens[i], i] for i in range(n)]

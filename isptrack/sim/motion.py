@@ -212,14 +212,15 @@ class ArmWall(Motion):
         L2 = -g.distal["lower_arm_r"][2]
         T = self.target(t)
         # ramp from the N-pose (arm hanging) to the wall: blend the target from the hanging hand position
-        hang = Sh + np.array([0, 0, -(L1 + L2) * 0.999])
+        hang = Sh + np.array([0, 0, -(L1 + L2)])            # the N-pose: arm straight down
         w = ramp(t, self.hold_s * 0.5, self.hold_s * 0.5)[:, None]
         T = hang + w * (T - hang)
         d_vec = T - Sh
         d = np.linalg.norm(d_vec, axis=-1, keepdims=True)
         u = d_vec / d
         cos_a = np.clip((L1**2 + d**2 - L2**2) / (2 * L1 * d), -1, 1)
-        pref = np.array([0.0, 0.0, -1.0]) + np.array([0.6, 0.0, 0.0])  # elbow down and out
+        # elbow bends backwards out of the N-pose, so the elbow's hinge stays the segment x axis
+        pref = np.array([0.0, -1.0, 0.0])
         pref = np.broadcast_to(pref, u.shape)
         n = pref - (pref * u).sum(-1, keepdims=True) * u
         alt = np.cross(u, np.array([1.0, 0, 0]))

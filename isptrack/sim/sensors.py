@@ -190,6 +190,7 @@ class EmulatedIsp:
         self.next_info = 0.0       # true time of the next INFO
         self.counts = dict(frames=0, lost=0, corrupted_bytes=0)
         self.quantise = sensors.quantise
+        self.last_rows: np.ndarray | None = None   # (n, 10) [t_ns, gyr, acc, mag] of the last emission, SI
 
     def sample_time(self, k: np.ndarray) -> np.ndarray:
         """True time (s) of sample k: nominal ticks of the device clock, plus sampling jitter."""
@@ -250,6 +251,7 @@ class EmulatedIsp:
             R = w = a = None
         else:
             k, t, R, w, a = truth
+        self.last_rows = None
         if len(k):
             self.k = int(k[-1]) + 1
             if R is None:
@@ -258,6 +260,7 @@ class EmulatedIsp:
                 R = R @ self.R_seg_sensor
                 w = np.einsum("ji,nj->ni", self.R_seg_sensor, w)
             acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
+            self.last_rows = np.concatenate([np.round(t * 1e9)[:, None], gyr, acc, mag], axis=1)
             keep = np.ones(len(k), dtype=bool)
             if self.faults.frame_loss:
                 keep = self.rng.random(len(k)) >= self.faults.frame_loss
