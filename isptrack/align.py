@@ -91,34 +91,48 @@ class ClockAligner:
         return self._update(t_us, r)
 
     def _update(self, t_us, r):
-        if len(t_us) == 0:
+        n = len(t_us)
+        if n == 0:
             return np.zeros(0)
-        tdev = self.unwrap(t_us).astype(np.float64) * 1e3          # ns
-        y = r - tdev
-        win = np.floor(tdev / (self.p.window_s * 1e9)).astype(np.int64)
-        # close windows crossed by this batch
-        changed = False
-        for w in np.unique(win).tolist():
-            sel = win == w
-            k = int(np.argmin(np.where(sel, y, np.inf)))
-            if self._win is not None and w != self._win:
-                if w < self._win:
-                    continue
-                self._close()
-                changed = True
-            if self._win != w:
+        # plain Python per sample: a read carries a few samples, where numpy's per-call cost dominates
+        win_ns = self.p.window_s * 1e9
+        tl = t_us.tolist()
+        rl = r.tolist()
+        tdev = [0.0] * n
+        changed = self._a is None
+        last_raw, wraps = self._last_raw, self._wraps
+        for i in range(n):
+            raw = tl[i]
+            if last_raw is not None and raw - last_raw < -(WRAP_US // 2):
+                wraps += 1
+            last_raw = raw
+            td = float(raw + wraps * WRAP_US) * 1e3
+            tdev[i] = td
+            y = rl[i] - td
+            w = int(td // win_ns)
+            if self._win is None or w > self._win:
+                if self._win is not None:
+                    self._close()
+                    changed = True
                 self._win = w
                 self._win_min = np.inf
-            if y[k] < self._win_min:
-                self._win_min = float(y[k])
-                self._win_t = float(tdev[k])
-        if changed or self._a is None:
+            if w == self._win and y < self._win_min:
+                self._win_min = y
+                self._win_t = td
+        self._last_raw, self._wraps = last_raw, wraps
+        if changed:
             self._fit()
-        host = tdev + self._line(tdev)
-        host = np.minimum(host, r)                   # a sample cannot be taken after it was received
-        host = np.maximum.accumulate(np.maximum(host, self._last_host))
-        self._last_host = float(host[-1])
-        self.offset_ns = float(host[-1] - tdev[-1])
+        a, d, tref, last = self._a, self._d, self._t_ref, self._last_host
+        host = np.empty(n)
+        for i in range(n):
+            h = tdev[i] + a + d * (tdev[i] - tref)
+            if h > rl[i]:       # a sample cannot be taken after it was received
+                h = rl[i]
+            if h < last:
+                h = last
+            host[i] = last = h
+        self._last_host = last
+        self.offset_ns = last - tdev[-1]
         return host
 
     def _close(self):

@@ -212,44 +212,51 @@ class _Tracker:
             st.lsb = info.sensitivities()
         out.infos.append(info)
 
-    def convert(self, raw: np.ndarray, si: bool, out: Decoded, batches: list[SampleBatch]) -> None:
-        """raw: (n, 12) [dev, seq, t_us, acc3, gyr3, mag3], counts (binary) or SI (ascii)."""
-        devs = raw[:, 0].astype(np.int64)
-        for d in np.unique(devs).tolist():
-            sel = raw[devs == d]
-            st = self.dev(d)
+    def convert(self, raw: list, si: bool, out: Decoded, batches: list[SampleBatch]) -> None:
+        """raw: rows (dev, seq, t_us, acc3, gyr3, mag3), counts (binary) or SI (ascii), arrival order.
+
+        The per-sample bookkeeping is plain Python (batches from one read are a few samples, where numpy's
+        per-call cost would dominate); the conversion to SI is one numpy multiply per device.
+        """
+        c = self.c
+        keep: dict[int, list] = {}
+        restart_at: dict[int, list] = {}
+        for row in raw:
+            d = row[0]
+            st = self.devs.get(d)
+            if st is None:
+                st = self.devs[d] = _Dev()
             if not si and st.lsb is None:
-                self.c.dropped_no_info += len(sel)
+                c.dropped_no_info += 1
                 continue
-            seq = sel[:, 1].astype(np.int64)
-            t = sel[:, 2].astype(np.int64)
-            prev_seq = seq[0] - 1 if st.seq is None else st.seq
-            prev_t = t[0] - 1 if st.t_us is None else st.t_us
-            dseq = (np.diff(seq, prepend=prev_seq) + 0x8000) % 0x10000 - 0x8000
-            dt = (np.diff(t, prepend=prev_t) + 0x80000000) % 0x100000000 - 0x80000000
-            restart = (dt < 0) | (dseq < 0)
-            dup = (dseq == 0) & (dt == 0)
-            gaps = (dseq > 1) & ~restart
-            self.c.seq_gaps += int(gaps.sum())
-            self.c.lost_samples += int((dseq[gaps] - 1).sum())
-            nrest = int(restart.sum())
-            if nrest:
-                self.c.restarts += nrest
-                out.restarts.extend([d] * nrest)
-            if dup.any():
-                self.c.duplicates += int(dup.sum())
-                keep = ~dup
-                sel, seq, t, restart = sel[keep], seq[keep], t[keep], restart[keep]
-            if len(sel) == 0:
-                continue
-            st.seq = int(seq[-1])
-            st.t_us = int(t[-1])
-            vals = sel[:, 3:12].astype(float)
+            seq, t = row[1], row[2]
+            rs = False
+            if st.seq is not None:
+                dseq = ((seq - st.seq + 0x8000) & 0xFFFF) - 0x8000
+                dt = ((t - st.t_us + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+                if dseq == 0 and dt == 0:
+                    c.duplicates += 1
+                    continue
+                if dt < 0 or dseq < 0:
+                    rs = True
+                    c.restarts += 1
+                    out.restarts.append(d)
+                elif dseq > 1:
+                    c.seq_gaps += 1
+                    c.lost_samples += dseq - 1
+            st.seq, st.t_us = seq, t
+            keep.setdefault(d, []).append(row)
+            restart_at.setdefault(d, []).append(rs)
+        for d, rows in keep.items():
+            arr = np.array(rows, dtype=np.float64)
+            vals = arr[:, 3:12]
             if not si:
-                a, g, m = st.lsb
-                vals = vals * np.repeat(np.array([a, g, m]), 3)
-            self.c.samples += len(sel)
-            batches.append(SampleBatch(np.full(len(sel), d, dtype=np.int64), seq, t, restart,
+                a, g, m = self.devs[d].lsb
+                vals = vals * np.array([a, a, a, g, g, g, m, m, m])
+            n = len(rows)
+            c.samples += n
+            batches.append(SampleBatch(np.full(n, d, dtype=np.int64), arr[:, 1].astype(np.int64),
+                                       arr[:, 2].astype(np.int64), np.array(restart_at[d]),
                                        vals[:, 0:3], vals[:, 3:6], vals[:, 6:9]))
 
 
@@ -331,7 +338,7 @@ class BinaryDecoder:
                 elif typ == MSG_INFO:
                     if length == INFO_LEN:
                         if raw:
-                            self._t.convert(np.array(raw, dtype=np.int64), False, out, batches)
+                            self._t.convert(raw, False, out, batches)
                             raw = []
                         self._info(mv[i + 3:end - 2], out)
                     else:
@@ -344,7 +351,7 @@ class BinaryDecoder:
         c.bytes_discarded += discarded
         del buf[:p]
         if raw:
-            self._t.convert(np.array(raw, dtype=np.int64), False, out, batches)
+            self._t.convert(raw, False, out, batches)
         out.samples = SampleBatch.concat(batches)
         return out
 
@@ -408,8 +415,7 @@ class AsciiDecoder:
         self._buf = bytearray(tail)
         batches: list[SampleBatch] = []
         if rows:
-            arr = np.array(rows, dtype=float)
-            self._t.convert(arr, True, out, batches)
+            self._t.convert(rows, True, out, batches)
         out.samples = SampleBatch.concat(batches)
         return out
 

@@ -61,7 +61,8 @@ class Tracker:
     def __init__(self, segments: list[str], method: str = "zhu2004_fading", rate_hz: float = 100.0,
                  timeout_s: float = 0.25, params: Zhu2004Params | None = None,
                  body: BodyModel | None = None, calibration: MountCalibration | None = None,
-                 still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk"):
+                 still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
+                 batched: bool = True):
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz)
@@ -70,6 +71,7 @@ class Tracker:
         self.calibrated = calibration is not None
         self.timeout_ns = int(timeout_s * 1e9)
         self.reference = reference
+        self.batched = batched      # several samples of a segment in one tick: one Kalman step (update_many)
         self.tick_no = 0
         self.last_ns = np.full(self.S, -1, dtype=np.int64)
         self.last_R = np.repeat(np.eye(3)[None], self.S, axis=0)   # last valid segment orientation
@@ -106,7 +108,18 @@ class Tracker:
         t_ns = int(t_ns)
         rows, counts = self._take(t_ns)
         f = self.filter
-        for r in range(rows.shape[1]):
+        K = rows.shape[1]
+        if K > 1 and self.batched and hasattr(f, "update_many"):
+            # several samples per segment this tick: one Kalman step each (gyro integrated exactly)
+            t = rows[:, :, 0]
+            prev = np.concatenate([self.last_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
+            dt = np.clip(np.where(prev >= 0, (t - prev) * 1e-9, 0.0), 1e-6, 1.0)
+            f.update_many(rows[:, :, 1:4], rows[:, :, 4:7], rows[:, :, 7:10], dt, counts)
+            have = counts > 0
+            last = t[np.arange(self.S), np.maximum(counts - 1, 0)].astype(np.int64)
+            self.last_ns = np.where(have, last, self.last_ns)
+            K = 0
+        for r in range(K):
             m = counts > r
             x = rows[:, r]
             t = x[:, 0]

@@ -88,7 +88,7 @@ class Daemon:
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz)
-        self.ports = PortManager(cfg.isp)
+        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_ms / 1e3)
         self.loop_stats = LoopStats()
         self.calib_requests: queue.Queue = queue.Queue()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else

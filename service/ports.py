@@ -128,12 +128,13 @@ class Port:
 class PortManager:
     """Owns the ports and the I/O thread. ``buffers[segment]`` are what the loop drains."""
 
-    def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192):
+    def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192, io_period_s: float = 0.002):
         by_port: dict[str, list[IspConfig]] = {}
         for i in isps:
             by_port.setdefault(i.port, []).append(i)
         self.ports = [Port(url, g[0].baud, g[0].protocol, g) for url, g in by_port.items()]
         self.buffers = {i.segment: SampleBuffer(buffer_capacity) for i in isps}
+        self.io_period_s = io_period_s   # shortest I/O cycle: bytes of fast ISPs are read in batches
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -170,11 +171,15 @@ class PortManager:
     # --- the I/O thread
     def _run(self) -> None:
         while not self._stop.is_set():
+            t0 = time.monotonic()
             try:
                 self._iterate()
             except Exception:  # never let the I/O thread die
                 log.exception("unexpected error in the I/O thread")
                 time.sleep(0.05)
+            rest = self.io_period_s - (time.monotonic() - t0)
+            if rest > 0:
+                self._stop.wait(rest)
 
     def _iterate(self) -> None:
         now = time.monotonic()
@@ -267,11 +272,12 @@ class PortManager:
         s = out.samples
         if not len(s):
             return
-        for dev in np.unique(s.dev).tolist():
+        devs = s.dev.tolist()
+        for dev in set(devs) if devs[0] != devs[-1] or len(set(devs)) > 1 else (devs[0],):
             d = p.devices.get(dev)
-            sel = s.dev == dev
+            sel = s.dev == dev if len(p.devices) > 1 or dev != devs[0] else slice(None)
             if d is None:
-                p.unknown_device += int(sel.sum())
+                p.unknown_device += devs.count(dev)
                 continue
             host = d.aligner.update(s.t_us[sel], t_rx, s.restart[sel])
             rows = np.empty((len(host), 10))

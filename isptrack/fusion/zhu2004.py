@@ -41,12 +41,15 @@ class Zhu2004Params:
     acc_motion_std_mps2: float = 0.0       # extra accelerometer std allowed for linear acceleration
     adaptive: bool = True                  # adaptive measurement noise (the fading variant)
     fading: bool = True                    # adaptive fading memory on the predicted covariance
-    acc_reject_gain: float = 3.0           # std added per m/s^2 of |acc - g_pred| (adaptive)
-    mag_reject_gain: float = 3.0           # std added per uT of field departure (adaptive)
-    mag_dip_reject_gain: float = 1.0       # std added per degree of dip departure (adaptive)
+    acc_reject_gain: float = 3.0           # std added per m/s^2 of |acc - g_pred| at 100 Hz (adaptive)
+    mag_reject_gain: float = 3.0           # std added per uT of field departure at 100 Hz (adaptive)
+    mag_dip_reject_gain: float = 1.0       # std added per degree of dip departure at 100 Hz (adaptive)
     fading_max: float = 1.2                # cap of the fading factor lambda
     field_learn_s: float = 10.0            # time constant of the learned field norm and dip
     flag_ratio: float = 4.0                # a measurement is flagged when its std grew by this factor
+    estimate_bias: bool = False            # gyro bias as three more states (see Zhu2004Bias)
+    bias_rw_rps_rts: float = 2e-4          # gyro bias random walk, rad/s/sqrt(s)
+    bias0_rps: float = 0.02                # initial bias uncertainty, rad/s (about 1 deg/s)
 
     @classmethod
     def plain(cls, **kw) -> "Zhu2004Params":
@@ -60,16 +63,18 @@ class Zhu2004Params:
 
 
 class Zhu2004:
-    """Batched filter for B segments. State is exposed for diagnostics: ``x`` (B,6), ``P`` (B,6,6),
-    ``r_acc``/``r_mag`` (B,) the measurement stds used for the last sample, ``lam`` (B,) fading factor,
-    ``field_norm``/``field_dip`` (B,) the learned undisturbed field."""
+    """Batched filter for B segments. State is exposed for diagnostics: ``x`` (B,6) or (B,9) with the
+    bias, ``P`` (B,n,n), ``r_acc``/``r_mag`` (B,) the measurement stds used for the last update, ``lam``
+    (B,) fading factor, ``field_norm``/``field_dip`` (B,) the learned undisturbed field."""
 
     def __init__(self, n: int, params: Zhu2004Params = Zhu2004Params(), rate_hz: float = 100.0):
         self.n = n
         self.p = params
         self.rate = rate_hz
-        self.x = np.zeros((n, 6))
-        self.P = np.repeat(np.eye(6)[None], n, axis=0)
+        ns = 9 if params.estimate_bias else 6
+        self.ns = ns
+        self.x = np.zeros((n, ns))
+        self.P = np.repeat(np.eye(ns)[None], n, axis=0)
         self.initialised = np.zeros(n, dtype=bool)
         self.flags = np.zeros(n, dtype=np.uint8)
         self.last_gyr = np.zeros((n, 3))
@@ -78,11 +83,18 @@ class Zhu2004:
         self.lam = np.ones(n)
         self.field_norm = np.zeros(n)
         self.field_dip = np.zeros(n)
-        self._F = np.zeros((n, 6, 6))
+        self._F = np.zeros((n, ns, ns))
+        if ns == 9:
+            self._F[:, 6:, 6:] = np.eye(3)
         self._d6 = np.arange(6)
         self._d3 = np.arange(6, 9)
         self._noflags = np.zeros(n, dtype=np.uint8)
         self._ones = np.ones(n)
+
+    @property
+    def bias(self) -> np.ndarray:
+        """Gyro bias estimate (B, 3), rad/s (zeros without bias states)."""
+        return self.x[:, 6:9] if self.ns == 9 else np.zeros((self.n, 3))
 
     def _base_std(self, dt):
         p = self.p
@@ -92,59 +104,116 @@ class Zhu2004:
         return a, m
 
     def _init(self, acc, mag, m):
+        self.x[m] = 0.0
         self.x[m, :3] = acc[m]
         self.x[m, 3:6] = mag[m]
         a, mm = self._base_std(1.0 / self.rate)
+        self.P[m] = 0.0
         self.P[m, :6, :6] = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
+        if self.ns == 9:
+            self.P[m, 6:, 6:] = np.eye(3) * self.p.bias0_rps**2
         g = np.linalg.norm(acc[m], axis=-1) + 1e-12
         h = np.linalg.norm(mag[m], axis=-1) + 1e-12
         self.field_norm[m] = h
-        self.field_dip[m] = np.degrees(np.arcsin(np.clip(-(acc[m] * mag[m]).sum(-1) / (g * h + 1e-12),
-                                                         -1, 1)))
+        self.field_dip[m] = np.degrees(np.arcsin(np.clip(-(acc[m] * mag[m]).sum(-1) / (g * h), -1, 1)))
         self.initialised |= m
 
-    def update(self, gyr, acc, mag, dt, mask=None):
-        p = self.p
-        B = self.n
-        gyr = np.asarray(gyr, dtype=float)
-        acc = np.asarray(acc, dtype=float)
-        mag = np.asarray(mag, dtype=float)
-        m = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    def _start(self, gyr, acc, mag, mask):
+        m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         new = m & ~self.initialised
         if new.any():
             self._init(acc, mag, new)
             self.last_gyr[new] = gyr[new]
-        run = m & ~new
+        return m, m & ~new
+
+    def update(self, gyr, acc, mag, dt, mask=None):
+        gyr = np.asarray(gyr, dtype=float)
+        acc = np.asarray(acc, dtype=float)
+        mag = np.asarray(mag, dtype=float)
+        m, run = self._start(gyr, acc, mag, mask)
         if not run.any():
             return
-        w = 0.5 * (gyr + self.last_gyr)  # rate over the interval: mean of its two ends
+        w = 0.5 * (gyr + self.last_gyr) - self.bias   # rate over the interval: mean of its two ends
         self.last_gyr[m] = gyr[m]
-        dt = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
-        # --- predict: exact rotation of both vectors, covariance through the same rotation
-        Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])                        # (B,3,3)
-        Xp = self.x.reshape(B, 2, 3) @ np.swapaxes(Phi, 1, 2)                 # rows: Phi g, Phi h
-        x_pred = Xp.reshape(B, 6)
+        dt = np.broadcast_to(np.asarray(dt, dtype=float), (self.n,))
+        Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])
+        self._step(Phi, dt, acc, mag, run, self._ones)
+
+    def update_many(self, gyr, acc, mag, dt, counts):
+        """Consume up to K samples per segment in one Kalman step: (B, K, 3) arrays, dt (B, K), counts
+        (B,) valid samples per segment. The gyro is integrated exactly sample by sample; the accelerometer
+        and magnetometer samples are rotated into the last sample's frame and averaged (their noise
+        shrinks accordingly), so the cost no longer grows with the ISPs' rate."""
+        gyr = np.asarray(gyr, dtype=float)
+        acc = np.asarray(acc, dtype=float)
+        mag = np.asarray(mag, dtype=float)
+        counts = np.asarray(counts)
+        K = gyr.shape[1]
+        if K == 1:
+            return self.update(gyr[:, 0], acc[:, 0], mag[:, 0], dt[:, 0], counts > 0)
+        have = counts > 0
+        _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
+        b = self.bias
+        C = np.repeat(np.eye(3)[None], self.n, axis=0)        # rotation from the first sample's frame
+        zs = np.zeros((self.n, 6))
+        last = self.last_gyr.copy()
+        T = np.zeros(self.n)
+        for k in range(K):
+            on = k < counts
+            w = 0.5 * (gyr[:, k] + last) - b
+            Phi = rot.rotvec_to_matrix(w * (-np.where(on, dt[:, k], 0.0))[:, None])
+            C = Phi @ C
+            # the measurements so far, expressed in the current sample's frame
+            zs = np.einsum("bij,bkj->bki", Phi, zs.reshape(self.n, 2, 3)).reshape(self.n, 6)
+            zs = zs + np.where(on[:, None], np.concatenate([acc[:, k], mag[:, k]], axis=1), 0.0)
+            last = np.where(on[:, None], gyr[:, k], last)
+            T = T + np.where(on, dt[:, k], 0.0)
+        self.last_gyr = last
+        nz = np.maximum(counts, 1).astype(float)
+        z = zs / nz[:, None]
+        self._step(C, np.maximum(T, 1e-6), z[:, :3], z[:, 3:], run, nz)
+
+    def _step(self, Phi, dt, acc, mag, run, navg):
+        """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
+        ``navg`` samples) measurement."""
+        p = self.p
+        B, ns = self.n, self.ns
+        X = self.x[:, :6].reshape(B, 2, 3)
+        Xp = X @ np.swapaxes(Phi, 1, 2)                                      # rows: Phi g, Phi H
+        x_pred = self.x.copy()
+        x_pred[:, :6] = Xp.reshape(B, 6)
         F = self._F
         F[:, :3, :3] = Phi
-        F[:, 3:, 3:] = Phi
+        F[:, 3:6, 3:6] = Phi
+        if ns == 9:
+            F[:, :6, 6:] = (Phi[:, None] @ rot.skew(X)).reshape(B, 6, 3) * (-dt)[:, None, None]
         FPF = F @ self.P @ np.swapaxes(F, 1, 2)
         V = rot.skew(Xp).reshape(B, 6, 3)                                     # [[g]x; [H]x]
-        Pp = (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
-        # --- measurement noise
-        a_base, m_base = self._base_std(dt)
+        Pp = np.zeros_like(FPF)
+        Pp[:, :6, :6] = (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
+        if ns == 9:
+            Pp[:, self._d3, self._d3] += (p.bias_rw_rps_rts**2 * dt)[:, None]
+        # --- measurement noise (white parts shrink with averaging; the allowances do not)
+        a_base, m_base = self._base_std(dt / navg)     # per-sample noise at the samples' own rate ...
+        a_base = a_base / np.sqrt(navg)                # ... shrinks with the average of navg samples
+        m_base = m_base / np.sqrt(navg)
         z = np.concatenate([acc, mag], axis=1)
-        nu = z - x_pred
+        nu = z - x_pred[:, :6]
         if p.adaptive:
             g = x_pred[:, :3]
             a_dev = np.sqrt(((acc - g) ** 2).sum(-1))
-            a_std = np.sqrt(a_base**2 + (p.acc_reject_gain * a_dev) ** 2)
+            # the allowances are densities referred to 100 Hz, so that trust per second of data does not
+            # grow with the sample rate (dt is the interval this update covers)
+            ref = np.sqrt(0.01 / dt)
+            a_std = np.sqrt(a_base**2 + (p.acc_reject_gain * a_dev * ref) ** 2)
             hn = np.sqrt((mag * mag).sum(-1))
             gn = np.sqrt((g * g).sum(-1))
             # dip against the estimated gravity, not the raw accelerometer (which carries motion)
             dip = np.degrees(np.arcsin(np.clip(-(g * mag).sum(-1) / (gn * hn + 1e-12), -1, 1)))
             n_dev = np.abs(hn - self.field_norm)
             d_dev = np.abs(dip - self.field_dip)
-            m_std = np.sqrt(m_base**2 + (p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
+            m_std = np.sqrt(m_base**2 + ((p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
+                            * ref**2)
             mag_bad = m_std > p.flag_ratio * m_base
             flags = ((a_std > p.flag_ratio * a_base) * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
             # learn the undisturbed field slowly, only while it looks undisturbed and acc is quiet
@@ -161,19 +230,19 @@ class Zhu2004:
         if p.fading:
             # innovation-based fading factor: lambda = tr(nu nu^T - R) / tr(F P F^T + Q), clipped
             num = (nu * nu - r2).sum(-1)
-            den = np.trace(FPF, axis1=1, axis2=2) + np.trace(Pp, axis1=1, axis2=2)
+            den = np.trace(FPF[:, :6, :6], axis1=1, axis2=2) + np.trace(Pp[:, :6, :6], axis1=1, axis2=2)
             lam = np.clip(num / np.maximum(den, 1e-12), 1.0, p.fading_max)
             flags = flags | ((lam > 1.0 + 1e-9) * FLAG_FADING).astype(np.uint8)
             Pp += FPF * lam[:, None, None]
         else:
             lam = self._ones
             Pp += FPF
-        # --- update with the identity measurement: K = P (P + R)^-1, both symmetric
-        S = Pp.copy()
+        # --- update with the identity measurement of [g; H]: K = P H^T (H P H^T + R)^-1
+        S = Pp[:, :6, :6].copy()
         S[:, self._d6, self._d6] += r2
-        K = np.swapaxes(np.linalg.solve(S, Pp), 1, 2)
+        K = np.swapaxes(np.linalg.solve(S, Pp[:, :6, :]), 1, 2)              # (B, ns, 6)
         x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
-        P_new = Pp - K @ Pp
+        P_new = Pp - K @ Pp[:, :6, :]
         P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
         if run.all():
             self.x, self.P = x_new, P_new
@@ -190,7 +259,8 @@ class Zhu2004:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""
         g, h = self.x[:, :3], self.x[:, 3:6]
         if dt_ahead is not None:
-            Phi = rot.rotvec_to_matrix(-self.last_gyr * np.asarray(dt_ahead, dtype=float)[..., None])
+            w = self.last_gyr - self.bias
+            Phi = rot.rotvec_to_matrix(-w * np.asarray(dt_ahead, dtype=float)[..., None])
             g = np.einsum("bij,bj->bi", Phi, g)
             h = np.einsum("bij,bj->bi", Phi, h)
         return rot.triad(g, h)
@@ -205,8 +275,7 @@ class BiasParams(Zhu2004Params):
     drift it was meant to cure)."""
 
     fading: bool = False
-    bias_rw_rps_rts: float = 2e-4      # gyro bias random walk, rad/s/sqrt(s)
-    bias0_rps: float = 0.02            # initial bias uncertainty, rad/s (about 1 deg/s)
+    estimate_bias: bool = True
 
 
 class Zhu2004Bias(Zhu2004):
@@ -221,90 +290,3 @@ class Zhu2004Bias(Zhu2004):
 
     def __init__(self, n: int, params: BiasParams = BiasParams(), rate_hz: float = 100.0):
         super().__init__(n, params, rate_hz)
-        self.x = np.zeros((n, 9))
-        self.P = np.repeat(np.eye(9)[None], n, axis=0)
-        self._F = np.zeros((n, 9, 9))
-        self._F[:, 6:, 6:] = np.eye(3)
-
-    @property
-    def bias(self) -> np.ndarray:
-        return self.x[:, 6:]
-
-    def _init(self, acc, mag, m):
-        self.P[m] = 0.0
-        super()._init(acc, mag, m)
-        self.x[m, 6:] = 0.0
-        self.P[m, 6:, 6:] = np.eye(3) * self.p.bias0_rps**2
-
-    def update(self, gyr, acc, mag, dt, mask=None):
-        p = self.p
-        B = self.n
-        gyr = np.asarray(gyr, dtype=float)
-        acc = np.asarray(acc, dtype=float)
-        mag = np.asarray(mag, dtype=float)
-        m = np.ones(B, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-        new = m & ~self.initialised
-        if new.any():
-            self._init(acc, mag, new)
-            self.last_gyr[new] = gyr[new]
-        run = m & ~new
-        if not run.any():
-            return
-        w = 0.5 * (gyr + self.last_gyr) - self.x[:, 6:]
-        self.last_gyr[m] = gyr[m]
-        dt = np.broadcast_to(np.asarray(dt, dtype=float), (B,))
-        Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])
-        X = self.x[:, :6].reshape(B, 2, 3)
-        Xp = X @ np.swapaxes(Phi, 1, 2)
-        x_pred = np.concatenate([Xp.reshape(B, 6), self.x[:, 6:]], axis=1)
-        Vk = rot.skew(X)                                                      # [g_k]x, [H_k]x
-        F = self._F
-        F[:, :3, :3] = Phi
-        F[:, 3:6, 3:6] = Phi
-        F[:, :6, 6:] = (Phi[:, None] @ Vk).reshape(B, 6, 3) * (-dt)[:, None, None]
-        Pp = F @ self.P @ np.swapaxes(F, 1, 2)
-        V = rot.skew(Xp).reshape(B, 6, 3)
-        Pp[:, :6, :6] += (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
-        Pp[:, self._d3, self._d3] += (p.bias_rw_rps_rts**2 * dt)[:, None]
-        a_base, m_base = self._base_std(dt)
-        z = np.concatenate([acc, mag], axis=1)
-        nu = z - x_pred[:, :6]
-        g = x_pred[:, :3]
-        a_dev = np.sqrt(((acc - g) ** 2).sum(-1))
-        a_std = np.sqrt(a_base**2 + (p.acc_reject_gain * a_dev) ** 2)
-        hn = np.sqrt((mag * mag).sum(-1))
-        gn = np.sqrt((g * g).sum(-1))
-        dip = np.degrees(np.arcsin(np.clip(-(g * mag).sum(-1) / (gn * hn + 1e-12), -1, 1)))
-        n_dev = np.abs(hn - self.field_norm)
-        d_dev = np.abs(dip - self.field_dip)
-        m_std = np.sqrt(m_base**2 + (p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
-        mag_bad = m_std > p.flag_ratio * m_base
-        flags = ((a_std > p.flag_ratio * a_base) * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
-        k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0) * run
-        self.field_norm += k * (hn - self.field_norm)
-        self.field_dip += k * (dip - self.field_dip)
-        S = Pp[:, :6, :6].copy()
-        S[:, self._d6, self._d6] += np.concatenate([np.repeat((a_std**2)[:, None], 3, 1),
-                                                    np.repeat((m_std**2)[:, None], 3, 1)], axis=1)
-        K = np.swapaxes(np.linalg.solve(S, Pp[:, :6, :]), 1, 2)              # (B, 9, 6)
-        x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
-        P_new = Pp - K @ Pp[:, :6, :]
-        P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
-        if run.all():
-            self.x, self.P = x_new, P_new
-            self.r_acc, self.r_mag, self.flags = a_std, m_std, flags
-        else:
-            self.x[run] = x_new[run]
-            self.P[run] = P_new[run]
-            self.r_acc = np.where(run, a_std, self.r_acc)
-            self.r_mag = np.where(run, m_std, self.r_mag)
-            self.flags = np.where(run, flags, self.flags)
-
-    def matrix(self, dt_ahead=None) -> np.ndarray:
-        g, h = self.x[:, :3], self.x[:, 3:6]
-        if dt_ahead is not None:
-            w = self.last_gyr - self.x[:, 6:]
-            Phi = rot.rotvec_to_matrix(-w * np.asarray(dt_ahead, dtype=float)[..., None])
-            g = np.einsum("bij,bj->bi", Phi, g)
-            h = np.einsum("bij,bj->bi", Phi, h)
-        return rot.triad(g, h)
