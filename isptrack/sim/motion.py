@@ -4,8 +4,8 @@ A motion gives, at any times t (N,) in seconds, ``R_world_seg`` (N, S, 3, 3) and
 each segment's origin ``p_prox`` (N, S, 3) for the 15 segments of :data:`isptrack.body.SEGMENTS`. Body
 motions are joint rotation vectors (sums of sinusoids) composed along the tree, with a C2 ramp from a
 still N-pose at the start (``hold_s`` seconds, for calibration). Derivatives are taken by
-:func:`derivatives` with 5-point stencils of these analytic functions (step 1 ms, error < 1e-8), never
-from sampled data.
+:func:`derivatives` with central differences of these analytic functions (step 0.5 ms: errors about
+1e-6 rad/s and 1e-4 m/s^2 for human motion), never from sampled data.
 """
 
 from __future__ import annotations
@@ -300,10 +300,11 @@ def make_motion(name: str, **kw) -> Motion:
     return cls(**kw)
 
 
-_H = 1e-3
-_D1 = np.array([1.0, -8.0, 0.0, 8.0, -1.0]) / (12 * _H)
-_D2 = np.array([-1.0, 16.0, -30.0, 16.0, -1.0]) / (12 * _H * _H)
-_OFF = np.array([-2.0, -1.0, 0.0, 1.0, 2.0]) * _H
+_H = 5e-4
+_D1 = np.array([-1.0, 0.0, 1.0]) / (2 * _H)
+_D2 = np.array([1.0, -2.0, 1.0]) / (_H * _H)
+_OFF = np.array([-1.0, 0.0, 1.0]) * _H
+_NS = len(_OFF)
 
 
 def derivatives(motion: Motion, t: np.ndarray, mount_pos: np.ndarray):
@@ -316,13 +317,13 @@ def derivatives(motion: Motion, t: np.ndarray, mount_pos: np.ndarray):
     n = len(t)
     tt = (t[:, None] + _OFF[None, :]).reshape(-1)
     R, P = motion.frames(tt)
-    R = R.reshape(n, 5, S, 3, 3)
-    P = P.reshape(n, 5, S, 3)
+    R = R.reshape(n, _NS, S, 3, 3)
+    P = P.reshape(n, _NS, S, 3)
     pm = P + np.einsum("nkaij,aj->nkai", R, mount_pos)
     Rdot = np.einsum("k,nkaij->naij", _D1, R)
-    R0 = R[:, 2]
+    R0 = R[:, _NS // 2]
     W = np.swapaxes(R0, -1, -2) @ Rdot
     omega = 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
                             W[..., 1, 0] - W[..., 0, 1]], axis=-1)
     acc = np.einsum("k,nkai->nai", _D2, pm)
-    return R0, omega, pm[:, 2], acc
+    return R0, omega, pm[:, _NS // 2], acc
