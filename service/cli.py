@@ -2,6 +2,7 @@
 
     isptrack decode FILE|-          decode a capture of a serial line: one JSON object per message
     isptrack sim --dir DIR          simulated ISPs on pseudo-terminals (ports DIR/<segment>)
+    isptrack list [PORT ...]        the ISPs attached, with their serial numbers (from INFO)
     isptrack echo KEYEXPR           every zenoh message under KEYEXPR as a JSON line
     isptrack health                 the daemon's health report; exit 0 only when running and healthy
     isptrack calibrate              N-pose calibration of the packs' mounting on the body
@@ -66,6 +67,54 @@ def cmd_decode(args) -> int:
             src.close()
     out.write(json.dumps({"type": "counters", **dec.counters.as_dict()}) + "\n")
     return 0
+
+
+def cmd_list(args) -> int:
+    """Open each serial port briefly and report the ISPs on it from their INFO messages."""
+    import glob
+    import os
+
+    import serial
+
+    from isptrack import protocol
+
+    ports = args.ports or sorted(set(glob.glob("/dev/isp/*") + glob.glob("/dev/ttyUSB*") + glob.glob("/dev/ttyACM*")))
+    if not ports:
+        print("isptrack list: no serial ports found (give their paths)", file=sys.stderr)
+        return 1
+    found = []
+    for port in ports:
+        try:
+            ser = serial.serial_for_url(port, baudrate=args.baud, timeout=0.1)
+        except (serial.SerialException, OSError, ValueError) as e:
+            print(f"{port}: cannot open: {e}", file=sys.stderr)
+            continue
+        dec = protocol.make_decoder(args.protocol)
+        infos = {}
+        t_end = time.monotonic() + args.seconds
+        try:
+            while time.monotonic() < t_end and not infos:
+                data = ser.read(4096)
+                if data:
+                    for info in dec.feed(data).infos:
+                        infos[info.dev] = info
+        except (serial.SerialException, OSError) as e:
+            print(f"{port}: read failed: {e}", file=sys.stderr)
+        finally:
+            ser.close()
+        real = os.path.realpath(port)
+        if not infos:
+            c = dec.counters
+            print(f"{port}: no INFO in {args.seconds:g} s ({c.bytes} bytes, {c.frames} frames)", file=sys.stderr)
+        for info in infos.values():
+            found.append((port, real, info))
+    if args.json:
+        print(json.dumps([{"port": p, "device_node": r, **i.__dict__} for p, r, i in found], indent=1))
+    else:
+        print(f"{'port':<28} {'dev':>3} {'serial':<13} {'fw':<6} {'rate':>6}")
+        for p, _, i in found:
+            print(f"{p:<28} {i.dev:>3} {i.serial:<13} {i.fw_major}.{i.fw_minor:<4} {i.rate_hz:>6}")
+    return 0 if found else 1
 
 
 def cmd_sim(args) -> int:
@@ -280,6 +329,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--protocol", choices=["binary", "ascii"], default="binary")
     p.add_argument("--lsb", help="ACC,GYR,MAG sensitivities for captures that hold no INFO")
     p.set_defaults(fn=cmd_decode)
+
+    p = sub.add_parser("list", help="list attached ISPs with their serial numbers (from INFO)")
+    p.add_argument("ports", nargs="*", help="ports to probe (default /dev/isp/*, /dev/ttyUSB*, /dev/ttyACM*)")
+    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--protocol", choices=["binary"], default="binary")
+    p.add_argument("--seconds", type=float, default=1.5, help="how long to wait for INFO on each port")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_list)
 
     p = sub.add_parser("sim", help="simulated ISPs on pseudo-terminals")
     p.add_argument("--dir", required=True, help="where the port links DIR/<segment> are made")

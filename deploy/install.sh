@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# Install isptrackd as a system service. Idempotent; honours DESTDIR (a scratch root for packaging/tests).
+#   sudo deploy/install.sh            # then: systemctl enable --now isptrackd
+# Options (environment): DESTDIR, PREFIX (default /opt/isptrack), PYTHON (default python3),
+#   NO_SYSTEMD=1 (containers: skip unit, udev and systemctl), LISTEN (endpoint written into a new config)
+set -euo pipefail
+src=$(cd "$(dirname "$0")/.." && pwd)
+DESTDIR=${DESTDIR:-}
+PREFIX=${PREFIX:-/opt/isptrack}
+PYTHON=${PYTHON:-python3}
+root=${DESTDIR%/}
+venv="$root$PREFIX/venv"
+etc="$root/etc/isptrack"
+
+say() { echo "install: $*"; }
+
+# 1. the service user (not in a scratch root: there is no user database to edit)
+if [ -z "$DESTDIR" ]; then
+  if ! id isptrack >/dev/null 2>&1; then
+    useradd --system --home-dir /var/lib/isptrack --no-create-home --shell /usr/sbin/nologin \
+      --user-group --groups dialout isptrack
+    say "created user isptrack"
+  else
+    usermod -a -G dialout isptrack
+  fi
+fi
+
+# 2. the virtual environment with the package from this repository
+if [ ! -x "$venv/bin/python" ]; then
+  "$PYTHON" -m venv "$venv"
+  say "created $venv"
+fi
+"$venv/bin/pip" install --quiet --upgrade "$src"
+say "installed isptrack $("$venv/bin/python" -c 'import isptrack; print(isptrack.__version__)') into $venv"
+
+# 3. configuration: never overwrite what the operator has
+install -d -m 0755 "$etc"
+if [ ! -e "$etc/config.toml" ]; then
+  if [ -n "${LISTEN:-}" ]; then
+    sed "s#^listen = \[\"tcp/127.0.0.1:7447\"\]#listen = [\"$LISTEN\"]#" "$src/config.toml" > "$etc/config.toml"
+  else
+    cp "$src/config.toml" "$etc/config.toml"
+  fi
+  chmod 0644 "$etc/config.toml"
+  say "wrote $etc/config.toml (simulated ISPs: edit the ports)"
+else
+  say "kept existing $etc/config.toml"
+fi
+install -d -m 0755 "$etc/zenoh"
+for f in daemon.json5 consumer.json5 make-certs.sh; do
+  [ -e "$etc/zenoh/$f" ] || install -m 0644 "$src/deploy/zenoh/$f" "$etc/zenoh/$f"
+done
+chmod 0755 "$etc/zenoh/make-certs.sh"
+install -d -m 0750 "$root/var/lib/isptrack"
+install -D -m 0755 "$src/deploy/docker/healthcheck.sh" "$root$PREFIX/deploy/healthcheck.sh"
+
+# 4. systemd unit and udev rule
+if [ -z "${NO_SYSTEMD:-}" ]; then
+  install -D -m 0644 "$src/deploy/isptrackd.service" "$root/etc/systemd/system/isptrackd.service"
+  sed -i "s#/opt/isptrack/venv#$PREFIX/venv#" "$root/etc/systemd/system/isptrackd.service"
+  install -D -m 0644 "$src/deploy/99-isptrack.rules" "$root/etc/udev/rules.d/99-isptrack.rules"
+  say "installed the unit and the udev rule"
+  if [ -z "$DESTDIR" ] && [ -d /run/systemd/system ]; then
+    systemctl daemon-reload
+    udevadm control --reload 2>/dev/null || true
+    say "now: systemctl enable --now isptrackd"
+  fi
+fi
+if [ -z "$DESTDIR" ]; then
+  chown -R isptrack:isptrack "$root/var/lib/isptrack"
+fi
+say "done"

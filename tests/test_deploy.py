@@ -1,0 +1,183 @@
+"""Deployment: the systemd unit, the udev rule, install.sh into a scratch root, the container's scripts,
+and remote access over mutual TLS with access control (real daemon and consumer processes)."""
+
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import BIN, ROOT, tool
+
+UNIT = ROOT / "deploy" / "isptrackd.service"
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def unit(tmp_path):
+    p = tmp_path / "isptrackd.service"
+    p.write_text(UNIT.read_text().replace("/opt/isptrack/venv/bin/isptrackd", str(BIN / "isptrackd")))
+    return p
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed "
+                    "(.ci/run installs Debian's systemd package)")
+def test_unit_verifies_and_is_well_sandboxed(unit):
+    r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "isptrackd.service" not in r.stderr, r.stderr      # no warnings about our unit
+    r = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)], capture_output=True, text=True)
+    m = re.search(r"Overall exposure level for isptrackd.service: ([0-9.]+)", r.stdout)
+    assert m, r.stdout[-2000:] + r.stderr
+    assert float(m.group(1)) <= 3.0
+    text = UNIT.read_text()
+    for key in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "SupplementaryGroups=dialout",
+                "StateDirectory=isptrack", "ProtectSystem=strict", "DevicePolicy=closed", "NoNewPrivileges=yes"):
+        assert key in text
+
+
+def test_udev_rule_names_isps_by_serial():
+    rules = [x for x in (ROOT / "deploy" / "99-isptrack.rules").read_text().splitlines()
+             if x.strip() and not x.startswith("#")]
+    assert rules
+    known = {"SUBSYSTEM", "ENV", "ATTRS", "ATTR", "DRIVERS", "SYMLINK", "GROUP", "MODE"}
+    for line in rules:
+        for part in (p.strip() for p in line.split(",")):
+            key = re.match(r"([A-Z]+)(\{[^}]+\})?\s*(==|!=|\+=|=)", part)
+            assert key and key.group(1) in known, part
+    assert any('SYMLINK+="isp/$env{ID_SERIAL_SHORT}"' in r for r in rules)
+
+
+def test_install_into_a_scratch_root_is_idempotent(tmp_path):
+    root = tmp_path / "root"
+    env = dict(os.environ, DESTDIR=str(root), PIP_DISABLE_PIP_VERSION_CHECK="1")
+    r = subprocess.run(["bash", str(ROOT / "deploy" / "install.sh")], env=env, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    cfg = root / "etc" / "isptrack" / "config.toml"
+    assert cfg.exists() and (root / "etc/systemd/system/isptrackd.service").exists()
+    assert (root / "etc/udev/rules.d/99-isptrack.rules").exists()
+    daemon = root / "opt/isptrack/venv/bin/isptrackd"
+    r = subprocess.run([str(daemon), "--check-config", str(cfg)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    cfg.write_text(cfg.read_text() + "\n# edited by the operator\n")
+    r = subprocess.run(["bash", str(ROOT / "deploy" / "install.sh")], env=env, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0 and "kept existing" in r.stdout
+    assert cfg.read_text().endswith("# edited by the operator\n")
+    # the container's HEALTHCHECK script, installed with it, fails when no daemon answers
+    hc = root / "opt/isptrack/deploy/healthcheck.sh"
+    r = subprocess.run([str(hc)], env=dict(os.environ, ISPTRACK_HEALTH_ENDPOINT=f"tcp/127.0.0.1:{free_port()}"),
+                       capture_output=True, timeout=60)
+    assert r.returncode != 0
+    # the Dockerfile runs install.sh and that HEALTHCHECK script, nothing else
+    df = (ROOT / "Dockerfile").read_text()
+    assert "deploy/install.sh" in df and "healthcheck.sh" in df and "EXPOSE 7447" in df and "USER isptrack" in df
+
+
+def start_daemon(tmp, zenoh_lines, isps=("upper_trunk", "head")):
+    cfg = tmp / "config.toml"
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "[zenoh]", *zenoh_lines, "[calibration]", "on_start = false"]
+    for s in isps:
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=wave&rate=100"']
+    cfg.write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp))
+    return subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=open(tmp / "d.log", "wb"))
+
+
+def test_healthcheck_script_against_a_running_daemon(tmp_path):
+    port = free_port()
+    d = start_daemon(tmp_path, ['mode = "router"', f'listen = ["tcp/127.0.0.1:{port}"]'])
+    try:
+        hc = tmp_path / "hc.sh"
+        hc.write_text((ROOT / "deploy/docker/healthcheck.sh").read_text().replace('"$here/../venv/bin/isptrack"',
+                                                                                  f'"{tool("isptrack")}"'))
+        env = dict(os.environ, ISPTRACK_HEALTH_ENDPOINT=f"tcp/127.0.0.1:{port}")
+        deadline = time.monotonic() + 30
+        while True:
+            r = subprocess.run(["sh", str(hc)], env=env, capture_output=True, timeout=60)
+            if r.returncode == 0 or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert r.returncode == 0
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
+def test_remote_access_over_mutual_tls_with_access_control(tmp_path):
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(ROOT / "deploy/zenoh/make-certs.sh"), str(certs)], check=True, capture_output=True)
+    port = free_port()
+    zd = tmp_path / "daemon.json5"
+    zd.write_text((ROOT / "deploy/zenoh/daemon.json5").read_text()
+                  .replace("/etc/isptrack/zenoh/certs", str(certs)).replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}"))
+    d = start_daemon(tmp_path, ['mode = "router"', "listen = []", f'config_file = "{zd}"'])
+
+    def consumer(name, cert):
+        text = (ROOT / "deploy/zenoh/consumer.json5").read_text().replace("certs/", f"{certs}/")
+        text = text.replace("tls/localhost:7447", f"tls/localhost:{port}")
+        if cert is None:
+            text = re.sub(r".*connect_(private_key|certificate).*\n", "", text).replace("enable_mtls: true",
+                                                                                       "enable_mtls: false")
+        else:
+            text = text.replace("consumer", cert)
+        p = tmp_path / f"{name}.json5"
+        p.write_text(text)
+        return str(p)
+    ok, op, none = consumer("c1", "consumer"), consumer("op", "operator"), consumer("anon", None)
+    try:
+        deadline = time.monotonic() + 30
+        while True:   # the right certificate: frames arrive
+            r = subprocess.run([tool("isptrack"), "echo", "body/s1/frame", "--count", "3", "--duration", "5", "-c", ok],
+                               capture_output=True, text=True, timeout=60)
+            lines = [json.loads(x) for x in r.stdout.splitlines()]
+            if len(lines) >= 3 or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert len(lines) >= 3 and lines[0]["payload"]["v"] == 1, r.stderr
+        r = subprocess.run([tool("isptrack"), "health", "--json", "-c", ok], capture_output=True, text=True, timeout=60)
+        assert '"subject": "s1"' in r.stdout, r.stderr
+        # no certificate: cannot connect at all
+        r = subprocess.run([tool("isptrack"), "health", "-c", none], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 69 and "zenoh" in r.stderr
+        # a consumer that is not the operator gets no calibration; the operator gets an answer
+        r = subprocess.run([tool("isptrack"), "calibrate", "--timeout", "3", "-c", ok], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 3 and "no daemon answered" in r.stderr
+        r = subprocess.run([tool("isptrack"), "calibrate", "--timeout", "8", "-c", op], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode in (0, 1) and ("calibrat" in r.stdout + r.stderr), r.stdout + r.stderr
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0, (tmp_path / "d.log").read_text()
+
+
+def test_list_reports_attached_isps(tmp_path):
+    sim = subprocess.Popen([tool("isptrack"), "sim", "--dir", str(tmp_path / "p"), "--segments", "head,foot_l"],
+                           stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 20
+        while not all((tmp_path / "p" / s).exists() for s in ("head", "foot_l")):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        r = subprocess.run([tool("isptrack"), "list", "--json", str(tmp_path / "p/head"), str(tmp_path / "p/foot_l")],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        found = json.loads(r.stdout)
+        assert {Path(x["port"]).name for x in found} == {"head", "foot_l"}
+        assert all(x["serial"].startswith("SIM") and x["rate_hz"] == 100 for x in found)
+    finally:
+        sim.terminate()
+        sim.wait(10)
