@@ -121,8 +121,8 @@ def test_remote_access_over_mutual_tls_with_access_control(tmp_path):
     subprocess.run(["bash", str(ROOT / "deploy/zenoh/make-certs.sh"), str(certs)], check=True, capture_output=True)
     port = free_port()
     zd = tmp_path / "daemon.json5"
-    zd.write_text((ROOT / "deploy/zenoh/daemon.json5").read_text()
-                  .replace("/etc/isptrack/zenoh/certs", str(certs)).replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}"))
+    text = (ROOT / "deploy/zenoh/daemon.json5").read_text().replace("/etc/isptrack/zenoh/certs", str(certs))
+    zd.write_text(text.replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}"))
     d = start_daemon(tmp_path, ['mode = "router"', "listen = []", f'config_file = "{zd}"'])
 
     def consumer(name, cert):
