@@ -74,7 +74,7 @@ def fk_cost():
 def main():
     print(__doc__.strip().splitlines()[0])
     print(f"{'line':<11} {'method':<15} {'RMS mm':>8} {'p95 mm':>8} {'max mm':>8}")
-    for method in ("zhu2004_bias", "zhu2004"):
+    for method in ("zhu2004_robust", "zhu2004_bias", "zhu2004"):
         for line in ("horizontal", "vertical"):
             rms, p95, mx = run(line, method)
             print(f"{line:<11} {method:<15} {rms:8.2f} {p95:8.2f} {mx:8.2f}")

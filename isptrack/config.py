@@ -60,10 +60,12 @@ class PublishConfig(_Model):
 
 
 class FusionConfig(_Model):
-    method: Literal["zhu2004_bias", "zhu2004", "zhu2004_fading", "gyro", "accmag"] = "zhu2004_bias"
-    gyr_noise_rps_rthz: float = Field(0.005, gt=0.0, description="gyro noise density, rad/s/sqrt(Hz)")
-    acc_noise_mps2_rthz: float = Field(0.02, gt=0.0, description="accelerometer noise density")
-    mag_noise_ut_rthz: float = Field(0.1, gt=0.0, description="magnetometer noise density, uT/sqrt(Hz)")
+    method: Literal["zhu2004_robust", "zhu2004_bias", "zhu2004", "zhu2004_fading", "gyro",
+                    "accmag"] = "zhu2004_robust"
+    # None: the method's own default (docs/fusion.md)
+    gyr_noise_rps_rthz: float | None = Field(None, gt=0.0, description="gyro noise density, rad/s/sqrt(Hz)")
+    acc_noise_mps2_rthz: float | None = Field(None, gt=0.0, description="accelerometer noise density")
+    mag_noise_ut_rthz: float | None = Field(None, gt=0.0, description="magnetometer noise density, uT/sqrt(Hz)")
 
 
 class BodyConfig(_Model):

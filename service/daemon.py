@@ -28,7 +28,7 @@ from isptrack import config as cfgmod
 from isptrack import messages as msg
 from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibration
 from isptrack.fusion import FLAG_ACC, FLAG_MAG
-from isptrack.fusion.zhu2004 import BiasParams, Zhu2004Params
+from isptrack.fusion.zhu2004 import BiasParams, RobustParams, Zhu2004Params
 from isptrack.tracker import Tracker
 from service import systemd
 from service.ports import PortManager
@@ -77,10 +77,12 @@ class Daemon:
         geom = Geometry.from_height(cfg.body.height_m, cfg.body.lengths_m)
         body = BodyModel(segs, geom, root=cfg.body.root)
         f = cfg.fusion
-        kw = dict(gyr_noise_rps_rthz=f.gyr_noise_rps_rthz, acc_noise_mps2_rthz=f.acc_noise_mps2_rthz,
-                  mag_noise_ut_rthz=f.mag_noise_ut_rthz)
-        params = {"zhu2004": Zhu2004Params.plain(**kw), "zhu2004_fading": Zhu2004Params(**kw),
-                  "zhu2004_bias": BiasParams(**kw)}.get(f.method)
+        kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
+                                ("acc_noise_mps2_rthz", f.acc_noise_mps2_rthz),
+                                ("mag_noise_ut_rthz", f.mag_noise_ut_rthz)) if v is not None}
+        params = {"zhu2004": Zhu2004Params.plain, "zhu2004_fading": Zhu2004Params, "zhu2004_bias": BiasParams,
+                  "zhu2004_robust": RobustParams}.get(f.method)
+        params = params(**kw) if params else None
         self.cal_path = Path(cfg.calibration.file)
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path

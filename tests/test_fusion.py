@@ -76,3 +76,22 @@ def test_fading_variant_flags_magnetic_disturbance_and_keeps_inclination():
 def test_unknown_method():
     with pytest.raises(ValueError):
         fusion.make_filter("kalman9000", 1)
+
+
+def test_robust_default_keeps_inclination_under_a_magnet_and_learns_bias_at_rest():
+    dist = (Disturbance("upper_trunk", 8.0, 14.0, (25.0, 10.0, -20.0)),)
+    t, gyr, acc, mag, qt = record("table", SensorParams(mag_hard=0, mag_soft=0), dur=20, dist=dist)
+    _, _, _, mag0, _ = record("table", SensorParams(mag_hard=0, mag_soft=0), dur=20)
+    _, inc = errors(fusion.estimate(gyr, acc, mag, 100.0), qt)          # the default method
+    _, inc0 = errors(fusion.estimate(gyr, acc, mag0, 100.0), qt)        # the same without the magnet
+    on = (t > 8) & (t < 14)
+    assert np.abs(inc[on] - inc0[on]).max() < 0.05                      # the magnet never tilts the segment
+    # at rest the bias converges within seconds
+    e = EmulatedIsp(make_motion("npose"), "head", DeviceParams(rate_hz=100.0),
+                    SensorParams.ideal(gyr_bias=np.radians(0.8), gyr_noise=np.radians(0.05)), mounts=I15, seed=3)
+    _, t = e.pending(8.0)
+    acc, gyr, mag = e.measure(t)
+    f = fusion.make_filter(fusion.DEFAULT, 1)
+    for k in range(len(t)):
+        f.update(gyr[k:k + 1], acc[k:k + 1], mag[k:k + 1], np.array([0.01]))
+    np.testing.assert_allclose(f.bias[0], e.model.b_gyr, atol=np.radians(0.05))

@@ -22,13 +22,15 @@ from isptrack.fusion.zhu2004 import (
     FLAG_FADING,
     FLAG_MAG,
     BiasParams,
+    RobustParams,
     Zhu2004,
     Zhu2004Bias,
     Zhu2004Params,
+    Zhu2004Robust,
 )
 
-METHODS = ("zhu2004", "zhu2004_fading", "zhu2004_bias", "gyro", "accmag")
-DEFAULT = "zhu2004_bias"
+METHODS = ("zhu2004", "zhu2004_fading", "zhu2004_bias", "zhu2004_robust", "gyro", "accmag")
+DEFAULT = "zhu2004_robust"
 
 __all__ = ["METHODS", "DEFAULT", "make_filter", "estimate", "estimate_many", "Zhu2004", "Zhu2004Params", "Zhu2004Bias",
            "BiasParams", "GyroIntegration", "AccMag", "FLAG_ACC", "FLAG_MAG", "FLAG_FADING"]
@@ -39,7 +41,9 @@ def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_h
 
     - ``zhu2004``: the paper's linear Kalman filter as printed (fixed noises);
     - ``zhu2004_fading``: with the paper's proposed fading memory and adaptive measurement noise;
-    - ``zhu2004_bias`` (default): state [g; H; b] with the gyro bias, adaptive measurement noise;
+    - ``zhu2004_bias``: state [g; H; b] with the gyro bias, adaptive measurement noise;
+    - ``zhu2004_robust`` (default): ``zhu2004_bias`` with gravity measured from the accelerometer
+      low-passed in the gyro-stabilised frame, a heading-only magnetometer and rest-detected bias;
     - ``gyro``, ``accmag``: the paper's two comparison methods.
     """
     if method == "zhu2004":
@@ -48,6 +52,8 @@ def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_h
         return Zhu2004(n, params or Zhu2004Params(), rate_hz)
     if method == "zhu2004_bias":
         return Zhu2004Bias(n, params or BiasParams(), rate_hz)
+    if method == "zhu2004_robust":
+        return Zhu2004Robust(n, params or RobustParams(), rate_hz)
     if method == "gyro":
         return GyroIntegration(n)
     if method == "accmag":

@@ -48,6 +48,14 @@ class Zhu2004Params:
     field_learn_s: float = 10.0            # time constant of the learned field norm and dip
     flag_ratio: float = 4.0                # a measurement is flagged when its std grew by this factor
     estimate_bias: bool = False            # gyro bias as three more states (see Zhu2004Bias)
+    acc_lpf_s: float = 0.0                 # >0: measure gravity by the accelerometer low-passed in the
+                                           # gyro-stabilised frame with this time constant (s)
+    mag_heading_only: bool = False         # the magnetometer corrects heading only, never inclination
+    rest_bias: bool = False                # at rest, the mean gyro measures the bias
+    rest_gyr_rps: float = 0.035            # rest: gyro within this of its 0.5 s mean (2 deg/s) ...
+    rest_acc_mps2: float = 0.5             # ... and acc within this of its mean ...
+    rest_s: float = 1.0                    # ... for this long
+    rest_bias_std_rps: float = 0.002       # std of the rest measurement of the bias
     bias_rw_rps_rts: float = 2e-4          # gyro bias random walk, rad/s/sqrt(s)
     bias0_rps: float = 0.02                # initial bias uncertainty, rad/s (about 1 deg/s)
 
@@ -90,6 +98,10 @@ class Zhu2004:
         self._d3 = np.arange(6, 9)
         self._noflags = np.zeros(n, dtype=np.uint8)
         self._ones = np.ones(n)
+        self.acc_lpf = np.zeros((n, 3))     # accelerometer low-passed in the gyro-stabilised frame
+        self.rest_gyr = np.zeros((n, 3))    # 0.5 s means for rest detection
+        self.rest_acc = np.zeros((n, 3))
+        self.rest_time = np.zeros(n)        # how long the segment has been at rest, s
 
     @property
     def bias(self) -> np.ndarray:
@@ -112,6 +124,10 @@ class Zhu2004:
         self.P[m, :6, :6] = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
         if self.ns == 9:
             self.P[m, 6:, 6:] = np.eye(3) * self.p.bias0_rps**2
+        self.acc_lpf[m] = acc[m]
+        self.rest_acc[m] = acc[m]
+        self.rest_gyr[m] = 0.0
+        self.rest_time[m] = 0.0
         g = np.linalg.norm(acc[m], axis=-1) + 1e-12
         h = np.linalg.norm(mag[m], axis=-1) + 1e-12
         self.field_norm[m] = h
@@ -137,7 +153,7 @@ class Zhu2004:
         self.last_gyr[m] = gyr[m]
         dt = np.broadcast_to(np.asarray(dt, dtype=float), (self.n,))
         Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])
-        self._step(Phi, dt, acc, mag, run, self._ones)
+        self._step(Phi, dt, acc, mag, run, self._ones, gyr)
 
     def update_many(self, gyr, acc, mag, dt, counts):
         """Consume up to K samples per segment in one Kalman step: (B, K, 3) arrays, dt (B, K), counts
@@ -171,9 +187,10 @@ class Zhu2004:
         self.last_gyr = last
         nz = np.maximum(counts, 1).astype(float)
         z = zs / nz[:, None]
-        self._step(C, np.maximum(T, 1e-6), z[:, :3], z[:, 3:], run, nz)
+        gm = (gyr * (np.arange(K)[None, :] < counts[:, None])[:, :, None]).sum(1) / nz[:, None]
+        self._step(C, np.maximum(T, 1e-6), z[:, :3], z[:, 3:], run, nz, gm)
 
-    def _step(self, Phi, dt, acc, mag, run, navg):
+    def _step(self, Phi, dt, acc, mag, run, navg, gyr):
         """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
         ``navg`` samples) measurement."""
         p = self.p
@@ -197,8 +214,26 @@ class Zhu2004:
         a_base, m_base = self._base_std(dt / navg)     # per-sample noise at the samples' own rate ...
         a_base = a_base / np.sqrt(navg)                # ... shrinks with the average of navg samples
         m_base = m_base / np.sqrt(navg)
+        if p.acc_lpf_s > 0:
+            # gravity is constant in the gyro-stabilised frame, linear acceleration averages out there
+            a = np.minimum(1.0, dt / p.acc_lpf_s)[:, None]
+            lp = np.einsum("bij,bj->bi", Phi, self.acc_lpf)
+            lp = lp + a * (acc - lp)
+            self.acc_lpf = np.where(run[:, None], lp, self.acc_lpf)
+            acc = lp
+        if p.rest_bias:
+            a = np.minimum(1.0, dt / 0.5)[:, None]
+            self.rest_gyr = np.where(run[:, None], self.rest_gyr + a * (gyr - self.rest_gyr), self.rest_gyr)
+            self.rest_acc = np.where(run[:, None], self.rest_acc + a * (acc - self.rest_acc), self.rest_acc)
+            still = (np.sqrt(((gyr - self.rest_gyr) ** 2).sum(-1)) < p.rest_gyr_rps) & \
+                (np.sqrt(((acc - self.rest_acc) ** 2).sum(-1)) < p.rest_acc_mps2)
+            self.rest_time = np.where(run, np.where(still, self.rest_time + dt, 0.0), self.rest_time)
         z = np.concatenate([acc, mag], axis=1)
         nu = z - x_pred[:, :6]
+        if p.mag_heading_only:
+            # only the horizontal part of the field's innovation: the vertical part would tilt
+            u = x_pred[:, :3] / np.maximum(np.sqrt((x_pred[:, :3] ** 2).sum(-1)), 1e-9)[:, None]
+            nu[:, 3:] -= (nu[:, 3:] * u).sum(-1)[:, None] * u
         if p.adaptive:
             g = x_pred[:, :3]
             a_dev = np.sqrt(((acc - g) ** 2).sum(-1))
@@ -241,8 +276,26 @@ class Zhu2004:
         S = Pp[:, :6, :6].copy()
         S[:, self._d6, self._d6] += r2
         K = np.swapaxes(np.linalg.solve(S, Pp[:, :6, :]), 1, 2)              # (B, ns, 6)
-        x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
-        P_new = Pp - K @ Pp[:, :6, :]
+        if p.mag_heading_only:
+            # the field never corrects gravity, and corrects the bias only about the vertical
+            K[:, :3, 3:] = 0.0
+            if ns == 9:
+                K[:, 6:, 3:] = u[:, :, None] * (u[:, None, :] @ K[:, 6:, 3:])
+            x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
+            IKH = np.repeat(np.eye(ns)[None], B, axis=0)
+            IKH[:, :, :6] -= K
+            P_new = IKH @ Pp @ np.swapaxes(IKH, 1, 2) + (K * r2[:, None, :]) @ np.swapaxes(K, 1, 2)
+        else:
+            x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
+            P_new = Pp - K @ Pp[:, :6, :]
+        if p.rest_bias and ns == 9 and (self.rest_time > p.rest_s).any():
+            # at rest the mean gyro is the bias: a direct measurement of the bias states
+            rest = (self.rest_time > p.rest_s) & run
+            Sb = P_new[:, 6:, 6:] + np.eye(3) * np.where(rest, p.rest_bias_std_rps**2, 1e12)[:, None, None]
+            Kb = np.swapaxes(np.linalg.solve(Sb, P_new[:, 6:, :]), 1, 2)      # (B, 9, 3)
+            nb = np.where(rest[:, None], self.rest_gyr - x_new[:, 6:], 0.0)
+            x_new = x_new + (Kb @ nb[:, :, None])[:, :, 0]
+            P_new = P_new - Kb @ P_new[:, 6:, :]
         P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
         if run.all():
             self.x, self.P = x_new, P_new
@@ -289,4 +342,34 @@ class Zhu2004Bias(Zhu2004):
     """
 
     def __init__(self, n: int, params: BiasParams = BiasParams(), rate_hz: float = 100.0):
+        super().__init__(n, params, rate_hz)
+
+
+@dataclass(frozen=True)
+class RobustParams(BiasParams):
+    """Tunables of :class:`Zhu2004Robust`."""
+
+    acc_lpf_s: float = 3.0
+    mag_heading_only: bool = True
+    rest_bias: bool = True
+    # one parameter set for every recording, chosen on the BROAD benchmark (bench/broad.py)
+    acc_noise_mps2_rthz: float = 0.1
+    acc_reject_gain: float = 1.0
+    mag_noise_ut_rthz: float = 2.0
+    bias_rw_rps_rts: float = 1e-4
+
+
+class Zhu2004Robust(Zhu2004):
+    """The default: the paper's [g; H] Kalman filter with gyro-bias states (as :class:`Zhu2004Bias`) and
+    three robustness measures for real recordings:
+
+    - gravity is measured by the accelerometer low-passed in the gyro-stabilised frame (``acc_lpf_s``):
+      gravity is constant there while linear acceleration averages out, so motion barely tilts it;
+    - the magnetometer corrects heading only: its innovation is projected on the horizontal plane and its
+      gain on gravity is zero (on the bias, only about the vertical), so a magnet never tilts a segment;
+    - at rest (gyro and accelerometer within ``rest_gyr_rps``/``rest_acc_mps2`` of their 0.5 s means for
+      ``rest_s``), the mean gyro measures the bias directly, which converges in seconds.
+    """
+
+    def __init__(self, n: int, params: RobustParams = RobustParams(), rate_hz: float = 100.0):
         super().__init__(n, params, rate_hz)
