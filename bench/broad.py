@@ -45,7 +45,7 @@ def run_vqf(gyr, acc, mag, rate):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(DEFAULT_DATA))
-    ap.add_argument("--methods", default=",".join(fusion.METHODS[:3]) + ",vqf")
+    ap.add_argument("--methods", default="zhu2004,zhu2004_fading,zhu2004_bias,zhu2004_robust,vqf")
     ap.add_argument("--trials", type=int, default=0, help="only the first N trials")
     ap.add_argument("--json", default=None, help="also write the table here")
     a = ap.parse_args(argv)
@@ -89,17 +89,28 @@ def main(argv=None):
             row.append(e[0])
         print(f"{name:<44}" + "".join(f"{x:16.2f}" for x in row), flush=True)
     print()
-    print(f"{'mean over trials':<24}{'total':>10}{'heading':>10}{'inclination':>13}{'worst/VQF':>11}{'cpu s':>8}")
+    print(f"{'mean over trials':<24}{'total':>10}{'heading':>10}{'inclination':>13}{'worst dist./VQF':>17}"
+          f"{'cpu s':>8}")
     table = {}
     for m in methods:
         e = np.array(res[m])
         worst = ""
         if "vqf" in res and m != "vqf":
+            dist = np.array(["_disturbed_" in t[0] for t in trials])
             ratio = e[:, 0] / np.array(res["vqf"])[:, 0]
-            worst = f"{ratio.max():.2f}"
+            worst = f"{ratio[dist].max():.2f}" if dist.any() else ""
         table[m] = {"total": float(e[:, 0].mean()), "heading": float(e[:, 1].mean()),
                     "inclination": float(e[:, 2].mean()), "per_trial": e.tolist()}
-        print(f"{m:<24}{e[:, 0].mean():10.2f}{e[:, 1].mean():10.2f}{e[:, 2].mean():13.2f}{worst:>11}{secs[m]:8.1f}")
+        print(f"{m:<24}{e[:, 0].mean():10.2f}{e[:, 1].mean():10.2f}{e[:, 2].mean():13.2f}{worst:>17}"
+              f"{secs[m]:8.1f}")
+    if "vqf" in table and fusion.DEFAULT in table:
+        d, v = table[fusion.DEFAULT], table["vqf"]
+        w = max(float(x) for x in [0.0] + [a[0] / b[0] for a, b, t in zip(d["per_trial"], v["per_trial"], trials)
+                                          if "_disturbed_" in t[0]])
+        print(f"default ({fusion.DEFAULT}) against VQF in this run: total {d['total']:.2f} vs {v['total']:.2f} "
+              f"({'PASS' if d['total'] < v['total'] else 'FAIL'}), inclination {d['inclination']:.2f} vs "
+              f"{v['inclination']:.2f} ({'PASS' if d['inclination'] <= v['inclination'] else 'FAIL'}), worst "
+              f"disturbed trial {w:.2f}x VQF ({'PASS' if w <= 1.2 else 'FAIL'})")
     print("published: VQF 2.44 / 2.29 / 0.72 deg; Madgwick (beta 0.12) 5.38 / 4.42 / 2.70 deg")
     if a.json:
         Path(a.json).write_text(json.dumps(table, indent=1))

@@ -260,12 +260,8 @@ class _Tracker:
                                        vals[:, 0:3], vals[:, 3:6], vals[:, 6:9]))
 
 
-class BinaryDecoder:
-    """Incremental decoder of the binary framing. ``feed(data)`` -> :class:`Decoded`.
-
-    ``sensitivities`` maps device id -> (acc_lsb, gyr_lsb, mag_lsb) given by the operator; otherwise
-    they come from each device's INFO.
-    """
+class _Decoder:
+    """What both decoders share: counters, the pending bytes, the per-device tracker."""
 
     def __init__(self, sensitivities: dict[int, tuple[float, float, float]] | None = None):
         self.counters = Counters()
@@ -275,6 +271,14 @@ class BinaryDecoder:
     @property
     def devices(self) -> dict[int, _Dev]:
         return self._t.devs
+
+
+class BinaryDecoder(_Decoder):
+    """Incremental decoder of the binary framing. ``feed(data)`` -> :class:`Decoded`.
+
+    ``sensitivities`` maps device id -> (acc_lsb, gyr_lsb, mag_lsb) given by the operator; otherwise
+    they come from each device's INFO.
+    """
 
     def feed(self, data: bytes) -> Decoded:
         c = self.counters
@@ -375,18 +379,12 @@ class BinaryDecoder:
         self._t.info(info, out)
 
 
-class AsciiDecoder:
+class AsciiDecoder(_Decoder):
     """Incremental decoder of the ASCII variant: ``$ISP,dev,seq,t_us,ax..mz*CS\\r\\n``, SI units."""
 
     def __init__(self, sensitivities=None):
-        self.counters = Counters()
-        self._buf = bytearray()
-        self._t = _Tracker(self.counters, None)
-        self._skip = False  # inside an overlong line: drop until its newline
-
-    @property
-    def devices(self) -> dict[int, _Dev]:
-        return self._t.devs
+        super().__init__(None)   # values are SI already
+        self._skip = False       # inside an overlong line: drop until its newline
 
     def feed(self, data: bytes) -> Decoded:
         c = self.counters

@@ -181,3 +181,40 @@ def test_list_reports_attached_isps(tmp_path):
     finally:
         sim.terminate()
         sim.wait(10)
+
+
+def test_systemd_notify_readiness_status_and_watchdog(tmp_path):
+    """The daemon under a stand-in for systemd: a datagram socket at $NOTIFY_SOCKET."""
+    sock_path = str(tmp_path / "notify")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(sock_path)
+    srv.settimeout(1.0)
+    port = free_port()
+    cfg = tmp_path / "config.toml"
+    lines = ['subject = "s1"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]", "on_start = false"]
+    for s in ("upper_trunk", "head"):
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?rate=100"']
+    cfg.write_text("\n".join(lines) + "\n")
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], stderr=subprocess.DEVNULL,
+                         env=dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="1000000",
+                                  STATE_DIRECTORY=str(tmp_path)))
+    got = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (any(m == "READY=1" for m in got)
+                                                  and any(m.startswith("STATUS=running") for m in got)
+                                                  and got.count("WATCHDOG=1") >= 2):
+            try:
+                got.append(srv.recv(4096).decode())
+            except socket.timeout:
+                pass
+        assert "READY=1" in got, got
+        assert any(m.startswith("STATUS=running: 2/2 ISPs") for m in got), got
+        assert got.count("WATCHDOG=1") >= 2
+        r = subprocess.run([tool("isptrack"), "watch", "--count", "1", "-e", f"tcp/127.0.0.1:{port}"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "neck" in r.stdout and "frames/s" in r.stdout, r.stdout + r.stderr
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0
+        srv.close()
