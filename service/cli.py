@@ -174,6 +174,8 @@ def cmd_echo(args) -> int:
         line = json.dumps({"key": str(sample.key_expr), "kind": str(sample.kind),
                            "payload": _jsonable(_decode_payload(sample))})
         with lock:
+            if done.is_set():      # --count reached: the session is closing
+                return
             try:
                 sys.stdout.write(line + "\n")
                 sys.stdout.flush()
