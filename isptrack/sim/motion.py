@@ -289,7 +289,52 @@ class Table(Motion):
         return R, np.broadcast_to(P, (n, S, 3)).copy()
 
 
-MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, ArmWall, Plane, Table)}
+class Tumble(Motion):
+    """Calibration motion: every pack turned smoothly through all orientations (a magnetometer
+    calibration); rigid, like a box of packs rotated by hand."""
+
+    name = "tumble"
+
+    def frames(self, t):
+        t = np.asarray(t, dtype=float)
+        n = len(t)
+        s = ramp(t, self.hold_s)[:, None]
+        rv = np.stack([2.5 * np.sin(2 * np.pi * 0.11 * t), 2.5 * np.sin(2 * np.pi * 0.07 * t + 1.0),
+                       3.0 * np.sin(2 * np.pi * 0.05 * t + 2.0)], axis=-1) * s
+        R = rot.rot_z(self.heading) @ rot.rotvec_to_matrix(rv)
+        return np.broadcast_to(R[:, None], (n, S, 3, 3)).copy(), np.broadcast_to([0.0, 0.0, 1.0], (n, S, 3)).copy()
+
+
+class Faces(Motion):
+    """Calibration motion: the packs rested on each of six faces in turn (``dwell_s`` still, then a
+    1 s turn to the next): the accelerometer's six-pose calibration."""
+
+    name = "faces"
+
+    def __init__(self, *a, dwell_s: float = 2.0, **k):
+        super().__init__(*a, **k)
+        self.dwell = dwell_s
+        ups = [(0.0, 0, 0), (np.pi, 0, 0), (np.pi / 2, 0, 0), (-np.pi / 2, 0, 0), (0, np.pi / 2, 0),
+               (0, -np.pi / 2, 0)]
+        self.poses = rot.rotvec_to_matrix(np.array(ups, dtype=float))
+
+    def frames(self, t):
+        t = np.asarray(t, dtype=float)
+        n = len(t)
+        period = self.dwell + 1.0
+        u = np.maximum(t - self.hold_s, 0.0) / period
+        k = np.floor(u).astype(int)
+        frac = np.clip((u - k) * period - self.dwell, 0.0, 1.0)
+        a = self.poses[k % 6]
+        b = self.poses[(k + 1) % 6]
+        rel = rot.quat_from_matrix(np.swapaxes(a, -1, -2) @ b)
+        axis, th = rot.axis_angle_from_quat(rel)
+        w = ramp(frac, 0.0, 1.0)
+        R = rot.rot_z(self.heading) @ a @ rot.rot_axis_angle(axis, th * w)
+        return np.broadcast_to(R[:, None], (n, S, 3, 3)).copy(), np.broadcast_to([0.0, 0.0, 1.0], (n, S, 3)).copy()
+
+
+MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, ArmWall, Plane, Table, Tumble, Faces)}
 
 
 def make_motion(name: str, **kw) -> Motion:
