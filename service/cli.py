@@ -231,26 +231,64 @@ def cmd_health(args) -> int:
 def cmd_calibrate(args) -> int:
     import zenoh
 
+    from isptrack.messages import unpack
+
     sel = f"body/{args.subject}/calibrate?procedure={args.procedure}"
     if args.heading is not None:
         sel += f"&heading_deg={args.heading}"
+    if args.isp:
+        sel += f"&isp={args.isp}"
+    final = {}
+    done = threading.Event()
+
+    def on_progress(sample):
+        m = unpack(sample.payload.to_bytes())
+        if m.get("procedure") != args.procedure:
+            return
+        if m.get("state") in ("done", "failed"):
+            final.update(m)
+            done.set()
+            return
+        parts = [f"{seg} [{'#' * int(20 * x['progress']):<20}] {100 * x['progress']:3.0f} %  {x['hint']}"
+                 for seg, x in m["isp"].items()]
+        sys.stdout.write("\x1b[2K\r" + " | ".join(parts)[:200] if sys.stdout.isatty() else " | ".join(parts) + "\n")
+        sys.stdout.flush()
     try:
         with _session(args) as s:
+            sub = s.declare_subscriber(f"body/{args.subject}/calibration/progress", on_progress)
             replies = list(s.get(sel, timeout=args.timeout))
+            if not replies:
+                print(f"isptrack calibrate: no daemon answered for subject {args.subject!r}", file=sys.stderr)
+                sub.undeclare()
+                return 3
+            r = replies[0]
+            if r.err is not None:
+                res = json.loads(r.err.payload.to_bytes())
+                print(f"calibration refused: {res.get('error')}", file=sys.stderr)
+                sub.undeclare()
+                return 1
+            res = json.loads(r.ok.payload.to_bytes())
+            if args.procedure == "npose":
+                print(f"calibrated: subject heading {res['heading_deg']:.1f} deg, saved to {res['file']}")
+                sub.undeclare()
+                return 0
+            print(f"{args.procedure} calibration started for {', '.join(res['isp'])}")
+            done.wait(args.max_wait)
+            sub.undeclare()
     except zenoh.ZError as e:
         print(f"isptrack calibrate: zenoh: {e}", file=sys.stderr)
         return 69
-    if not replies:
-        print(f"isptrack calibrate: no daemon answered for subject {args.subject!r}", file=sys.stderr)
-        return 3
-    r = replies[0]
-    if r.ok is not None:
-        res = json.loads(r.ok.payload.to_bytes())
-        print(f"calibrated: subject heading {res['heading_deg']:.1f} deg, saved to {res['file']}")
-        return 0
-    res = json.loads(r.err.payload.to_bytes())
-    print(f"calibration refused: {res.get('error')}", file=sys.stderr)
-    return 1
+    if not final:
+        print("\nisptrack calibrate: no result (the daemon stopped?)", file=sys.stderr)
+        return 1
+    print()
+    for seg, x in final["isp"].items():
+        if x["ok"]:
+            figures = {k: v for k, v in x.items() if k not in ("ok", "date", "saved")}
+            print(f"{seg}: ok {json.dumps(figures)}")
+        else:
+            print(f"{seg}: refused: {x['error']}")
+    return 0 if final.get("ok") else 1
 
 
 def cmd_watch(args) -> int:
@@ -375,9 +413,11 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_health)
 
-    p = sub.add_parser("calibrate", help="N-pose calibration: stand still in the N-pose, then run this")
+    p = sub.add_parser("calibrate", help="calibration: N-pose (mounting on the body) or per-ISP sensors")
     p.add_argument("--subject", default="s1")
-    p.add_argument("--procedure", default="npose")
+    p.add_argument("--procedure", default="npose", choices=["npose", "gyro", "magnetometer", "accelerometer"])
+    p.add_argument("--isp", default=None, help="segments whose ISPs to calibrate, comma-separated (default all)")
+    p.add_argument("--max-wait", type=float, default=180.0, help="give up waiting for a result after this, s")
     p.add_argument("--heading", type=float, default=None, help="subject heading, deg from north (default: "
                    "from the lower-trunk pack)")
     p.add_argument("--timeout", type=float, default=8.0)

@@ -30,7 +30,7 @@ from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibratio
 from isptrack.fusion import FLAG_ACC, FLAG_MAG
 from isptrack.fusion.zhu2004 import BiasParams, RobustParams, Zhu2004Params
 from isptrack.tracker import Tracker
-from service import systemd
+from service import sensorcal, systemd
 from service.ports import PortManager
 from service.zsession import make_config
 
@@ -90,7 +90,9 @@ class Daemon:
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz)
-        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_ms / 1e3)
+        self.calstore = sensorcal.Store(state_dir() / "sensors")
+        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_ms / 1e3, calstore=self.calstore)
+        self.procedure: sensorcal.Procedure | None = None
         self.loop_stats = LoopStats()
         self.calib_requests: queue.Queue = queue.Queue()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
@@ -100,6 +102,7 @@ class Daemon:
                                  parent=[segs[i] for i in body.joint_parent],
                                  child=[segs[i] for i in body.joint_child])
         self.session: zenoh.Session | None = None
+        self.last_sensor_calibration: dict | None = None
 
     # --- calibration persistence
     def _load_calibration(self) -> MountCalibration | None:
@@ -140,6 +143,7 @@ class Daemon:
         self.pub_frame = s.declare_publisher(msg.key(sub, "frame"), express=True,
                                              priority=zenoh.Priority.REAL_TIME, **kw)
         self.pub_status = s.declare_publisher(msg.key(sub, "status"), **kw)
+        self.pub_progress = s.declare_publisher(msg.key(sub, "calibration", "progress"), **kw)
         self.pub_joint = ({j: s.declare_publisher(msg.key(sub, "joint", j), express=True, **kw)
                            for j in self.frame_static["joints"]} if self.cfg.publish.joints else {})
         self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), express=True, **kw)
@@ -150,7 +154,10 @@ class Daemon:
         self.token = s.liveliness().declare_token(msg.key(sub, "alive"))
 
     def _undeclare(self):
-        for e in ([self.token, self.q_health, self.q_calib, self.pub_frame, self.pub_status]
+        if self.procedure is not None:
+            self.procedure.stop_event.set()
+            self.procedure.join(2.0)
+        for e in ([self.token, self.q_health, self.q_calib, self.pub_frame, self.pub_status, self.pub_progress]
                   + list(self.pub_joint.values()) + list(self.pub_segment.values())):
             if e is None:
                 continue
@@ -168,13 +175,17 @@ class Daemon:
     def _on_calibrate(self, q: zenoh.Query) -> None:
         try:
             params = {k: v[-1] for k, v in parse_qs(str(q.parameters), keep_blank_values=True).items()}
-            known = {"procedure", "heading_deg"}
+            known = {"procedure", "heading_deg", "isp"}
             bad = set(params) - known
             if bad:
                 raise ValueError(f"unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
             proc = params.get("procedure", "npose")
+            if proc in sensorcal.PROCEDURES:
+                q.reply(q.key_expr, json.dumps(self._start_procedure(proc, params.get("isp", "all"))),
+                        encoding=msg.JSON)
+                return
             if proc != "npose":
-                raise ValueError(f"unknown procedure {proc!r}: this daemon knows 'npose'")
+                raise ValueError(f"unknown procedure {proc!r}: known are npose, {', '.join(sensorcal.PROCEDURES)}")
             heading = params.get("heading_deg")
             heading_rad = None if heading in (None, "") else float(np.radians(float(heading)))
             if heading_rad is not None and not np.isfinite(heading_rad):
@@ -193,6 +204,33 @@ class Daemon:
             q.reply(q.key_expr, json.dumps(box), encoding=msg.JSON)
         else:
             q.reply_err(json.dumps(box), encoding=msg.JSON)
+
+    def _start_procedure(self, proc: str, isp: str) -> dict:
+        """Start a sensor calibration procedure (raises ValueError with the reason)."""
+        if self.procedure is not None and self.procedure.is_alive():
+            raise ValueError(f"a {self.procedure.procedure} calibration is running: wait for it to finish")
+        devs = {d.segment: d for _, d in self.ports.device_stats()}
+        names = list(devs) if isp in ("", "all") else isp.split(",")
+        unknown = [n for n in names if n not in devs]
+        if unknown:
+            raise ValueError(f"no ISP on segment(s) {unknown}; configured: {', '.join(devs)}")
+        silent = [n for n in names if not devs[n].samples]
+        if silent:
+            raise ValueError(f"ISP missing: {', '.join(silent)} sent no samples yet")
+
+        def publish(obj):
+            try:
+                self.pub_progress.put(msg.pack(obj))
+            except Exception as e:  # a lost progress message must not stop the procedure
+                log.warning("progress publish failed: %s", e)
+            if obj.get("state") in ("done", "failed"):
+                self.last_sensor_calibration = obj
+        self.procedure = sensorcal.Procedure(proc, [devs[n] for n in names], self.calstore, publish,
+                                             {n: devs[n].rate_hz or 100.0 for n in names})
+        self.procedure.start()
+        log.info("%s calibration started for %s", proc, ", ".join(names))
+        return {"ok": True, "started": proc, "isp": names,
+                "progress": msg.key(self.subject, "calibration", "progress")}
 
     # --- calibration in the loop thread
     def _calibrate(self, heading_rad=None) -> dict:
@@ -230,6 +268,7 @@ class Daemon:
                 "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
                 "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
                 "ignoring": ignoring, "last_error": p.last_error or None,
+                "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),
             })
         return out
 
@@ -243,7 +282,8 @@ class Daemon:
                 "uptime_s": time.monotonic() - self.t_start, "isp": isp,
                 "loop": self.loop_stats.summary(self.cfg.loop.rate_hz),
                 "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
-                "calibration": self.last_calibration, "config": self.source}
+                "calibration": self.last_calibration, "sensor_calibration": self.last_sensor_calibration,
+                "config": self.source}
 
     # --- the loop
     def _publish(self, res, t_wall_ns: int) -> None:

@@ -85,6 +85,9 @@ class DeviceStats:
     last_sample_ns: float = 0.0
     serial: str | None = None
     rate_hz: float = 0.0          # measured
+    cal: object = None            # isptrack.calib.SensorCalibration applied to this device's samples
+    cal_key: str = ""
+    capture: list | None = None   # raw rows recorded for a calibration procedure
     _rate_n: int = 0
     _rate_t: int = 0
 
@@ -128,13 +131,15 @@ class Port:
 class PortManager:
     """Owns the ports and the I/O thread. ``buffers[segment]`` are what the loop drains."""
 
-    def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192, io_period_s: float = 0.002):
+    def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192, io_period_s: float = 0.002,
+                 calstore=None):
         by_port: dict[str, list[IspConfig]] = {}
         for i in isps:
             by_port.setdefault(i.port, []).append(i)
         self.ports = [Port(url, g[0].baud, g[0].protocol, g) for url, g in by_port.items()]
         self.buffers = {i.segment: SampleBuffer(buffer_capacity) for i in isps}
         self.io_period_s = io_period_s   # shortest I/O cycle: bytes of fast ISPs are read in batches
+        self.calstore = calstore          # service.sensorcal.Store: per-serial sensor calibrations
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -243,6 +248,20 @@ class PortManager:
         p.ser = p.fd = None
         p.next_open = time.monotonic() + (p.backoff if reopen else 1e9)
 
+    def _load_cal(self, p: Port, d: DeviceStats) -> None:
+        """Look up the device's sensor calibration by its serial (or port and id without INFO)."""
+        if self.calstore is None:
+            return
+        key = self.calstore.key(d.serial, p.url, d.device)
+        if key == d.cal_key:
+            return
+        if d.cal_key and p.protocol == "binary" and d.serial is None:
+            return
+        d.cal_key = key
+        d.cal = self.calstore.load(key)
+        if d.cal is not None:
+            log.info("%s: sensor calibration of %s applied", d.segment, key)
+
     def _read(self, p: Port, t_rx: int) -> None:
         try:
             data = os.read(p.fd, 65536)
@@ -269,6 +288,7 @@ class PortManager:
             d = p.devices.get(info.dev)
             if d is not None:
                 d.serial = info.serial
+                self._load_cal(p, d)
         s = out.samples
         if not len(s):
             return
@@ -285,6 +305,12 @@ class PortManager:
             rows[:, 1:4] = s.gyr[sel]
             rows[:, 4:7] = s.acc[sel]
             rows[:, 7:10] = s.mag[sel]
+            if not d.cal_key:
+                self._load_cal(p, d)
+            if d.capture is not None:
+                d.capture.append(rows.copy())
+            if d.cal is not None:
+                rows = d.cal.apply_rows(rows)
             self.buffers[d.segment].push(rows)
             d.samples += len(host)
             d.last_rx_ns = t_rx

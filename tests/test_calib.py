@@ -73,3 +73,87 @@ def test_calibration_round_trip_and_application():
     np.testing.assert_allclose(out[0, 1:4], 0, atol=1e-12)
     np.testing.assert_allclose(out[0, 4:7], [0, 0, 9.8])
     np.testing.assert_allclose(out[0, 7:10], [0, 19.6, -44.1])
+
+
+def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
+    """The daemon runs magnetometer and gyro procedures started by `isptrack calibrate`, stores the
+    results per serial number, applies them, and loads them again after a restart."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import time
+
+    from service.simhub import SimOptions, make_isp
+    from tests.conftest import tool
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    urls = {"upper_trunk": "sim://upper_trunk?motion=tumble&rate=100&hold=0.5",
+            "head": "sim://head?motion=npose&rate=100&hold=0.5"}
+    lines = ['subject = "s1"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]", "on_start = false"]
+    for seg, url in urls.items():
+        lines += ["[[isp]]", f'segment = "{seg}"', f'port = "{url}"']
+    cfg = tmp_path / "config.toml"
+    cfg.write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    ep = ["-e", f"tcp/127.0.0.1:{port}"]
+
+    def start():
+        return subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=subprocess.DEVNULL)
+
+    def health():
+        deadline = time.monotonic() + 30
+        while True:
+            r = subprocess.run([tool("isptrack"), "health", "--json", *ep], capture_output=True, text=True, timeout=60)
+            if r.stdout.strip():
+                h = json.loads(r.stdout)
+                if all(x["samples"] > 0 for x in h["isp"]):
+                    return h
+            assert time.monotonic() < deadline, r.stderr
+            time.sleep(0.5)
+    d = start()
+    try:
+        health()
+        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "magnetometer", "--isp", "upper_trunk", *ep],
+                           capture_output=True, text=True, timeout=200)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "upper_trunk: ok" in r.stdout and "%" in r.stdout          # progress was shown
+        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "head", *ep],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        # a procedure on the tumbling pack's gyro is refused with the reason
+        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "upper_trunk", *ep],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1 and "moved" in r.stdout
+        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "tail", *ep],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1 and "no ISP on segment" in r.stderr
+        h = health()
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0
+    by = {x["segment"]: x for x in h["isp"]}
+    files = {p.stem: json.loads(p.read_text()) for p in (tmp_path / "sensors").glob("*.json")}
+    ut, hd = by["upper_trunk"], by["head"]
+    assert ut["serial"] in files and hd["serial"] in files
+    # against the simulator's truth
+    for seg, url in urls.items():
+        opts = SimOptions.from_query(url.split("?")[1])
+        e = make_isp(seg, opts, make_motion(opts.motion))
+        c = calib.SensorCalibration.from_dict(files[by[seg]["serial"]])
+        if seg == "upper_trunk":
+            np.testing.assert_allclose(c.mag_offset, e.model.hard, atol=1.0)
+        else:
+            np.testing.assert_allclose(c.gyr_bias, e.model.b_gyr, atol=np.radians(0.05))
+    assert "magnetometer" in ut["sensor_calibration"] and "gyro" in hd["sensor_calibration"]
+    d = start()        # a restart keeps each ISP's own calibration
+    try:
+        h = health()
+        by = {x["segment"]: x for x in h["isp"]}
+        assert by["upper_trunk"]["sensor_calibration"]["magnetometer"]["coverage"] > 0.85
+        assert "gyro" in by["head"]["sensor_calibration"]
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0
