@@ -23,7 +23,7 @@ from isptrack import calib
 log = logging.getLogger("isptrack.calibration")
 
 PROCEDURES = ("gyro", "magnetometer", "accelerometer")
-LIMITS_S = {"gyro": (3.0, 3.0), "magnetometer": (15.0, 90.0), "accelerometer": (8.0, 120.0)}  # (min, max)
+LIMITS_S = {"gyro": (10.0, 10.0), "magnetometer": (15.0, 90.0), "accelerometer": (8.0, 120.0)}  # (min, max)
 
 
 class Store:

@@ -145,8 +145,8 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
         c = calib.SensorCalibration.from_dict(files[by[seg]["serial"]])
         if seg == "upper_trunk":
             np.testing.assert_allclose(c.mag_offset, e.model.hard, atol=1.0)
-        else:
-            np.testing.assert_allclose(c.gyr_bias, e.model.b_gyr, atol=np.radians(0.05))
+        else:   # 10 s at 0.5 deg/s per-sample noise: 1 sigma 0.016 deg/s, plus the bias's own random walk
+            np.testing.assert_allclose(c.gyr_bias, e.model.b_gyr, atol=np.radians(0.1))
     assert "magnetometer" in ut["sensor_calibration"] and "gyro" in hd["sensor_calibration"]
     d = start()        # a restart keeps each ISP's own calibration
     try:
