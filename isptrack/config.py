@@ -93,6 +93,13 @@ class CalibrationConfig(_Model):
     still_s: float = Field(1.0, gt=0.1, le=30.0, description="stillness needed for N-pose calibration")
 
 
+class RecordConfig(_Model):
+    enabled: bool = Field(False, description="record every raw sample of every ISP")
+    dir: str = Field("recordings", description="where; relative to the state directory")
+    max_mb: float = Field(100.0, gt=0.0, description="start a new file after this many megabytes")
+    max_s: float = Field(3600.0, gt=0.0, description="start a new file after this many seconds")
+
+
 class IspConfig(_Model):
     segment: str
     port: str = Field(min_length=1, description="device path or pyserial URL (sim://, socket://, loop://)")
@@ -119,6 +126,7 @@ class Config(_Model):
     fusion: FusionConfig = FusionConfig()
     body: BodyConfig = BodyConfig()
     calibration: CalibrationConfig = CalibrationConfig()
+    record: RecordConfig = RecordConfig()
     isp: list[IspConfig] = Field(default_factory=list)
 
     def segments(self) -> list[str]:

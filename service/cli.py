@@ -3,6 +3,8 @@
     isptrack decode FILE|-          decode a capture of a serial line: one JSON object per message
     isptrack sim --dir DIR          simulated ISPs on pseudo-terminals (ports DIR/<segment>)
     isptrack list [PORT ...]        the ISPs attached, with their serial numbers (from INFO)
+    isptrack record OUT             the frames published on zenoh, to a file
+    isptrack export IN --format F   frames to BVH, CSV or OpenSim .sto
     isptrack echo KEYEXPR           every zenoh message under KEYEXPR as a JSON line
     isptrack health                 the daemon's health report; exit 0 only when running and healthy
     isptrack calibrate              N-pose calibration of the packs' mounting on the body
@@ -115,6 +117,56 @@ def cmd_list(args) -> int:
         for p, _, i in found:
             print(f"{p:<28} {i.dev:>3} {i.serial:<13} {i.fw_major}.{i.fw_minor:<4} {i.rate_hz:>6}")
     return 0 if found else 1
+
+
+def cmd_export(args) -> int:
+    from service import export
+
+    try:
+        frames = export.read_frames(args.input)
+    except (OSError, ValueError) as e:
+        print(f"isptrack export: {e}", file=sys.stderr)
+        return 66
+    out = args.out or str(args.input).rsplit(".", 1)[0] + "." + args.format
+    export.WRITERS[args.format](frames, out)
+    print(f"{len(frames)} frames -> {out}")
+    return 0
+
+
+def cmd_record(args) -> int:
+    import zenoh
+
+    n = {"frames": 0}
+    done = threading.Event()
+    lock = threading.Lock()
+    f = open(args.out, "ab")
+
+    def on(sample):
+        with lock:
+            if done.is_set():
+                return
+            f.write(sample.payload.to_bytes())
+            n["frames"] += 1
+            if n["frames"] % max(1, int(args.flush_every)) == 0:
+                f.flush()
+            if args.count and n["frames"] >= args.count:
+                done.set()
+    try:
+        with _session(args) as s:
+            sub = s.declare_subscriber(f"body/{args.subject}/frame", on)
+            try:
+                done.wait(args.duration or None)
+            except KeyboardInterrupt:
+                pass
+            sub.undeclare()
+    except zenoh.ZError as e:
+        print(f"isptrack record: zenoh: {e}", file=sys.stderr)
+        return 69
+    finally:
+        with lock:
+            f.close()
+    print(f"{n['frames']} frames -> {args.out}")
+    return 0
 
 
 def cmd_sim(args) -> int:
@@ -369,6 +421,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--protocol", choices=["binary", "ascii"], default="binary")
     p.add_argument("--lsb", help="ACC,GYR,MAG sensitivities for captures that hold no INFO")
     p.set_defaults(fn=cmd_decode)
+
+    p = sub.add_parser("export", help="frames to BVH, CSV or OpenSim .sto")
+    p.add_argument("input", help="a frames file (isptrackd --frames-out, isptrack record)")
+    p.add_argument("--format", choices=["bvh", "csv", "sto"], default="bvh")
+    p.add_argument("--out", default=None)
+    p.set_defaults(fn=cmd_export)
+
+    p = sub.add_parser("record", help="record the frames published on zenoh to a file")
+    p.add_argument("out")
+    p.add_argument("--subject", default="s1")
+    p.add_argument("--count", type=int, default=0, help="stop after N frames")
+    p.add_argument("--duration", type=float, default=0, help="stop after S seconds")
+    p.add_argument("--flush-every", type=int, default=50, help="flush after this many frames")
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_record)
 
     p = sub.add_parser("list", help="list attached ISPs with their serial numbers (from INFO)")
     p.add_argument("ports", nargs="*", help="ports to probe (default /dev/isp/*, /dev/ttyUSB*, /dev/ttyACM*)")

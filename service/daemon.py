@@ -24,6 +24,7 @@ import numpy as np
 import zenoh
 
 import isptrack
+from isptrack import calib, recording
 from isptrack import config as cfgmod
 from isptrack import messages as msg
 from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibration
@@ -32,6 +33,7 @@ from isptrack.fusion.zhu2004 import BiasParams, RobustParams, Zhu2004Params
 from isptrack.tracker import Tracker
 from service import sensorcal, systemd
 from service.ports import PortManager
+from service.recorder import Recorder
 from service.zsession import make_config
 
 log = logging.getLogger("isptrackd")
@@ -63,8 +65,54 @@ def state_dir() -> Path:
     return Path(os.environ.get("STATE_DIRECTORY", ".").split(":")[0])
 
 
+class ReplayFeeder:
+    """Feeds a raw recording into the pipeline as if its samples arrived at their recorded receive times."""
+
+    def __init__(self, path: str, ports: PortManager, fast: bool):
+        self.f = open(path, "rb")
+        self.records = recording.read(self.f)
+        self.header = next(self.records)
+        if self.header.get("k") != "header":
+            raise ValueError(f"{path} is not an isptrack raw recording")
+        self.fast = fast
+        self.devs = {d.segment: d for _, d in ports.device_stats()}
+        self.ports = ports
+        for seg, c in (self.header.get("sensor_calibration") or {}).items():
+            if seg in self.devs and c:
+                self.devs[seg].cal = calib.SensorCalibration.from_dict(c)
+        for d in self.devs.values():
+            d.cal_key = d.cal_key or "replay"
+        self.t0 = int(self.header["t0_mono_ns"])
+        self.wall_off = int(self.header["wall_minus_mono_ns"])
+        self.pending = None
+        self.done = False
+        self.samples = 0
+
+    def feed(self, until_ns: int) -> None:
+        while True:
+            if self.pending is None:
+                try:
+                    self.pending = next(self.records)
+                except StopIteration:
+                    self.done = True
+                    return
+            r = self.pending
+            if r.get("k") != "s":
+                self.pending = None
+                continue
+            if r["rx"] > until_ns:
+                return
+            d = self.devs.get(r["seg"])
+            if d is not None:
+                t_us, rs, gyr, acc, mag = recording.values(r)
+                self.ports.ingest(d, t_us, r["rx"], rs, gyr, acc, mag)
+                self.samples += len(t_us)
+            self.pending = None
+
+
 class Daemon:
-    def __init__(self, cfg: cfgmod.Config, source: str = ""):
+    def __init__(self, cfg: cfgmod.Config, source: str = "", replay: str | None = None, fast: bool = False,
+                 frames_out: str | None = None):
         self.cfg = cfg
         self.source = source
         self.subject = cfg.subject
@@ -86,13 +134,25 @@ class Daemon:
         self.cal_path = Path(cfg.calibration.file)
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
-        cal = self._load_calibration()
+        self.replay_path = replay
+        cal = self._load_calibration() if replay is None else None
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz)
         self.calstore = sensorcal.Store(state_dir() / "sensors")
         self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_ms / 1e3, calstore=self.calstore)
         self.procedure: sensorcal.Procedure | None = None
+        self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
+        if self.replay is not None and self.replay.header.get("mount_calibration"):
+            self.tracker.calibration = MountCalibration.from_dict(self.replay.header["mount_calibration"])
+            self.tracker.calibrated = True
+        self.frames_out = open(frames_out, "wb") if frames_out else None
+        if cfg.record.enabled and replay is None:
+            rec_dir = Path(cfg.record.dir)
+            if not rec_dir.is_absolute():
+                rec_dir = state_dir() / rec_dir
+            self.ports.recorder = Recorder(rec_dir, self._record_header, int(cfg.record.max_mb * 1e6),
+                                           cfg.record.max_s)
         self.loop_stats = LoopStats()
         self.calib_requests: queue.Queue = queue.Queue()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
@@ -103,6 +163,12 @@ class Daemon:
                                  child=[segs[i] for i in body.joint_child])
         self.session: zenoh.Session | None = None
         self.last_sensor_calibration: dict | None = None
+
+    def _record_header(self) -> dict:
+        tr = self.tracker
+        sensors = {d.segment: d.cal.to_dict() for _, d in self.ports.device_stats() if d.cal is not None}
+        return recording.header(self.cfg.model_dump(), tr.calibration.to_dict() if tr.calibrated else None,
+                                sensors, time.time_ns() - time.monotonic_ns(), time.monotonic_ns())
 
     # --- calibration persistence
     def _load_calibration(self) -> MountCalibration | None:
@@ -122,6 +188,8 @@ class Daemon:
         return cal
 
     def _save_calibration(self, cal: MountCalibration) -> str | None:
+        if self.replay is not None:
+            return "not saved: replaying a recording"
         try:
             self.cal_path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self.cal_path.with_suffix(".tmp")
@@ -293,7 +361,10 @@ class Daemon:
         fr = msg.frame_dict(self.subject, res.tick, res.t_ns, t_wall_ns, st["segments"], st["joints"],
                             st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
                             p.joint_angle, p.joint_axis, jv, p.joint_limit)
-        self.pub_frame.put(msg.pack(fr))
+        data = msg.pack(fr)
+        self.pub_frame.put(data)
+        if self.frames_out is not None:
+            self.frames_out.write(data)
         if self.pub_joint:
             for j, pub in enumerate(self.pub_joint.values()):
                 pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "parent": st["parent"][j],
@@ -322,18 +393,33 @@ class Daemon:
         wd = systemd.watchdog_interval_s()
         next_wd = 0.0
         auto_cal = cfg.calibration.on_start and not self.tracker.calibrated
-        next_auto = time.monotonic() + 1.0
+        auto_every = max(1, int(round(cfg.loop.rate_hz / 2)))      # try twice a second (in ticks: replayable)
         buffers = [(self.seg_index[s], b) for s, b in self.ports.buffers.items()]
         ls = self.loop_stats
-        t0 = time.monotonic_ns()
+        rp = self.replay
         # monotonic -> wall clock, fixed at start (the frame's wall time is that of its sample instant)
-        wall_off = time.time_ns() - time.monotonic_ns()
+        if rp is None:
+            t0 = time.monotonic_ns()
+            wall_off = time.time_ns() - time.monotonic_ns()
+        else:
+            t0, wall_off = rp.t0 + period, rp.wall_off
+        real0 = time.monotonic_ns()
         k = 0
         while not self.stop_event.is_set():
             deadline = t0 + k * period
-            wait = (deadline - time.monotonic_ns()) / 1e9
-            if wait > 0 and self.stop_event.wait(wait):
-                break
+            if rp is not None:
+                if not rp.fast:
+                    wait = (real0 + (deadline - t0) - time.monotonic_ns()) / 1e9
+                    if wait > 0 and self.stop_event.wait(wait):
+                        break
+                rp.feed(deadline)
+                if rp.done and all(len(b) == 0 for _, b in buffers) and \
+                        all(not c for c in self.tracker._pending):
+                    break
+            else:
+                wait = (deadline - time.monotonic_ns()) / 1e9
+                if wait > 0 and self.stop_event.wait(wait):
+                    break
             start = time.monotonic_ns()
             for i, b in buffers:
                 self.tracker.push(i, b.drain())
@@ -346,9 +432,9 @@ class Daemon:
             if self.state == "starting" and res.valid.all():
                 self.state = "running"
                 log.info("all %d ISPs streaming: running", len(self.segments))
-            self._handle_calibration(res, auto_cal and time.monotonic() >= next_auto)
-            if auto_cal and time.monotonic() >= next_auto:
-                next_auto = time.monotonic() + 0.5
+            try_auto = auto_cal and k >= 2 * auto_every and k % auto_every == 0
+            self._handle_calibration(res, try_auto)
+            if try_auto:
                 auto_cal = not self.tracker.calibrated
             if k % status_every == 0:
                 health = self._health(res)
@@ -369,7 +455,7 @@ class Daemon:
                 systemd.notify("WATCHDOG=1")
                 next_wd = time.monotonic() + wd
             k += 1
-            if end > t0 + k * period:      # overrun: stay on the grid, skip the missed slots
+            if rp is None and end > t0 + k * period:      # overrun: stay on the grid, skip the missed slots
                 ls.overruns += 1
                 k_new = (end - t0) // period + 1
                 ls.skipped += int(k_new - k)
@@ -398,7 +484,8 @@ class Daemon:
             self.session = s
             self._declare(s)
             try:
-                self.ports.start()
+                if self.replay is None:
+                    self.ports.start()
                 systemd.notify("READY=1")
                 log.info("isptrackd %s: subject %r, %d ISPs, loop %.0f Hz, zenoh %s %s", isptrack.__version__,
                          self.subject, len(self.segments), self.cfg.loop.rate_hz, self.cfg.zenoh.mode,
@@ -408,6 +495,12 @@ class Daemon:
                 self.state = "stopping"
                 systemd.notify("STOPPING=1")
                 self.ports.stop()
+                if self.ports.recorder is not None:
+                    self.ports.recorder.close()
+                if self.frames_out is not None:
+                    self.frames_out.close()
+                if self.replay is not None:
+                    log.info("replayed %d samples", self.replay.samples)
                 self._undeclare()
         log.info("stopped")
         return 0
@@ -420,6 +513,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--check-config", metavar="FILE", default=None,
                     help="validate FILE, print it (or its errors) and exit")
     ap.add_argument("--log-level", default=os.environ.get("ISPTRACK_LOG", "INFO"))
+    ap.add_argument("--replay", metavar="FILE", default=None,
+                    help="run the pipeline on a raw recording instead of the ports (its own configuration "
+                         "unless --config is given), publishing as live")
+    ap.add_argument("--fast", action="store_true", help="with --replay: as fast as possible, not in real time")
+    ap.add_argument("--frames-out", metavar="FILE", default=None, help="also write every frame (msgpack) here")
     args = ap.parse_args(argv)
     systemd.setup_logging(args.log_level)
     if args.check_config:
@@ -432,8 +530,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     path = args.config or str(cfgmod.default_path())
     try:
-        cfg = cfgmod.load(path)
-        daemon = Daemon(cfg, path)
+        if args.replay and not args.config:
+            with open(args.replay, "rb") as f:
+                head = next(recording.read(f), None)
+            if not head or head.get("k") != "header":
+                log.error("%s is not an isptrack raw recording", args.replay)
+                return 66  # EX_NOINPUT
+            path = f"{args.replay} (its recorded configuration)"
+            cfg = cfgmod.from_dict(head["config"], path)
+        else:
+            cfg = cfgmod.load(path)
+        daemon = Daemon(cfg, path, replay=args.replay, fast=args.fast, frames_out=args.frames_out)
     except cfgmod.ConfigError as e:
         log.error("%s", e)
         return cfgmod.EX_CONFIG

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import serial
 
+from isptrack import recording
 from isptrack.align import ClockAligner
 from isptrack.config import IspConfig
 from isptrack.protocol import make_decoder
@@ -140,6 +141,7 @@ class PortManager:
         self.buffers = {i.segment: SampleBuffer(buffer_capacity) for i in isps}
         self.io_period_s = io_period_s   # shortest I/O cycle: bytes of fast ISPs are read in batches
         self.calstore = calstore          # service.sensorcal.Store: per-serial sensor calibrations
+        self.recorder = None              # service.recorder.Recorder: raw samples to a file
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -292,32 +294,42 @@ class PortManager:
         s = out.samples
         if not len(s):
             return
-        devs = s.dev.tolist()
-        for dev in set(devs) if devs[0] != devs[-1] or len(set(devs)) > 1 else (devs[0],):
+        devs = s.dev
+        uniq = (int(devs[0]),) if (devs == devs[0]).all() else tuple(set(devs.tolist()))
+        for dev in uniq:
             d = p.devices.get(dev)
-            sel = s.dev == dev if len(p.devices) > 1 or dev != devs[0] else slice(None)
+            sel = slice(None) if len(uniq) == 1 else (devs == dev)
             if d is None:
-                p.unknown_device += devs.count(dev)
+                p.unknown_device += int((devs == dev).sum())
                 continue
-            host = d.aligner.update(s.t_us[sel], t_rx, s.restart[sel])
-            rows = np.empty((len(host), 10))
-            rows[:, 0] = host
-            rows[:, 1:4] = s.gyr[sel]
-            rows[:, 4:7] = s.acc[sel]
-            rows[:, 7:10] = s.mag[sel]
             if not d.cal_key:
                 self._load_cal(p, d)
-            if d.capture is not None:
-                d.capture.append(rows.copy())
-            if d.cal is not None:
-                rows = d.cal.apply_rows(rows)
-            self.buffers[d.segment].push(rows)
-            d.samples += len(host)
-            d.last_rx_ns = t_rx
-            d.last_sample_ns = float(host[-1])
-            if d._rate_t == 0:
-                d._rate_t = t_rx
-            d._rate_n += len(host)
-            if t_rx - d._rate_t >= 1_000_000_000:
-                d.rate_hz = d._rate_n * 1e9 / (t_rx - d._rate_t)
-                d._rate_n, d._rate_t = 0, t_rx
+            if self.recorder is not None:
+                self.recorder.write(recording.samples(d.segment, dev, t_rx, s.t_us[sel], s.restart[sel], s.gyr[sel],
+                                                      s.acc[sel], s.mag[sel]))
+            self.ingest(d, s.t_us[sel], t_rx, s.restart[sel], s.gyr[sel], s.acc[sel], s.mag[sel])
+
+    def ingest(self, d: DeviceStats, t_us, t_rx: int, restart, gyr, acc, mag) -> np.ndarray:
+        """One read's samples of one device: host times, sensor calibration, into the segment's buffer.
+        Shared by the live I/O thread and replay. Returns the host times."""
+        host = d.aligner.update(t_us, t_rx, restart)
+        rows = np.empty((len(host), 10))
+        rows[:, 0] = host
+        rows[:, 1:4] = gyr
+        rows[:, 4:7] = acc
+        rows[:, 7:10] = mag
+        if d.capture is not None:
+            d.capture.append(rows.copy())
+        if d.cal is not None:
+            rows = d.cal.apply_rows(rows)
+        self.buffers[d.segment].push(rows)
+        d.samples += len(host)
+        d.last_rx_ns = t_rx
+        d.last_sample_ns = float(host[-1])
+        if d._rate_t == 0:
+            d._rate_t = t_rx
+        d._rate_n += len(host)
+        if t_rx - d._rate_t >= 1_000_000_000:
+            d.rate_hz = d._rate_n * 1e9 / (t_rx - d._rate_t)
+            d._rate_n, d._rate_t = 0, t_rx
+        return host

@@ -1,0 +1,57 @@
+"""Raw recordings: append-only msgpack records (pure reader and record builders).
+
+A recording file is a header record followed by sample records, each a msgpack map:
+
+- ``{"k": "header", "v": 1, "config": {...}, "mount_calibration": {...} | None, "sensor_calibration":
+  {segment: {...}}, "wall_minus_mono_ns": int, "t0_mono_ns": int, "part": int}``
+- ``{"k": "s", "seg": segment, "dev": id, "rx": receive time (host monotonic ns), "t_us": [...],
+  "rs": [restart flags] | None, "v": float64 bytes of (n, 9) [gyr, acc, mag] in SI units, before sensor
+  calibration}``: the samples of one read, exactly as the decoder produced them.
+
+The reader stops quietly at a truncated tail, so a recording cut by SIGKILL loses only what was not
+flushed (the daemon flushes every second).
+"""
+
+from __future__ import annotations
+
+from typing import BinaryIO, Iterator
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+
+
+def header(config: dict, mount_calibration: dict | None, sensor_calibration: dict, wall_minus_mono_ns: int,
+           t0_mono_ns: int, part: int = 0) -> dict:
+    return {"k": "header", "v": VERSION, "config": config, "mount_calibration": mount_calibration,
+            "sensor_calibration": sensor_calibration, "wall_minus_mono_ns": int(wall_minus_mono_ns),
+            "t0_mono_ns": int(t0_mono_ns), "part": part}
+
+
+def samples(segment: str, dev: int, t_rx: int, t_us: np.ndarray, restart: np.ndarray | None,
+            gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray) -> dict:
+    v = np.concatenate([gyr, acc, mag], axis=1).astype("<f8")
+    return {"k": "s", "seg": segment, "dev": int(dev), "rx": int(t_rx), "t_us": np.asarray(t_us).tolist(),
+            "rs": None if restart is None or not np.any(restart) else np.asarray(restart).tolist(),
+            "v": v.tobytes()}
+
+
+def values(rec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t_us, restart, gyr, acc, mag) of a sample record."""
+    v = np.frombuffer(rec["v"], dtype="<f8").reshape(-1, 9)
+    t_us = np.asarray(rec["t_us"], dtype=np.int64)
+    rs = np.zeros(len(t_us), dtype=bool) if rec.get("rs") is None else np.asarray(rec["rs"], dtype=bool)
+    return t_us, rs, v[:, 0:3], v[:, 3:6], v[:, 6:9]
+
+
+def read(f: BinaryIO) -> Iterator[dict]:
+    """Every complete record of a recording (or of a frames file), in order."""
+    up = msgpack.Unpacker(f, raw=False)
+    while True:
+        try:
+            yield up.unpack()
+        except msgpack.OutOfData:
+            return
+        except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError):
+            return   # a damaged tail: everything before it was delivered

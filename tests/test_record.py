@@ -1,0 +1,164 @@
+"""Raw recording, deterministic replay, and export, with real daemon processes and real files."""
+
+import csv
+import os
+import signal
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from isptrack import recording
+from isptrack import rotations as rot
+from isptrack.messages import Frame
+from service import export
+from tests.conftest import tool
+
+SEGS = ("lower_trunk", "upper_trunk", "head", "thigh_r", "shank_r")
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_cfg(tmp, port, record=True):
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]',
+             "[record]", f"enabled = {str(record).lower()}"]
+    for s in SEGS:
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=walk&rate=100&hold=1.5"']
+    p = tmp / "config.toml"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rec")
+    port = free_port()
+    cfg = write_cfg(tmp, port)
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp))
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=subprocess.DEVNULL)
+    # meanwhile, a recorder of the published frames on another process
+    time.sleep(1.0)
+    r = subprocess.Popen([tool("isptrack"), "record", str(tmp / "live.frames"), "--count", "60",
+                          "-e", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    d.send_signal(signal.SIGTERM)
+    assert d.wait(10) == 0
+    r.wait(30)
+    files = sorted((tmp / "recordings").glob("*.isprec"))
+    assert files
+    return tmp, files[0], port
+
+
+def test_recording_has_header_and_every_sample(rec):
+    tmp, f, _ = rec
+    with open(f, "rb") as fh:
+        recs = list(recording.read(fh))
+    h = recs[0]
+    assert h["k"] == "header" and h["config"]["subject"] == "s1" and "wall_minus_mono_ns" in h
+    samples = [r for r in recs[1:] if r["k"] == "s"]
+    per = {}
+    for r in samples:
+        t_us, rs, gyr, acc, mag = recording.values(r)
+        per[r["seg"]] = per.get(r["seg"], 0) + len(t_us)
+        assert gyr.shape == acc.shape == mag.shape == (len(t_us), 3)
+    assert set(per) == set(SEGS) and min(per.values()) > 200       # ~4 s at 100 Hz, less before INFO
+    # a truncated copy reads everything before the cut
+    data = f.read_bytes()
+    cut = tmp / "cut.isprec"
+    cut.write_bytes(data[:-37])
+    with open(cut, "rb") as fh:
+        n = len(list(recording.read(fh)))
+    assert n in (len(recs) - 1, len(recs))
+
+
+def test_replay_is_deterministic_bit_for_bit(rec, tmp_path):
+    tmp, f, _ = rec
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"frames{k}.bin"
+        r = subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--frames-out", str(out)],
+                           capture_output=True, text=True, timeout=120,
+                           env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
+        assert r.returncode == 0, r.stderr
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] and len(outs[0]) > 0
+    frames = export.read_frames(str(tmp_path / "frames0.bin"))
+    assert len(frames) > 150                                   # ~4 s at 50 Hz
+    Frame.model_validate(frames[-1])
+    ticks = [x["tick"] for x in frames]
+    assert ticks == list(range(len(ticks)))
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path):
+    port = free_port()
+    cfg = write_cfg(tmp_path, port)
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], stderr=subprocess.DEVNULL,
+                         env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
+    time.sleep(4.0)
+    killed = time.monotonic_ns()
+    d.kill()
+    d.wait(10)
+    f = sorted((tmp_path / "recordings").glob("*.isprec"))[0]
+    with open(f, "rb") as fh:
+        recs = list(recording.read(fh))
+    last_rx = max(r["rx"] for r in recs if r.get("k") == "s")
+    assert killed - last_rx < 1.5e9
+
+
+def test_export_bvh_csv_sto(rec, tmp_path):
+    tmp, f, _ = rec
+    frames_file = tmp_path / "f.bin"
+    subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--frames-out", str(frames_file)],
+                   check=True, capture_output=True, timeout=120, env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
+    frames = export.read_frames(str(frames_file))
+    for fmt in ("bvh", "csv", "sto"):
+        r = subprocess.run([tool("isptrack"), "export", str(frames_file), "--format", fmt, "--out",
+                            str(tmp_path / f"out.{fmt}")], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+    # CSV: one row per frame, joint angles in degrees
+    rows = list(csv.reader(open(tmp_path / "out.csv")))
+    assert len(rows) == len(frames) + 1
+    j = rows[0].index("knee_r_angle_deg")
+    np.testing.assert_allclose([float(r[j]) for r in rows[1:]], np.degrees([fr["angle"][frames[0]["joints"]
+                                                                            .index("knee_r")] for fr in frames]),
+                               atol=1e-3)
+    # STO: OpenSense header and one quaternion per segment
+    sto = (tmp_path / "out.sto").read_text().splitlines()
+    assert sto[1] == "DataType=Quaternion" and sto[4] == "endheader" and "pelvis_imu" in sto[5]
+    assert len(sto) == 6 + len(frames)
+    # BVH, read back with an independent parser: world positions and rotations of every segment
+    bvhio = pytest.importorskip("bvhio")
+    root = bvhio.readAsHierarchy(str(tmp_path / "out.bvh"))
+    joints = {j[0].Name: j[0] for j in root.layout()}
+    assert set(joints) == set(SEGS)
+
+    def world_rot(j):
+        q = j.RotationWorld          # glm quat (w, x, y, z)
+        return rot.matrix_from_quat(np.array([q.w, q.x, q.y, q.z]))
+    root.loadRestPose()              # bvhio orients its joints along the bones: compare against rest
+    rest = {s: world_rot(j) for s, j in joints.items()}
+    for k in (0, len(frames) // 2, len(frames) - 1):
+        root.loadPose(k)
+        fr = frames[k]
+        for i, s in enumerate(fr["segments"]):
+            p = np.array(joints[s].PositionWorld)
+            np.testing.assert_allclose(p, export.C @ np.array(fr["p_prox"][i]) * 100, atol=0.05)
+            Rb = world_rot(joints[s]) @ rest[s].T
+            R = export.C @ rot.matrix_from_quat(np.array(fr["q"][i])) @ export.C.T
+            assert np.degrees(rot.axis_angle_from_matrix(Rb.T @ R)[1]) < 0.05
+
+
+def test_record_cli_captures_published_frames(rec):
+    tmp, _, _ = rec
+    with open(tmp / "live.frames", "rb") as fh:
+        frames = list(recording.read(fh))
+    assert 50 <= len(frames) <= 60
+    Frame.model_validate(frames[0])
+    ticks = [x["tick"] for x in frames]
+    assert ticks == sorted(ticks)
