@@ -275,16 +275,31 @@ def heading_of(R_world_seg: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(q[..., 3], q[..., 0])
 
 
+def pose_orientations(segments: list[str], pose: str = "npose") -> np.ndarray:
+    """Segment orientations (S, 3, 3) of a calibration pose facing north: ``npose`` (all identity) or
+    ``tpose`` (arms straight out to the sides, palms down: the arms' segments turned 90 deg about y)."""
+    R = np.repeat(np.eye(3)[None], len(segments), axis=0)
+    if pose == "tpose":
+        for i, s in enumerate(segments):
+            if s in ("upper_arm_r", "lower_arm_r", "hand_r"):
+                R[i] = rot.rot_axis_angle(np.array([0.0, 1.0, 0.0]), -np.pi / 2)
+            elif s in ("upper_arm_l", "lower_arm_l", "hand_l"):
+                R[i] = rot.rot_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi / 2)
+    elif pose != "npose":
+        raise ValueError(f"unknown calibration pose {pose!r} (npose, tpose)")
+    return R
+
+
 def calibrate_npose(segments: list[str], R_world_sensor: np.ndarray, gyr: np.ndarray,
                     reference: str = "lower_trunk", heading_rad: float | None = None,
                     R_sensor_seg_nominal: np.ndarray | None = None,
-                    max_rate_rps: float = 0.15, max_spread_deg: float = 3.0) -> MountCalibration:
-    """N-pose calibration from a still window.
+                    max_rate_rps: float = 0.15, max_spread_deg: float = 3.0, pose: str = "npose") -> MountCalibration:
+    """N-pose (or T-pose, ``pose="tpose"``) calibration from a still window.
 
     ``R_world_sensor`` (N, S, 3, 3) and ``gyr`` (N, S, 3), rad/s, cover a few seconds in which the
-    subject stands still in the N-pose. In that pose every segment's orientation is R_z(heading), so
-    R_sensor_seg = R_world_sensor^T R_z(heading). The subject's heading is ``heading_rad`` when given,
-    else that of the ``reference`` segment's sensor through its nominal mounting (its mounting is assumed
+    subject stands still in the pose. In the N-pose every segment's orientation is R_z(heading), so
+    R_sensor_seg = R_world_sensor^T R_z(heading) (times the pose's segment orientations for a T-pose).
+    The subject's heading is ``heading_rad`` when given, else that of the ``reference`` segment's sensor through its nominal mounting (its mounting is assumed
     right about the vertical: put that pack on square). Raises :class:`CalibrationError` when a segment
     moved (gyro or orientation spread) or the reference is missing.
     """
@@ -318,6 +333,6 @@ def calibrate_npose(segments: list[str], R_world_sensor: np.ndarray, gyr: np.nda
         i = segments.index(reference)
         heading_rad = float(heading_of(Rm[i] @ nominal[i]))
     Rz = rot.rot_z(heading_rad)
-    R_sensor_seg = np.swapaxes(Rm, -1, -2) @ Rz
+    R_sensor_seg = np.swapaxes(Rm, -1, -2) @ Rz @ pose_orientations(list(segments), pose)
     resid = {s: float(d) for s, d in zip(segments, spread)}
     return MountCalibration(list(segments), R_sensor_seg, float(heading_rad), resid)

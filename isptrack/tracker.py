@@ -142,7 +142,7 @@ class Tracker:
         self.tick_no += 1
         return res
 
-    def calibrate(self, heading_rad: float | None = None) -> MountCalibration:
+    def calibrate(self, heading_rad: float | None = None, pose: str = "npose") -> MountCalibration:
         """N-pose calibration from the last ``still_s`` of ticks; raises CalibrationError with a reason."""
         if not self.window.full():
             raise CalibrationError("not enough data yet: wait until every ISP has streamed for a moment")
@@ -150,7 +150,7 @@ class Tracker:
         if missing:
             raise CalibrationError(f"ISP missing or late: {', '.join(missing)}")
         cal = calibrate_npose(self.segments, self.window.R, self.window.w, reference=self.reference,
-                              heading_rad=heading_rad)
+                              heading_rad=heading_rad, pose=pose)
         self.calibration = cal
         self.calibrated = True
         return cal

@@ -320,7 +320,7 @@ def cmd_calibrate(args) -> int:
                 sub.undeclare()
                 return 1
             res = json.loads(r.ok.payload.to_bytes())
-            if args.procedure == "npose":
+            if args.procedure in ("npose", "tpose"):
                 print(f"calibrated: subject heading {res['heading_deg']:.1f} deg, saved to {res['file']}")
                 sub.undeclare()
                 return 0
@@ -482,7 +482,8 @@ def main(argv: list[str] | None = None) -> int:
 
     p = sub.add_parser("calibrate", help="calibration: N-pose (mounting on the body) or per-ISP sensors")
     p.add_argument("--subject", default="s1")
-    p.add_argument("--procedure", default="npose", choices=["npose", "gyro", "magnetometer", "accelerometer"])
+    p.add_argument("--procedure", default="npose",
+                   choices=["npose", "tpose", "gyro", "magnetometer", "accelerometer"])
     p.add_argument("--isp", default=None, help="segments whose ISPs to calibrate, comma-separated (default all)")
     p.add_argument("--max-wait", type=float, default=180.0, help="give up waiting for a result after this, s")
     p.add_argument("--heading", type=float, default=None, help="subject heading, deg from north (default: "

@@ -252,8 +252,9 @@ class Daemon:
                 q.reply(q.key_expr, json.dumps(self._start_procedure(proc, params.get("isp", "all"))),
                         encoding=msg.JSON)
                 return
-            if proc != "npose":
-                raise ValueError(f"unknown procedure {proc!r}: known are npose, {', '.join(sensorcal.PROCEDURES)}")
+            if proc not in ("npose", "tpose"):
+                raise ValueError(f"unknown procedure {proc!r}: known are npose, tpose, "
+                                 f"{', '.join(sensorcal.PROCEDURES)}")
             heading = params.get("heading_deg")
             heading_rad = None if heading in (None, "") else float(np.radians(float(heading)))
             if heading_rad is not None and not np.isfinite(heading_rad):
@@ -263,7 +264,7 @@ class Daemon:
             return
         done = threading.Event()
         box: dict = {}
-        self.calib_requests.put((heading_rad, done, box))
+        self.calib_requests.put((heading_rad, proc, done, box))
         if not done.wait(5.0):
             q.reply_err(json.dumps({"ok": False, "error": "daemon busy: calibration not run"}),
                         encoding=msg.JSON)
@@ -301,9 +302,9 @@ class Daemon:
                 "progress": msg.key(self.subject, "calibration", "progress")}
 
     # --- calibration in the loop thread
-    def _calibrate(self, heading_rad=None) -> dict:
+    def _calibrate(self, heading_rad=None, pose: str = "npose") -> dict:
         try:
-            cal = self.tracker.calibrate(heading_rad)
+            cal = self.tracker.calibrate(heading_rad, pose)
         except CalibrationError as e:
             return {"ok": False, "error": str(e)}
         err = self._save_calibration(cal)
@@ -313,7 +314,8 @@ class Daemon:
         if err:
             res["save_error"] = err
         self.last_calibration = {"state": "calibrated", **res}
-        log.info("N-pose calibration done (heading %.1f deg)", res["heading_deg"])
+        res["pose"] = pose
+        log.info("%s calibration done (heading %.1f deg)", pose, res["heading_deg"])
         return res
 
     # --- health
@@ -464,10 +466,10 @@ class Daemon:
     def _handle_calibration(self, res, auto: bool) -> None:
         while True:
             try:
-                heading, done, box = self.calib_requests.get_nowait()
+                heading, pose, done, box = self.calib_requests.get_nowait()
             except queue.Empty:
                 break
-            box.update(self._calibrate(heading))
+            box.update(self._calibrate(heading, pose))
             done.set()
         if auto and res.valid.all() and self.tracker.window.full():
             try:

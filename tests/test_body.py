@@ -111,3 +111,17 @@ def test_npose_calibration_recovers_mounting_and_heading():
         calibrate_npose(list(SEGMENTS[1:]), win[:, 1:], np.zeros((50, 14, 3)))
     g = Geometry.from_height(1.8)
     assert g.offset["lower_trunk"][2] == pytest.approx(0.53 * 1.8)
+
+
+def test_tpose_calibration():
+    from isptrack.body import pose_orientations
+    mounts = random_mounts(5)
+    T = pose_orientations(list(SEGMENTS), "tpose")
+    i = SEGMENTS.index("upper_arm_r")
+    np.testing.assert_allclose(T[i] @ np.array([0, 0, -1.0]), [1, 0, 0], atol=1e-12)   # right arm out to the right
+    R_ws = T @ mounts
+    win = np.repeat(R_ws[None], 20, axis=0)
+    cal = calibrate_npose(list(SEGMENTS), win, np.zeros((20, 15, 3)), pose="tpose")
+    np.testing.assert_allclose(cal.R_sensor_seg, np.swapaxes(mounts, -1, -2), atol=1e-9)
+    m = BodyModel()
+    assert np.allclose(m.pose(cal.apply(R_ws)).joint_angle[m.joints.index("shoulder_r")], np.pi / 2)
