@@ -299,9 +299,10 @@ def calibrate_npose(segments: list[str], R_world_sensor: np.ndarray, gyr: np.nda
     ``R_world_sensor`` (N, S, 3, 3) and ``gyr`` (N, S, 3), rad/s, cover a few seconds in which the
     subject stands still in the pose. In the N-pose every segment's orientation is R_z(heading), so
     R_sensor_seg = R_world_sensor^T R_z(heading) (times the pose's segment orientations for a T-pose).
-    The subject's heading is ``heading_rad`` when given, else that of the ``reference`` segment's sensor through its nominal mounting (its mounting is assumed
-    right about the vertical: put that pack on square). Raises :class:`CalibrationError` when a segment
-    moved (gyro or orientation spread) or the reference is missing.
+    The subject's heading is ``heading_rad`` when given, else that of the ``reference`` segment's sensor
+    through its nominal mounting (its mounting is assumed right about the vertical: put that pack on
+    square). Raises :class:`CalibrationError` when a segment moved (gyro or orientation spread) or the
+    reference is missing.
     """
     R = np.asarray(R_world_sensor, dtype=float)
     if R.ndim != 4 or R.shape[1] != len(segments) or R.shape[0] < 2:
