@@ -139,7 +139,7 @@ class BodyModel:
     """
 
     def __init__(self, segments: list[str] | tuple[str, ...] = SEGMENTS, geometry: Geometry | None = None,
-                 root: str = "lower_trunk", anchor: str = "fixed"):
+                 root: str = "lower_trunk", anchor: str = "fixed", clamp: bool = False):
         segs = [s for s in SEGMENTS if s in set(segments)]
         unknown = set(segments) - set(SEGMENTS)
         if unknown:
@@ -153,6 +153,7 @@ class BodyModel:
         self.geometry = geometry or Geometry.from_height()
         self.pin = root if root in ("foot_l", "foot_r") and root in segs else None
         self.anchor = anchor
+        self.clamp = clamp
         self.parent_idx = np.array([self.index.get(PARENT[s], -1) for s in segs])
         self.joint_child = np.array([i for i, s in enumerate(segs) if s != self.top], dtype=int)
         self.joint_parent = self.parent_idx[self.joint_child]
@@ -170,6 +171,8 @@ class BodyModel:
             p = self.parent_idx[i]
             depth[i] = 0 if p < 0 else depth[p] + 1
         self.levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+        jidx = {c: j for j, c in enumerate(self.joint_child)}
+        self.level_joints = [np.array([jidx[i] for i in lev]) for lev in self.levels]
         self._anchor_state: tuple[int, np.ndarray] | None = None
 
     def joint_angles(self, R_world_seg: np.ndarray):
@@ -215,11 +218,38 @@ class BodyModel:
         shift[2] = 0.0
         return shift
 
+    def clamp_to_limits(self, R_world_seg: np.ndarray) -> np.ndarray:
+        """Orientations with every joint brought back inside its limits (swing scaled down to the limit,
+        twist clipped), tree level by tree level, so a clamped parent carries its children along."""
+        R = R_world_seg.copy()
+        for lev, js in zip(self.levels, self.level_joints):
+            par = self.parent_idx[lev]
+            # the measured joint rotation, applied (clamped) to the possibly clamped parent
+            q = rot.quat_from_matrix(np.swapaxes(R_world_seg[par], -1, -2) @ R_world_seg[lev])
+            w, z = q[:, 0], q[:, 3]
+            n = np.sqrt(w * w + z * z)
+            ok = n > 1e-9
+            q_tw = np.where(ok[:, None], np.stack([w, 0 * w, 0 * w, z], -1) / np.where(ok, n, 1)[:, None],
+                            np.array([1.0, 0, 0, 0]))
+            q_sw = rot.quat_mul(q, rot.quat_conj(q_tw))                 # q = q_swing * q_twist
+            twist = np.clip((2 * np.arctan2(q_tw[:, 3], q_tw[:, 0]) + np.pi) % (2 * np.pi) - np.pi,
+                            self.limit_twist[js, 0], self.limit_twist[js, 1])
+            sw_axis, sw = rot.axis_angle_from_quat(q_sw)
+            sw = np.minimum(sw, self.limit_swing[js])
+            qc = rot.quat_mul(rot.quat_from_axis_angle(sw_axis, sw),
+                              rot.quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), twist))
+            R[lev] = R[par] @ rot.matrix_from_quat(qc)
+        return R
+
     def pose(self, R_world_seg: np.ndarray) -> Pose:
-        """Joint angles, limits and positions of every segment from their orientations (S, 3, 3)."""
+        """Joint angles, limits and positions of every segment from their orientations (S, 3, 3).
+        ``limit`` flags the joints past their limits as measured; with ``clamp`` the pose is clamped."""
         q_pc, axis, theta = self.joint_angles(R_world_seg)
         swing, twist = rot.swing_twist_z(q_pc)
         limit = (swing > self.limit_swing) | (twist < self.limit_twist[:, 0]) | (twist > self.limit_twist[:, 1])
+        if self.clamp and limit.any():
+            R_world_seg = self.clamp_to_limits(R_world_seg)
+            q_pc, axis, theta = self.joint_angles(R_world_seg)
         prox, dist = self.positions(R_world_seg)
         return Pose(R_world_seg, rot.quat_from_matrix(R_world_seg), prox, dist, theta, axis, swing, twist,
                     limit)

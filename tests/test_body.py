@@ -125,3 +125,19 @@ def test_tpose_calibration():
     np.testing.assert_allclose(cal.R_sensor_seg, np.swapaxes(mounts, -1, -2), atol=1e-9)
     m = BodyModel()
     assert np.allclose(m.pose(cal.apply(R_ws)).joint_angle[m.joints.index("shoulder_r")], np.pi / 2)
+
+
+def test_clamping_to_joint_limits():
+    m = BodyModel(clamp=True)
+    R = I15.copy()
+    R[m.index["head"]] = rot.rot_z(np.radians(120))                      # neck twisted past 85 deg
+    R[m.index["lower_arm_r"]] = rot.rot_axis_angle(np.array([1.0, 0, 0]), np.radians(170))   # elbow past 155
+    R[m.index["hand_r"]] = R[m.index["lower_arm_r"]]
+    p = m.pose(R)
+    j = m.joints.index("neck")
+    assert p.joint_limit[j] and np.isclose(np.degrees(p.joint_angle[j]), 85.0)
+    e = m.joints.index("elbow_r")
+    assert np.isclose(np.degrees(p.joint_angle[e]), 155.0)
+    assert np.isclose(p.joint_angle[m.joints.index("wrist_r")], 0.0, atol=1e-9)   # the hand came along
+    free = BodyModel().pose(R)
+    assert np.isclose(np.degrees(free.joint_angle[j]), 120.0)
