@@ -169,25 +169,27 @@ class Zhu2004:
             return self.update(gyr[:, 0], acc[:, 0], mag[:, 0], dt[:, 0], counts > 0)
         have = counts > 0
         _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
-        b = self.bias
-        C = np.repeat(np.eye(3)[None], self.n, axis=0)        # rotation from the first sample's frame
-        zs = np.zeros((self.n, 6))
-        last = self.last_gyr.copy()
-        T = np.zeros(self.n)
-        for k in range(K):
-            on = k < counts
-            w = 0.5 * (gyr[:, k] + last) - b
-            Phi = rot.rotvec_to_matrix(w * (-np.where(on, dt[:, k], 0.0))[:, None])
-            C = Phi @ C
-            # the measurements so far, expressed in the current sample's frame
-            zs = np.einsum("bij,bkj->bki", Phi, zs.reshape(self.n, 2, 3)).reshape(self.n, 6)
-            zs = zs + np.where(on[:, None], np.concatenate([acc[:, k], mag[:, k]], axis=1), 0.0)
-            last = np.where(on[:, None], gyr[:, k], last)
-            T = T + np.where(on, dt[:, k], 0.0)
+        B = self.n
+        on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
+        prev = np.concatenate([self.last_gyr[:, None], gyr[:, :-1]], axis=1)
+        w = 0.5 * (gyr + prev) - self.bias[:, None]
+        # every interval's rotation in one call; padded samples get dt = 0, the identity
+        Phis = rot.rotvec_to_matrix(w * (-np.where(on, dt, 0.0))[:, :, None])  # (B, K, 3, 3)
+        z_all = np.concatenate([acc, mag], axis=2).reshape(B, K, 2, 3) * on[:, :, None, None]
+        C = Phis[:, 0]
+        zs = z_all[:, 0]
+        for k in range(1, K):
+            Pk = Phis[:, k]
+            C = Pk @ C
+            zs = zs @ np.swapaxes(Pk, 1, 2) + z_all[:, k]   # the measurements so far, in sample k's frame
+        zs = zs.reshape(B, 6)
+        idx = np.maximum(counts - 1, 0)
+        last = np.where(have[:, None], gyr[np.arange(B), idx], self.last_gyr)
+        T = np.where(on, dt, 0.0).sum(axis=1)
         self.last_gyr = last
         nz = np.maximum(counts, 1).astype(float)
         z = zs / nz[:, None]
-        gm = (gyr * (np.arange(K)[None, :] < counts[:, None])[:, :, None]).sum(1) / nz[:, None]
+        gm = (gyr * on[:, :, None]).sum(1) / nz[:, None]
         self._step(C, np.maximum(T, 1e-6), z[:, :3], z[:, 3:], run, nz, gm)
 
     def _step(self, Phi, dt, acc, mag, run, navg, gyr):
