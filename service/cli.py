@@ -134,7 +134,6 @@ def cmd_export(args) -> int:
 
 
 def cmd_record(args) -> int:
-    import zenoh
 
     n = {"frames": 0}
     done = threading.Event()
@@ -152,19 +151,12 @@ def cmd_record(args) -> int:
             if args.count and n["frames"] >= args.count:
                 done.set()
     try:
-        with _session(args) as s:
-            sub = s.declare_subscriber(f"body/{args.subject}/frame", on)
-            try:
-                done.wait(args.duration or None)
-            except KeyboardInterrupt:
-                pass
-            sub.undeclare()
-    except zenoh.ZError as e:
-        print(f"isptrack record: zenoh: {e}", file=sys.stderr)
-        return 69
+        rc = _subscribe_until(args, f"body/{args.subject}/frame", on, done, "record")
     finally:
         with lock:
             f.close()
+    if rc:
+        return rc
     print(f"{n['frames']} frames -> {args.out}")
     return 0
 
@@ -216,7 +208,6 @@ def _decode_payload(sample) -> object:
 
 
 def cmd_echo(args) -> int:
-    import zenoh
 
     done = threading.Event()
     count = {"n": 0}
@@ -236,16 +227,23 @@ def cmd_echo(args) -> int:
             count["n"] += 1
             if args.count and count["n"] >= args.count:
                 done.set()
+    return _subscribe_until(args, args.keyexpr, on_sample, done, "echo")
+
+
+def _subscribe_until(args, keyexpr: str, callback, done: threading.Event, name: str) -> int:
+    """Subscribe ``callback`` to ``keyexpr`` until ``done`` is set, ``--duration`` passes or Ctrl-C."""
+    import zenoh
+
     try:
         with _session(args) as s:
-            sub = s.declare_subscriber(args.keyexpr, on_sample)
+            sub = s.declare_subscriber(keyexpr, callback)
             try:
-                done.wait(args.duration if args.duration else None)
+                done.wait(args.duration or None)
             except KeyboardInterrupt:
                 pass
             sub.undeclare()
     except zenoh.ZError as e:
-        print(f"isptrack echo: zenoh: {e}", file=sys.stderr)
+        print(f"isptrack {name}: zenoh: {e}", file=sys.stderr)
         return 69
     return 0
 
