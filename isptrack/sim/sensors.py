@@ -246,20 +246,26 @@ class EmulatedIsp:
             parts.append(wire.encode_info(self.info()))
             times.append(np.array([self.next_info]))
             self.next_info += 1.0
+        meas = None
         if truth is None:
             k, t = self.pending(t_end)
             R = w = a = None
+        elif len(truth) == 3:      # (k, t, (acc, gyr, mag)) measured already (BodySim's batched path)
+            k, t, meas = truth
         else:
             k, t, R, w, a = truth
         self.last_rows = None
         if len(k):
             self.k = int(k[-1]) + 1
-            if R is None:
-                R, w, a = self.truth(t)
+            if meas is not None:
+                acc, gyr, mag = meas
             else:
-                R = R @ self.R_seg_sensor
-                w = np.einsum("ji,nj->ni", self.R_seg_sensor, w)
-            acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
+                if R is None:
+                    R, w, a = self.truth(t)
+                else:
+                    R = R @ self.R_seg_sensor
+                    w = np.einsum("ji,nj->ni", self.R_seg_sensor, w)
+                acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
             self.last_rows = np.concatenate([np.round(t * 1e9)[:, None], gyr, acc, mag], axis=1)
             keep = np.ones(len(k), dtype=bool)
             if self.faults.frame_loss:
@@ -303,7 +309,9 @@ class EmulatedIsp:
 
 
 class BodySim:
-    """All the ISPs of one body: evaluates the body's truth once per chunk for all of them.
+    """All the ISPs of one body: evaluates the body's truth once per chunk for all of them, and, when
+    their sensor models share one parameter set and no disturbance, applies those models to all of them
+    in one set of numpy calls (each ISP keeps its own errors, state and random stream).
 
     ``step(t_end)`` -> {segment: (bytes, t_emit)} for every ISP, covering the samples before ``t_end``.
     """
@@ -312,6 +320,17 @@ class BodySim:
         self.isps = isps
         self.motion = isps[0].motion if isps else None
         self.mount_pos = isps[0].mount_pos if isps else None
+        self.batched = bool(isps) and all(e.model.p == isps[0].model.p and not e.disturbances and
+                                          e.dev.rate_hz == isps[0].dev.rate_hz for e in isps)
+        if self.batched:
+            m = [e.model for e in isps]
+            self.seg = np.array([e.i for e in isps])
+            self.mount = np.array([e.R_seg_sensor for e in isps])
+            self.M_acc = np.array([x.M_acc for x in m])
+            self.M_gyr = np.array([x.M_gyr for x in m])
+            self.soft = np.array([x.soft for x in m])
+            self.hard = np.array([x.hard for x in m])
+            self.field = np.array([x.field for x in m])
 
     def step(self, t_end: float) -> dict[str, tuple[bytes, np.ndarray]]:
         pend = [e.pending(t_end) for e in self.isps]
@@ -319,14 +338,56 @@ class BodySim:
         out = {}
         if len(allt):
             R, w, _, a = derivatives(self.motion, allt, self.mount_pos)
+            if self.batched:
+                meas = self._measure(pend, R, w, a)
         o = 0
         for e, (k, t) in zip(self.isps, pend):
             n = len(t)
             sl = slice(o, o + n)
             o += n
-            tr = (k, t, R[sl, e.i], w[sl, e.i], a[sl, e.i]) if n else (k, t, None, None, None)
+            if not n:
+                tr = (k, t, None, None, None)
+            elif self.batched:
+                tr = (k, t, (meas[0][sl], meas[1][sl], meas[2][sl]))
+            else:
+                tr = (k, t, R[sl, e.i], w[sl, e.i], a[sl, e.i])
             out[e.segment] = e.bytes_until(t_end, tr)
         return out
+
+    def _measure(self, pend, R, w, a):
+        """SensorModel.apply for every ISP's rows at once (the same equations)."""
+        ns = np.array([len(t) for _, t in pend])
+        isp = np.repeat(np.arange(len(self.isps)), ns)
+        rows = np.arange(len(isp))
+        seg = self.seg[isp]
+        Rm = self.mount[isp]
+        R_ws = R[rows, seg] @ Rm
+        om = np.einsum("nji,nj->ni", Rm, w[rows, seg])
+        Rt = np.swapaxes(R_ws, -1, -2)
+        acc = np.einsum("nij,nj->ni", Rt, a[rows, seg] + np.array([0.0, 0.0, G]))
+        mag = np.einsum("nij,nj->ni", Rt, self.field[isp])
+        p = self.isps[0].model.p
+        sq = np.sqrt(self.isps[0].model.dt)
+        noise = np.concatenate([e.model.rng.normal(0, 1, (5, n, 3)) for e, n in zip(self.isps, ns)], axis=1)
+        starts = np.concatenate([[0], np.cumsum(ns)[:-1]])
+
+        def walk(b0, z, sigma):     # each ISP's bias random walk over its own rows
+            if not sigma:
+                return b0[isp]
+            cs = np.cumsum(z * (sigma * sq), axis=0)
+            before = np.where((starts > 0)[:, None], cs[np.maximum(starts - 1, 0)], 0.0)
+            return b0[isp] + cs - before[isp]
+        b_acc = walk(np.array([e.model.b_acc for e in self.isps]), noise[3], p.acc_bias_rw)
+        b_gyr = walk(np.array([e.model.b_gyr for e in self.isps]), noise[4], p.gyr_bias_rw)
+        last = starts + ns - 1
+        for j, e in enumerate(self.isps):
+            if ns[j]:
+                e.model.b_acc = b_acc[last[j]].copy()
+                e.model.b_gyr = b_gyr[last[j]].copy()
+        acc = np.einsum("nij,nj->ni", self.M_acc[isp], acc) + b_acc + noise[0] * (p.acc_noise / sq)
+        gyr = np.einsum("nij,nj->ni", self.M_gyr[isp], om) + b_gyr + noise[1] * (p.gyr_noise / sq)
+        mag = np.einsum("nij,nj->ni", self.soft[isp], mag) + self.hard[isp] + noise[2] * (p.mag_noise / sq)
+        return acc, gyr, mag
 
 
 def with_overrides(params, **kw):
