@@ -74,6 +74,7 @@ class BodyConfig(_Model):
     lengths_m: dict[str, float] = Field(default_factory=dict,
                                         description="per-segment length overrides, m")
     clamp_limits: bool = False
+    anchor: Literal["fixed", "stance_foot"] = Field("fixed", description="world translation of the body")
 
     @field_validator("lengths_m")
     @classmethod

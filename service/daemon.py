@@ -123,7 +123,7 @@ class Daemon:
         self.segments = segs
         self.seg_index = {s: i for i, s in enumerate(segs)}
         geom = Geometry.from_height(cfg.body.height_m, cfg.body.lengths_m)
-        body = BodyModel(segs, geom, root=cfg.body.root, clamp=cfg.body.clamp_limits)
+        body = BodyModel(segs, geom, root=cfg.body.root, clamp=cfg.body.clamp_limits, anchor=cfg.body.anchor)
         f = cfg.fusion
         kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
                                 ("acc_noise_mps2_rthz", f.acc_noise_mps2_rthz),
