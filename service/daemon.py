@@ -472,14 +472,7 @@ class Daemon:
             box.update(self._calibrate(heading, pose))
             done.set()
         if auto and res.valid.all() and self.tracker.window.full():
-            try:
-                self.tracker.calibrate()
-            except CalibrationError:
-                return
-            cal = self.tracker.calibration
-            self.tracker.calibrated = False
-            self.tracker.calibration = cal
-            self._calibrate(cal.heading_rad)
+            self._calibrate()      # refused quietly while the subject is not still; retried later
 
     def run(self) -> int:
         with zenoh.open(self._zenoh_config()) as s:

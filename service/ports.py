@@ -257,8 +257,6 @@ class PortManager:
         key = self.calstore.key(d.serial, p.url, d.device)
         if key == d.cal_key:
             return
-        if d.cal_key and p.protocol == "binary" and d.serial is None:
-            return
         d.cal_key = key
         d.cal = self.calstore.load(key)
         if d.cal is not None:
