@@ -98,6 +98,10 @@ class Zhu2004:
         self._d3 = np.arange(6, 9)
         self._noflags = np.zeros(n, dtype=np.uint8)
         self._ones = np.ones(n)
+        self._eye6 = np.eye(6)
+        self._acc_w2 = params.acc_noise_mps2_rthz**2
+        self._acc_m2 = params.acc_motion_std_mps2**2
+        self._mag_w2 = params.mag_noise_ut_rthz**2
         self.acc_lpf = np.zeros((n, 3))     # accelerometer low-passed in the gyro-stabilised frame
         self.rest_gyr = np.zeros((n, 3))    # 0.5 s means for rest detection
         self.rest_acc = np.zeros((n, 3))
@@ -199,8 +203,10 @@ class Zhu2004:
         B, ns = self.n, self.ns
         X = self.x[:, :6].reshape(B, 2, 3)
         Xp = X @ np.swapaxes(Phi, 1, 2)                                      # rows: Phi g, Phi H
-        x_pred = self.x.copy()
-        x_pred[:, :6] = Xp.reshape(B, 6)
+        if ns == 6:
+            x_pred = Xp.reshape(B, 6)
+        else:
+            x_pred = np.concatenate([Xp.reshape(B, 6), self.x[:, 6:]], axis=1)
         F = self._F
         F[:, :3, :3] = Phi
         F[:, 3:6, 3:6] = Phi
@@ -208,14 +214,17 @@ class Zhu2004:
             F[:, :6, 6:] = (Phi[:, None] @ rot.skew(X)).reshape(B, 6, 3) * (-dt)[:, None, None]
         FPF = F @ self.P @ np.swapaxes(F, 1, 2)
         V = rot.skew(Xp).reshape(B, 6, 3)                                     # [[g]x; [H]x]
-        Pp = np.zeros_like(FPF)
-        Pp[:, :6, :6] = (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
-        if ns == 9:
+        Q = (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
+        if ns == 6:
+            Pp = Q
+        else:
+            Pp = np.zeros_like(FPF)
+            Pp[:, :6, :6] = Q
             Pp[:, self._d3, self._d3] += (p.bias_rw_rps_rts**2 * dt)[:, None]
-        # --- measurement noise (white parts shrink with averaging; the allowances do not)
-        a_base, m_base = self._base_std(dt / navg)     # per-sample noise at the samples' own rate ...
-        a_base = a_base / np.sqrt(navg)                # ... shrinks with the average of navg samples
-        m_base = m_base / np.sqrt(navg)
+        # --- measurement noise: the per-sample white noise at the samples' own rate (dt / navg) shrinks
+        # with the average of navg samples, and so does the linear-acceleration allowance
+        a_base = np.sqrt(self._acc_w2 / dt + self._acc_m2 / navg)
+        m_base = np.sqrt(self._mag_w2 / dt)
         if p.acc_lpf_s > 0:
             # gravity is constant in the gyro-stabilised frame, linear acceleration averages out there
             a = np.minimum(1.0, dt / p.acc_lpf_s)[:, None]
@@ -275,8 +284,7 @@ class Zhu2004:
             lam = self._ones
             Pp += FPF
         # --- update with the identity measurement of [g; H]: K = P H^T (H P H^T + R)^-1
-        S = Pp[:, :6, :6].copy()
-        S[:, self._d6, self._d6] += r2
+        S = Pp[:, :6, :6] + r2[:, :, None] * self._eye6
         K = np.swapaxes(np.linalg.solve(S, Pp[:, :6, :]), 1, 2)              # (B, ns, 6)
         if p.mag_heading_only:
             # the field never corrects gravity, and corrects the bias only about the vertical
