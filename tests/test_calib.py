@@ -157,3 +157,45 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
     finally:
         d.terminate()
         assert d.wait(10) == 0
+
+
+def test_accelerometer_procedure_over_zenoh(tmp_path):
+    """Six faces in turn (the simulator's `faces` motion): the daemon finds the still poses itself."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import time
+
+    from service.simhub import SimOptions, make_isp
+    from tests.conftest import tool
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = "sim://upper_trunk?motion=faces&rate=100&hold=0.5"
+    cfg = tmp_path / "config.toml"
+    cfg.write_text("\n".join(['subject = "s1"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]",
+                              "on_start = false", "[[isp]]", 'segment = "upper_trunk"', f'port = "{url}"']) + "\n")
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], stderr=subprocess.DEVNULL,
+                         env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
+    try:
+        r = None
+        for _ in range(20):     # until the daemon answers and the ISP has streamed
+            r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "accelerometer", "-e",
+                                f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=200)
+            if not any(m in r.stderr for m in ("no daemon answered", "sent no samples", "zenoh:")):
+                break
+            time.sleep(0.5)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "upper_trunk: ok" in r.stdout and "of 6 faces" in r.stdout
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0
+    (f,) = (tmp_path / "sensors").glob("*.json")
+    c = calib.SensorCalibration.from_dict(json.loads(f.read_text()))
+    opts = SimOptions.from_query(url.split("?")[1])
+    e = make_isp("upper_trunk", opts, make_motion(opts.motion))
+    # the fit absorbs the cross-axis terms the model has no room for: offsets within 0.05 m/s^2
+    np.testing.assert_allclose(c.acc_offset, e.model.b_acc, atol=0.05)
+    np.testing.assert_allclose(c.acc_scale * np.diag(e.model.M_acc), 1.0, atol=0.01)
