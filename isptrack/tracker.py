@@ -132,7 +132,7 @@ class Tracker:
         age = np.where(have, t_ns - self.last_ns, np.iinfo(np.int64).max)
         valid = have & (age <= self.timeout_ns) & f.initialised
         ahead = np.where(valid, age * 1e-9, 0.0)
-        R_ws = f.matrix(ahead) if hasattr(f, "matrix") else _matrix(f, ahead)
+        R_ws = f.matrix(ahead)
         R_seg = self.calibration.apply(R_ws)
         R_seg = np.where(valid[:, None, None], R_seg, self.last_R)
         self.last_R = R_seg
@@ -155,7 +155,3 @@ class Tracker:
         self.calibrated = True
         return cal
 
-
-def _matrix(f, ahead):
-    from isptrack import rotations as rot
-    return rot.matrix_from_quat(f.quat(ahead))

@@ -95,3 +95,17 @@ def test_robust_default_keeps_inclination_under_a_magnet_and_learns_bias_at_rest
     for k in range(len(t)):
         f.update(gyr[k:k + 1], acc[k:k + 1], mag[k:k + 1], np.array([0.01]))
     np.testing.assert_allclose(f.bias[0], e.model.b_gyr, atol=np.radians(0.05))
+
+
+@pytest.mark.parametrize("method", fusion.METHODS)
+def test_every_method_runs_in_the_tracker(method):
+    from isptrack.tracker import Tracker
+    tr = Tracker(["upper_trunk", "head"], method)
+    rows = np.zeros((3, 10))
+    rows[:, 0] = [1e7, 1.5e7, 2e7]
+    rows[:, 6], rows[:, 8], rows[:, 9] = 9.80665, 21.0, -45.0
+    tr.push(0, rows)
+    tr.push(1, rows)
+    res = tr.tick(int(2.5e7))
+    assert res.valid.all() and np.allclose(np.linalg.norm(res.pose.quat, axis=1), 1.0)
+    assert np.allclose(res.pose.joint_angle, 0.0, atol=1e-6)     # both packs agree: no joint rotation

@@ -13,18 +13,24 @@ class AccMag:
 
     def __init__(self, n: int):
         self.n = n
-        self.R = np.full((n, 3, 3), np.nan)
+        self.R = np.repeat(np.eye(3)[None], n, axis=0)
         self.flags = np.zeros(n, dtype=np.uint8)
         self.initialised = np.zeros(n, dtype=bool)
+        self.last_gyr = np.zeros((n, 3))
 
     def update(self, gyr, acc, mag, dt, mask=None):
         R = rot.triad(acc, mag)
         m = np.ones(self.n, dtype=bool) if mask is None else mask
         self.R[m] = R[m]
+        self.last_gyr[m] = np.asarray(gyr, dtype=float)[m]
         self.initialised |= m
 
+    def matrix(self, dt_ahead=None):
+        """R_world_sensor (B, 3, 3) of the last sample (no memory, so nothing to propagate)."""
+        return self.R
+
     def quat(self, dt_ahead=None):
-        return rot.quat_from_matrix(np.where(np.isnan(self.R), np.eye(3), self.R))
+        return rot.quat_from_matrix(self.R)
 
 
 class GyroIntegration:
@@ -52,8 +58,11 @@ class GyroIntegration:
         self.R = np.where(old[:, None, None], Rn, self.R)
         self.last_gyr = np.where(m[:, None], gyr, self.last_gyr)
 
+    def matrix(self, dt_ahead=None):
+        """R_world_sensor (B, 3, 3), optionally propagated ``dt_ahead`` s with the last gyro sample."""
+        if dt_ahead is None:
+            return self.R
+        return self.R @ rot.rotvec_to_matrix(self.last_gyr * np.asarray(dt_ahead, dtype=float)[..., None])
+
     def quat(self, dt_ahead=None):
-        R = self.R
-        if dt_ahead is not None:
-            R = R @ rot.rotvec_to_matrix(self.last_gyr * np.asarray(dt_ahead, dtype=float)[..., None])
-        return rot.quat_from_matrix(R)
+        return rot.quat_from_matrix(self.matrix(dt_ahead))
