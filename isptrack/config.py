@@ -57,6 +57,8 @@ class PublishConfig(_Model):
     joints: bool = True
     segments: bool = True
     status_hz: float = Field(1.0, gt=0.0, le=50.0)
+    raw: bool = Field(False, description="publish every raw sample on body/<subject>/raw/<segment>")
+    raw_hz: float = Field(50.0, gt=0.0, le=1000.0, description="batches of raw samples per second and segment")
 
 
 class FusionConfig(_Model):

@@ -134,6 +134,16 @@ class Health(BaseModel):
     calibration: dict
 
 
+class RawBatch(BaseModel):
+    """``body/<subject>/raw/<segment>`` (msgpack, with ``publish.raw``): the raw sample records of one
+    segment decoded since the last batch, each exactly a raw recording's sample record
+    (isptrack/recording.py: ``seg, dev, rx, t_us, rs, v``)."""
+
+    v: Literal[1]
+    seg: str
+    records: list[dict]
+
+
 def frame_dict(subject: str, tick: int, t_ns: int, t_wall_ns: int, segments: list[str], joints: list[str],
                parent: list[str], child: list[str], q: np.ndarray, p_prox: np.ndarray, p_dist: np.ndarray,
                valid: np.ndarray, flags: np.ndarray, angle: np.ndarray, axis: np.ndarray,

@@ -133,16 +133,90 @@ def cmd_export(args) -> int:
     return 0
 
 
+class _RawWriter:
+    """Raw sample records from ``raw/**`` into a raw recording, in receive-time order.
+
+    Segments arrive in separate batches, so records are held for ``window_ns`` and written oldest first:
+    replay (``isptrackd --replay``) feeds records in file order."""
+
+    def __init__(self, f, window_ns: int = 500_000_000):
+        self.f = f
+        self.window = window_ns
+        self.heap: list = []
+        self.n = 0
+        self.samples = 0
+        self.newest = 0
+
+    def add(self, records: list[dict]) -> None:
+        import heapq
+
+        import msgpack
+        for r in records:
+            self.n += 1
+            self.samples += len(r.get("t_us", ()))
+            self.newest = max(self.newest, r["rx"])
+            heapq.heappush(self.heap, (r["rx"], self.n, msgpack.packb(r, use_bin_type=True)))
+        self.flush(self.newest - self.window)
+
+    def flush(self, until_ns: float = float("inf")) -> None:
+        import heapq
+        while self.heap and self.heap[0][0] <= until_ns:
+            self.f.write(heapq.heappop(self.heap)[2])
+
+
+def _names(v: str | None) -> list[str] | None:
+    return [x for x in v.split(",") if x] if v else None
+
+
+def cmd_plot(args) -> int:
+    from service import export
+    try:
+        import matplotlib  # noqa: F401
+
+        from service import plot
+    except ImportError:
+        print("isptrack plot: needs matplotlib (pip install 'isptrack[plot]')", file=sys.stderr)
+        return 69
+    try:
+        frames = export.read_frames(args.input)
+        plot.plot(frames, args.out, _names(args.joints), _names(args.ends), args.title)
+    except (OSError, ValueError) as e:
+        print(f"isptrack plot: {e}", file=sys.stderr)
+        return 66 if isinstance(e, OSError) else 2
+    print(f"{len(frames)} frames -> {args.out}")
+    return 0
+
+
 def cmd_record(args) -> int:
+    import zenoh
+
+    from isptrack import messages
 
     n = {"frames": 0}
     done = threading.Event()
     lock = threading.Lock()
     f = open(args.out, "ab")
+    raw = _RawWriter(f) if args.raw else None
+    if raw is not None:
+        try:       # the header: the configuration and calibrations in effect, the daemon's clock
+            with _session(args) as s:
+                replies = [r.ok for r in s.get(f"body/{args.subject}/record?action=header", timeout=args.timeout)
+                           if r.ok is not None]
+        except zenoh.ZError as e:
+            print(f"isptrack record: zenoh: {e}", file=sys.stderr)
+            return 69
+        if not replies:
+            print(f"isptrack record: no daemon answered body/{args.subject}/record (is it running? does "
+                  "its access control let you record?)", file=sys.stderr)
+            return 69
+        f.write(replies[0].payload.to_bytes())
 
     def on(sample):
         with lock:
             if done.is_set():
+                return
+            if "/raw/" in str(sample.key_expr):
+                raw.add(messages.unpack(sample.payload.to_bytes())["records"])
                 return
             f.write(sample.payload.to_bytes())
             n["frames"] += 1
@@ -150,15 +224,44 @@ def cmd_record(args) -> int:
                 f.flush()
             if args.count and n["frames"] >= args.count:
                 done.set()
+    keys = [f"body/{args.subject}/frame"] + ([f"body/{args.subject}/raw/*"] if raw is not None else [])
     try:
-        rc = _subscribe_until(args, f"body/{args.subject}/frame", on, done, "record")
+        rc = _subscribe_until(args, keys, on, done, "record")
     finally:
         with lock:
+            done.set()
+            if raw is not None:
+                raw.flush()
             f.close()
     if rc:
         return rc
-    print(f"{n['frames']} frames -> {args.out}")
+    extra = f", {raw.samples} raw samples" if raw is not None else ""
+    print(f"{n['frames']} frames{extra} -> {args.out}")
     return 0
+
+
+def cmd_recording(args) -> int:
+    """Start, stop or inquire the daemon's own raw recording (on its disk)."""
+    import zenoh
+
+    try:
+        with _session(args) as s:
+            replies = list(s.get(f"body/{args.subject}/record?action={args.action}", timeout=args.timeout))
+    except zenoh.ZError as e:
+        print(f"isptrack recording: zenoh: {e}", file=sys.stderr)
+        return 69
+    for r in replies:
+        if r.ok is not None:
+            out = json.loads(r.ok.payload.to_bytes())
+            print(json.dumps(out, indent=1) if args.json else
+                  (f"recording to {out.get('file')} ({out.get('records', 0)} records)" if out.get("recording")
+                   else f"not recording (last file {out.get('file')})"))
+            return 0
+        if r.err is not None:
+            print(f"isptrack recording: {json.loads(r.err.payload.to_bytes()).get('error')}", file=sys.stderr)
+            return 1
+    print(f"isptrack recording: no daemon answered body/{args.subject}/record", file=sys.stderr)
+    return 69
 
 
 def cmd_sim(args) -> int:
@@ -230,18 +333,20 @@ def cmd_echo(args) -> int:
     return _subscribe_until(args, args.keyexpr, on_sample, done, "echo")
 
 
-def _subscribe_until(args, keyexpr: str, callback, done: threading.Event, name: str) -> int:
-    """Subscribe ``callback`` to ``keyexpr`` until ``done`` is set, ``--duration`` passes or Ctrl-C."""
+def _subscribe_until(args, keyexpr: str | list[str], callback, done: threading.Event, name: str) -> int:
+    """Subscribe ``callback`` to ``keyexpr`` (or several) until ``done`` is set, ``--duration`` passes or
+    Ctrl-C."""
     import zenoh
 
     try:
         with _session(args) as s:
-            sub = s.declare_subscriber(keyexpr, callback)
+            subs = [s.declare_subscriber(k, callback) for k in ([keyexpr] if isinstance(keyexpr, str) else keyexpr)]
             try:
                 done.wait(args.duration or None)
             except KeyboardInterrupt:
                 pass
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
     except zenoh.ZError as e:
         print(f"isptrack {name}: zenoh: {e}", file=sys.stderr)
         return 69
@@ -426,14 +531,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None)
     p.set_defaults(fn=cmd_export)
 
+    p = sub.add_parser("plot", help="frames to a picture: joint angles over time, paths of segment ends")
+    p.add_argument("input", help="a frames file (isptrackd --frames-out, isptrack record)")
+    p.add_argument("--out", required=True, help="picture file (.png, .svg, .pdf)")
+    p.add_argument("--joints", help="comma-separated joints (default knees, hips, elbows)")
+    p.add_argument("--ends", help="comma-separated segments whose distal end paths to draw (default hands, feet)")
+    p.add_argument("--title", default="")
+    p.set_defaults(fn=cmd_plot)
+
     p = sub.add_parser("record", help="record the frames published on zenoh to a file")
     p.add_argument("out")
     p.add_argument("--subject", default="s1")
     p.add_argument("--count", type=int, default=0, help="stop after N frames")
     p.add_argument("--duration", type=float, default=0, help="stop after S seconds")
     p.add_argument("--flush-every", type=int, default=50, help="flush after this many frames")
+    p.add_argument("--raw", action="store_true", help="also record the raw samples on body/<subject>/raw/* "
+                   "(publish.raw on the daemon): the file then replays with isptrackd --replay")
+    p.add_argument("--timeout", type=float, default=3.0, help="for the header query (--raw)")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_record)
+
+    p = sub.add_parser("recording", help="start, stop or inquire the daemon's own raw recording (on its disk)")
+    p.add_argument("action", choices=["start", "stop", "status"])
+    p.add_argument("--subject", default="s1")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--timeout", type=float, default=3.0)
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_recording)
 
     p = sub.add_parser("list", help="list attached ISPs with their serial numbers (from INFO)")
     p.add_argument("ports", nargs="*", help="ports to probe (default /dev/isp/*, /dev/ttyUSB*, /dev/ttyACM*)")

@@ -147,12 +147,11 @@ class Daemon:
             self.tracker.calibration = MountCalibration.from_dict(self.replay.header["mount_calibration"])
             self.tracker.calibrated = True
         self.frames_out = open(frames_out, "wb") if frames_out else None
+        self.recorder_lock = threading.Lock()
         if cfg.record.enabled and replay is None:
-            rec_dir = Path(cfg.record.dir)
-            if not rec_dir.is_absolute():
-                rec_dir = state_dir() / rec_dir
-            self.ports.recorder = Recorder(rec_dir, self._record_header, int(cfg.record.max_mb * 1e6),
-                                           cfg.record.max_s)
+            self.ports.recorder = self._new_recorder()
+        if cfg.publish.raw and replay is None:
+            self.ports.raw_tap = deque(maxlen=200_000)
         self.loop_stats = LoopStats()
         self.calib_requests: queue.Queue = queue.Queue()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
@@ -163,6 +162,12 @@ class Daemon:
                                  child=[segs[i] for i in body.joint_child])
         self.session: zenoh.Session | None = None
         self.last_sensor_calibration: dict | None = None
+
+    def _new_recorder(self) -> Recorder:
+        rec_dir = Path(self.cfg.record.dir)
+        if not rec_dir.is_absolute():
+            rec_dir = state_dir() / rec_dir
+        return Recorder(rec_dir, self._record_header, int(self.cfg.record.max_mb * 1e6), self.cfg.record.max_s)
 
     def _record_header(self) -> dict:
         tr = self.tracker
@@ -219,14 +224,18 @@ class Daemon:
         self.q_health = s.declare_queryable(msg.key(sub, "health"), self._on_health)
         self.q_calib = (s.declare_queryable(msg.key(sub, "calibrate"), self._on_calibrate)
                         if self.cfg.calibration.queryable else None)
+        self.q_record = s.declare_queryable(msg.key(sub, "record"), self._on_record)
+        self.pub_raw = ({g: s.declare_publisher(msg.key(sub, "raw", g), **kw) for g in self.segments}
+                        if self.ports.raw_tap is not None else {})
         self.token = s.liveliness().declare_token(msg.key(sub, "alive"))
 
     def _undeclare(self):
         if self.procedure is not None:
             self.procedure.stop_event.set()
             self.procedure.join(2.0)
-        for e in ([self.token, self.q_health, self.q_calib, self.pub_frame, self.pub_status, self.pub_progress]
-                  + list(self.pub_joint.values()) + list(self.pub_segment.values())):
+        for e in ([self.token, self.q_health, self.q_calib, self.q_record, self.pub_frame, self.pub_status,
+                   self.pub_progress] + list(self.pub_joint.values()) + list(self.pub_segment.values())
+                  + list(self.pub_raw.values())):
             if e is None:
                 continue
             try:
@@ -273,6 +282,62 @@ class Daemon:
             q.reply(q.key_expr, json.dumps(box), encoding=msg.JSON)
         else:
             q.reply_err(json.dumps(box), encoding=msg.JSON)
+
+    def _on_record(self, q: zenoh.Query) -> None:
+        """``body/<subject>/record?action=start|stop|status|header``: raw recording on the daemon's disk, or
+        the header a remote recorder of ``raw/**`` writes first (docs/recording.md)."""
+        try:
+            params = {k: v[-1] for k, v in parse_qs(str(q.parameters), keep_blank_values=True).items()}
+            bad = set(params) - {"action"}
+            if bad:
+                raise ValueError(f"unknown parameter(s) {sorted(bad)}; known: ['action']")
+            action = params.get("action", "status")
+            if action == "header":
+                q.reply(q.key_expr, msg.pack(self._record_header()), encoding=msg.MSGPACK)
+                return
+            if action not in ("start", "stop", "status"):
+                raise ValueError(f"unknown action {action!r}: known are start, stop, status, header")
+            if self.replay is not None and action == "start":
+                raise ValueError("replaying a recording: nothing to record")
+            with self.recorder_lock:
+                rec = self.ports.recorder
+                if action == "start":
+                    started = rec is None
+                    if started:
+                        rec = self._new_recorder()
+                        try:
+                            rec.open()
+                        except OSError as e:
+                            raise ValueError(f"cannot record: {e}") from e
+                        self.ports.recorder = rec
+                        log.info("recording started on request")
+                    out = {"ok": True, "started": started, **rec.status()}
+                elif action == "stop":
+                    self.ports.recorder = None
+                    if rec is not None:
+                        rec.close()
+                        log.info("recording stopped on request: %d records", rec.records)
+                    out = {"ok": True, "stopped": rec is not None,
+                           **(rec.status() if rec else {"recording": False})}
+                else:
+                    out = {"ok": True, **(rec.status() if rec else {"recording": False})}
+            q.reply(q.key_expr, json.dumps(out), encoding=msg.JSON)
+        except ValueError as e:
+            q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
+        except Exception as e:  # a failing query must not take zenoh's thread down
+            log.warning("record query failed: %s", e)
+
+    def _publish_raw(self) -> None:
+        """Everything the I/O thread decoded since the last call, one message per segment."""
+        tap = self.ports.raw_tap
+        by_seg: dict[str, list] = {}
+        for _ in range(len(tap)):
+            r = tap.popleft()
+            by_seg.setdefault(r["seg"], []).append(r)
+        for seg, recs in by_seg.items():
+            pub = self.pub_raw.get(seg)
+            if pub is not None:
+                pub.put(msg.pack({"v": 1, "seg": seg, "records": recs}))
 
     def _start_procedure(self, proc: str, isp: str) -> dict:
         """Start a sensor calibration procedure (raises ValueError with the reason)."""
@@ -353,6 +418,8 @@ class Daemon:
                 "loop": self.loop_stats.summary(self.cfg.loop.rate_hz),
                 "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
                 "calibration": self.last_calibration, "sensor_calibration": self.last_sensor_calibration,
+                "recording": (self.ports.recorder.status() if self.ports.recorder is not None
+                              else {"recording": False}),
                 "config": self.source}
 
     # --- the loop
@@ -392,6 +459,7 @@ class Daemon:
         period = int(round(1e9 / cfg.loop.rate_hz))
         delay = int(cfg.loop.delay_ms * 1e6)
         status_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.status_hz)))
+        raw_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.raw_hz))) if self.pub_raw else 0
         wd = systemd.watchdog_interval_s()
         next_wd = 0.0
         auto_cal = cfg.calibration.on_start and not self.tracker.calibrated
@@ -438,6 +506,11 @@ class Daemon:
             self._handle_calibration(res, try_auto)
             if try_auto:
                 auto_cal = not self.tracker.calibrated
+            if raw_every and k % raw_every == 0:
+                try:
+                    self._publish_raw()
+                except Exception as e:
+                    log.warning("raw publish failed: %s", e)
             if k % status_every == 0:
                 health = self._health(res)
                 self.health_snapshot = health

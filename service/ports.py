@@ -13,6 +13,7 @@ import os
 import selectors
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -142,6 +143,7 @@ class PortManager:
         self.io_period_s = io_period_s   # shortest I/O cycle: bytes of fast ISPs are read in batches
         self.calstore = calstore          # service.sensorcal.Store: per-serial sensor calibrations
         self.recorder = None              # service.recorder.Recorder: raw samples to a file
+        self.raw_tap: deque | None = None  # raw sample records for publishing (the loop pops them)
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -302,9 +304,14 @@ class PortManager:
                 continue
             if not d.cal_key:
                 self._load_cal(p, d)
-            if self.recorder is not None:
-                self.recorder.write(recording.samples(d.segment, dev, t_rx, s.t_us[sel], s.restart[sel], s.gyr[sel],
-                                                      s.acc[sel], s.mag[sel]))
+            rec, tap = self.recorder, self.raw_tap
+            if rec is not None or tap is not None:
+                r = recording.samples(d.segment, dev, t_rx, s.t_us[sel], s.restart[sel], s.gyr[sel], s.acc[sel],
+                                      s.mag[sel])
+                if rec is not None:
+                    rec.write(r)
+                if tap is not None:
+                    tap.append(r)     # deque.append: atomic, bounded (maxlen)
             self.ingest(d, s.t_us[sel], t_rx, s.restart[sel], s.gyr[sel], s.acc[sel], s.mag[sel])
 
     def ingest(self, d: DeviceStats, t_us, t_rx: int, restart, gyr, acc, mag) -> np.ndarray:

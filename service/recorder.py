@@ -4,6 +4,7 @@ duration. Format: isptrack/recording.py."""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -26,12 +27,16 @@ class Recorder:
         self._flushed = 0.0
         self._bytes = 0
         self.errors = 0
+        self.records = 0
+        self.files: list[str] = []
+        self._lock = threading.Lock()     # written by the I/O thread, stopped from a zenoh query
 
     def _open(self):
         self.dir.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         self.path = self.dir / f"{self.prefix}-{stamp}-{self.part:03d}.isprec"
         self.f = open(self.path, "ab")
+        self.files.append(str(self.path))
         hdr = self.header_fn()
         hdr["part"] = self.part
         self._write(hdr)
@@ -45,6 +50,12 @@ class Recorder:
         self._bytes += len(data)
 
     def write(self, rec: dict) -> None:
+        with self._lock:
+            self._write_locked(rec)
+
+    def _write_locked(self, rec: dict) -> None:
+        if self.closed:
+            return
         try:
             now = time.monotonic()
             if self.f is None:
@@ -55,6 +66,7 @@ class Recorder:
                 self._bytes = 0
                 self._open()
             self._write(rec)
+            self.records += 1
             if now - self._flushed >= 1.0:
                 self.f.flush()
                 self._flushed = now
@@ -63,10 +75,24 @@ class Recorder:
             if self.errors == 1:
                 log.error("recording failed: %s", e)
 
+    closed = False
+
+    def open(self) -> None:
+        """Open the first file now (else at the first sample); OSError if the directory is not writable."""
+        with self._lock:
+            if self.f is None and not self.closed:
+                self._open()
+
+    def status(self) -> dict:
+        return {"recording": not self.closed, "file": str(self.path) if self.path else None,
+                "files": list(self.files), "records": self.records, "errors": self.errors}
+
     def close(self):
-        if self.f is not None:
-            try:
-                self.f.close()
-            except OSError:
-                pass
-            self.f = None
+        with self._lock:
+            self.closed = True
+            if self.f is not None:
+                try:
+                    self.f.close()
+                except OSError:
+                    pass
+                self.f = None

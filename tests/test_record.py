@@ -1,11 +1,14 @@
 """Raw recording, deterministic replay, and export, with real daemon processes and real files."""
 
 import csv
+import json
 import os
 import signal
 import socket
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,3 +165,138 @@ def test_record_cli_captures_published_frames(rec):
     Frame.model_validate(frames[0])
     ticks = [x["tick"] for x in frames]
     assert ticks == sorted(ticks)
+
+
+@pytest.fixture(scope="module")
+def frames_file(rec, tmp_path_factory):
+    tmp, f, _ = rec
+    out = tmp_path_factory.mktemp("frames") / "f.bin"
+    subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--frames-out", str(out)], check=True,
+                   capture_output=True, timeout=120, env=dict(os.environ, STATE_DIRECTORY=str(out.parent)))
+    return out
+
+
+def test_plot_draws_joint_angles_and_paths(frames_file, tmp_path):
+    pytest.importorskip("matplotlib")
+    from service import plot
+    png = tmp_path / "p.png"
+    r = subprocess.run([tool("isptrack"), "plot", str(frames_file), "--out", str(png), "--joints", "knee_r,hip_r",
+                        "--ends", "shank_r,head"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    import matplotlib.image as mpimg
+    img = mpimg.imread(png)
+    assert img.shape[:2] == (700, 1200)
+    assert (img[..., :3].min(axis=2) < 0.9).mean() > 0.02          # something is drawn, not a blank page
+    frames = export.read_frames(str(frames_file))
+    fig = plot.figure(frames, ["knee_r", "hip_r"], ["shank_r", "head"])
+    lines = fig.axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["knee_r", "hip_r"]
+    k = frames[0]["joints"].index("knee_r")
+    want = np.degrees([fr["angle"][k] if fr["joint_valid"][k] else np.nan for fr in frames])
+    np.testing.assert_allclose(lines[0].get_ydata(), want)
+    s = frames[0]["segments"].index("shank_r")
+    top = fig.axes[1].get_lines()[0]
+    valid = np.array([fr["valid"][s] for fr in frames])
+    np.testing.assert_allclose(np.asarray(top.get_xdata())[valid],
+                               [fr["p_dist"][s][0] for fr in frames if fr["valid"][s]])
+    # a joint the frames do not hold is an error that names it
+    r = subprocess.run([tool("isptrack"), "plot", str(frames_file), "--out", str(png), "--joints", "knee_x"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "knee_x" in r.stderr
+
+
+def test_recorder_rotates_by_size_with_a_header_per_file(tmp_path):
+    from service.recorder import Recorder
+    n_hdr = {"n": 0}
+
+    def header():
+        n_hdr["n"] += 1
+        return recording.header({"subject": "s1"}, None, {}, 0, 0)
+    r = Recorder(tmp_path, header, max_bytes=20_000, max_s=3600)
+    rng = np.random.default_rng(1)
+    sent = []
+    for k in range(200):
+        g, a, m = (rng.normal(size=(5, 3)) for _ in range(3))
+        rec_ = recording.samples("head", 0, k * 10_000_000, np.arange(5) + 5 * k, None, g, a, m)
+        sent.append(rec_)
+        r.write(rec_)
+    r.close()
+    r.write(sent[0])                       # after close: ignored, not an error
+    files = sorted(tmp_path.glob("*.isprec"))
+    assert len(files) == len(r.files) >= 3 and n_hdr["n"] == len(files)
+    got = []
+    for i, f in enumerate(files):
+        assert f.stat().st_size < 20_000 + 2_000
+        with open(f, "rb") as fh:
+            recs = list(recording.read(fh))
+        assert recs[0]["k"] == "header" and recs[0]["part"] == i
+        got += recs[1:]
+    assert got == sent                     # nothing lost or reordered across the rotation
+
+
+def _recording(port, action, *extra):
+    r = subprocess.run([tool("isptrack"), "recording", action, "--json", "-e", f"tcp/127.0.0.1:{port}", *extra],
+                       capture_output=True, text=True, timeout=60)
+    return r.returncode, (json.loads(r.stdout) if r.returncode == 0 else r.stderr)
+
+
+def test_raw_samples_on_zenoh_and_recording_started_over_zenoh(tmp_path):
+    """publish.raw: a recorder on another process captures the raw samples (and frames) into a file that
+    replays; the daemon's own recording is started and stopped by queries."""
+    port = free_port()
+    cfg = write_cfg(tmp_path, port, record=False)
+    cfg.write_text(cfg.read_text().replace("[record]", "[publish]\nraw = true\n[record]"))
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=subprocess.DEVNULL)
+    try:
+        rc, st = (1, None)
+        for _ in range(40):                      # until the daemon answers
+            rc, st = _recording(port, "status")
+            if rc == 0:
+                break
+            time.sleep(0.25)
+        assert rc == 0 and st["recording"] is False
+        remote = tmp_path / "remote.isprec"
+        r = subprocess.Popen([tool("isptrack"), "record", str(remote), "--raw", "--duration", "4",
+                              "-e", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, text=True)
+        time.sleep(0.5)
+        rc, st = _recording(port, "start")
+        assert rc == 0 and st["recording"] and st["started"], st
+        rc, again = _recording(port, "start")          # already running: same file, not a second one
+        assert rc == 0 and not again["started"] and again["file"] == st["file"]
+        for sel in ("body/s1/record?action=rewind", "body/s1/record?speed=2"):   # a bad query: an error reply
+            g = subprocess.run([sys.executable, "-m", "tests.zget", f"tcp/127.0.0.1:{port}", sel],
+                               capture_output=True, text=True, timeout=60)
+            replies = json.loads(g.stdout)
+            assert len(replies) == 1 and "err" in replies[0] and replies[0]["err"]["ok"] is False, replies
+        out = r.communicate(timeout=30)[0]
+        assert r.returncode == 0 and "raw samples" in out
+        rc, stopped = _recording(port, "stop")
+        assert rc == 0 and stopped["stopped"] and stopped["records"] > 0
+    finally:
+        d.send_signal(signal.SIGTERM)
+        assert d.wait(10) == 0
+    local = Path(st["file"])
+    assert local.is_file() and local.parent == tmp_path / "recordings"
+    with open(local, "rb") as fh:
+        loc = list(recording.read(fh))
+    with open(remote, "rb") as fh:
+        rem = list(recording.read(fh))
+    assert loc[0]["k"] == "header" and rem[0]["k"] == "header" and rem[0]["config"]["subject"] == "s1"
+    rem_s = [x for x in rem if x.get("k") == "s"]
+    rem_frames = [x for x in rem if "q" in x]
+    assert rem_frames and {x["seg"] for x in rem_s} == set(SEGS)
+    rx = [x["rx"] for x in rem_s]
+    assert rx == sorted(rx)                                         # written in receive order
+    # the raw records published are the very records the daemon recorded, byte for byte
+    loc_s = {(x["seg"], x["rx"]): x for x in loc if x.get("k") == "s"}
+    span = (min(k[1] for k in loc_s), max(k[1] for k in loc_s))
+    both = [x for x in rem_s if span[0] <= x["rx"] <= span[1]]
+    assert len(both) > 100 and all(loc_s[(x["seg"], x["rx"])] == x for x in both)
+    # the remote file replays through the unchanged pipeline
+    frames_out = tmp_path / "replayed.bin"
+    rr = subprocess.run([tool("isptrackd"), "--replay", str(remote), "--fast", "--frames-out", str(frames_out)],
+                        capture_output=True, text=True, timeout=120, env=env)
+    assert rr.returncode == 0, rr.stderr
+    frames = export.read_frames(str(frames_out))
+    assert len(frames) > 100 and all(frames[-1]["valid"])
