@@ -614,6 +614,17 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_calibrate)
 
+    p = sub.add_parser("bridge", help="frames to OSC over UDP: VMC for avatars (vmc) or plain OSC (osc)")
+    p.add_argument("kind", choices=["vmc", "osc"])
+    p.add_argument("--subject", default="s1")
+    p.add_argument("--target", default="127.0.0.1", help="receiver HOST[:PORT] (default port 39539 for vmc, "
+                   "9000 for osc)")
+    p.add_argument("--rate", type=float, default=60.0, help="bundles per second at most")
+    p.add_argument("--height", type=float, default=1.75, help="subject height for the bones' offsets, m")
+    p.add_argument("--duration", type=float, default=0, help="stop after S seconds")
+    add_zenoh_args(p)
+    p.set_defaults(fn=lambda a: __import__("service.bridge", fromlist=["run"]).run(a))
+
     p = sub.add_parser("watch", help="live view of joint angles, rates and validity")
     p.add_argument("--subject", default="s1")
     p.add_argument("--refresh", type=float, default=5.0, help="screen updates per second")
