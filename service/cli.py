@@ -625,6 +625,13 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_args(p)
     p.set_defaults(fn=lambda a: __import__("service.bridge", fromlist=["run"]).run(a))
 
+    p = sub.add_parser("view", help="live view in the browser: the body in 3D, joint angles, health",
+                       description="Serves one web page (default http://127.0.0.1:8080/). --listen HOST:PORT "
+                       "sets the page's address; --listen tcp/... stays a zenoh endpoint.")
+    p.add_argument("--max-hz", type=float, default=30.0, help="frames per second to each browser at most")
+    add_zenoh_args(p)
+    p.set_defaults(fn=lambda a: __import__("service.viewer", fromlist=["run"]).run(a))
+
     p = sub.add_parser("watch", help="live view of joint angles, rates and validity")
     p.add_argument("--subject", default="s1")
     p.add_argument("--refresh", type=float, default=5.0, help="screen updates per second")
