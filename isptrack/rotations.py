@@ -15,14 +15,14 @@ _EYE3 = np.eye(3)
 _SKEW_IDX = np.array([1, 2, 3, 5, 6, 7])            # flat positions of the off-diagonal entries
 _SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])            # which component goes there
 _SKEW_SGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+_SKEW_L = np.zeros((3, 9))                              # v @ _SKEW_L = [v]x, flattened
+_SKEW_L[_SKEW_SRC, _SKEW_IDX] = _SKEW_SGN
 
 
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrices [v]x, (..., 3) -> (..., 3, 3), so that skew(a) @ b == cross(a, b)."""
     v = np.asarray(v, dtype=float)
-    out = np.zeros(v.shape[:-1] + (9,))
-    out[..., _SKEW_IDX] = v[..., _SKEW_SRC] * _SKEW_SGN
-    return out.reshape(v.shape[:-1] + (3, 3))
+    return (v @ _SKEW_L).reshape(v.shape[:-1] + (3, 3))     # one small matmul: cheaper than scattering
 
 
 def rot_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -36,7 +36,7 @@ def rot_axis_angle(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle, rad) (..., 3) -> matrices (Rodrigues); exact at and near zero."""
     rv = np.asarray(rv, dtype=float)
-    th = np.sqrt(np.einsum("...i,...i->...", rv, rv))
+    th = np.sqrt((rv * rv).sum(-1))
     ths = np.maximum(th, 1e-30)
     a = np.sin(th) / ths                                 # sin(th) / th, 1 at 0
     h = np.sin(0.5 * th) / ths

@@ -28,6 +28,7 @@ from isptrack import rotations as rot
 FLAG_ACC = 1      # accelerometer down-weighted (linear acceleration)
 FLAG_MAG = 2      # magnetometer down-weighted (magnetic disturbance)
 FLAG_FADING = 4   # fading memory active
+_EYE3_5 = np.eye(3)[None, None, :, None, :]   # broadcasts to (B, 2, 3, 2, 3)
 G = 9.80665
 
 
@@ -84,6 +85,8 @@ class Zhu2004:
         self.x = np.zeros((n, ns))
         self.P = np.repeat(np.eye(ns)[None], n, axis=0)
         self.initialised = np.zeros(n, dtype=bool)
+        self._all = np.ones(n, dtype=bool)
+        self._all_init = False
         self.flags = np.zeros(n, dtype=np.uint8)
         self.last_gyr = np.zeros((n, 3))
         self.r_acc = np.zeros(n)
@@ -139,11 +142,14 @@ class Zhu2004:
         self.initialised |= m
 
     def _start(self, gyr, acc, mag, mask):
-        m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        m = self._all if mask is None else np.asarray(mask, dtype=bool)
+        if self._all_init:                           # the steady state: nothing left to initialise
+            return m, m
         new = m & ~self.initialised
         if new.any():
             self._init(acc, mag, new)
             self.last_gyr[new] = gyr[new]
+        self._all_init = bool(self.initialised.all())
         return m, m & ~new
 
     def update(self, gyr, acc, mag, dt, mask=None):
@@ -154,8 +160,13 @@ class Zhu2004:
         if not run.any():
             return
         w = 0.5 * (gyr + self.last_gyr) - self.bias   # rate over the interval: mean of its two ends
-        self.last_gyr[m] = gyr[m]
-        dt = np.broadcast_to(np.asarray(dt, dtype=float), (self.n,))
+        if m is self._all:
+            self.last_gyr[:] = gyr
+        else:
+            self.last_gyr[m] = gyr[m]
+        dt = np.asarray(dt, dtype=float)
+        if dt.shape != (self.n,):
+            dt = np.full(self.n, dt)
         Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])
         self._step(Phi, dt, acc, mag, run, self._ones, gyr)
 
@@ -213,8 +224,12 @@ class Zhu2004:
         if ns == 9:
             F[:, :6, 6:] = (Phi[:, None] @ rot.skew(X)).reshape(B, 6, 3) * (-dt)[:, None, None]
         FPF = F @ self.P @ np.swapaxes(F, 1, 2)
-        V = rot.skew(Xp).reshape(B, 6, 3)                                     # [[g]x; [H]x]
-        Q = (V @ np.swapaxes(V, 1, 2)) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
+        # Q = s^2 dt V V^T with V = [[g]x; [H]x]; its blocks [a]x [b]x^T = (a.b) I - b a^T, at once
+        D = Xp @ np.swapaxes(Xp, 1, 2)                                        # (B, 2, 2): g.g, g.H, H.H
+        u = Xp.reshape(B, 6)
+        Q = (D[:, :, None, :, None] * _EYE3_5) - \
+            (u[:, :, None] * u[:, None, :]).reshape(B, 2, 3, 2, 3).transpose(0, 1, 4, 3, 2)
+        Q = Q.reshape(B, 6, 6) * (p.gyr_noise_rps_rthz**2 * dt)[:, None, None]
         if ns == 6:
             Pp = Q
         else:
@@ -267,8 +282,7 @@ class Zhu2004:
             self.field_norm += k * (hn - self.field_norm)
             self.field_dip += k * (dip - self.field_dip)
         else:
-            a_std = np.broadcast_to(a_base, (B,))
-            m_std = np.broadcast_to(m_base, (B,))
+            a_std, m_std = a_base, m_base            # (B,): dt is (B,)
             flags = self._noflags
         r2 = np.empty((B, 6))
         r2[:, :3] = (a_std**2)[:, None]
@@ -285,7 +299,7 @@ class Zhu2004:
             Pp += FPF
         # --- update with the identity measurement of [g; H]: K = P H^T (H P H^T + R)^-1
         S = Pp[:, :6, :6] + r2[:, :, None] * self._eye6
-        K = np.swapaxes(np.linalg.solve(S, Pp[:, :6, :]), 1, 2)              # (B, ns, 6)
+        K = Pp[:, :, :6] @ np.linalg.inv(S)                                   # (B, ns, 6); S is 6x6, SPD
         if p.mag_heading_only:
             # the field never corrects gravity, and corrects the bias only about the vertical
             K[:, :3, 3:] = 0.0
