@@ -102,6 +102,7 @@ class Zhu2004:
         self._noflags = np.zeros(n, dtype=np.uint8)
         self._ones = np.ones(n)
         self._eye6 = np.eye(6)
+        self._eye_b = np.repeat(np.eye(ns)[None], n, axis=0)
         self._acc_w2 = params.acc_noise_mps2_rthz**2
         self._acc_m2 = params.acc_motion_std_mps2**2
         self._mag_w2 = params.mag_noise_ut_rthz**2
@@ -243,7 +244,7 @@ class Zhu2004:
         if p.acc_lpf_s > 0:
             # gravity is constant in the gyro-stabilised frame, linear acceleration averages out there
             a = np.minimum(1.0, dt / p.acc_lpf_s)[:, None]
-            lp = np.einsum("bij,bj->bi", Phi, self.acc_lpf)
+            lp = (Phi @ self.acc_lpf[:, :, None])[:, :, 0]
             lp = lp + a * (acc - lp)
             self.acc_lpf = np.where(run[:, None], lp, self.acc_lpf)
             acc = lp
@@ -270,7 +271,7 @@ class Zhu2004:
             hn = np.sqrt((mag * mag).sum(-1))
             gn = np.sqrt((g * g).sum(-1))
             # dip against the estimated gravity, not the raw accelerometer (which carries motion)
-            dip = np.degrees(np.arcsin(np.clip(-(g * mag).sum(-1) / (gn * hn + 1e-12), -1, 1)))
+            dip = np.degrees(np.arcsin(np.minimum(1.0, np.maximum(-1.0, -(g * mag).sum(-1) / (gn * hn + 1e-12)))))
             n_dev = np.abs(hn - self.field_norm)
             d_dev = np.abs(dip - self.field_dip)
             m_std = np.sqrt(m_base**2 + ((p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
@@ -306,7 +307,7 @@ class Zhu2004:
             if ns == 9:
                 K[:, 6:, 3:] = u[:, :, None] * (u[:, None, :] @ K[:, 6:, 3:])
             x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
-            IKH = np.repeat(np.eye(ns)[None], B, axis=0)
+            IKH = self._eye_b.copy()
             IKH[:, :, :6] -= K
             P_new = IKH @ Pp @ np.swapaxes(IKH, 1, 2) + (K * r2[:, None, :]) @ np.swapaxes(K, 1, 2)
         else:
@@ -316,7 +317,7 @@ class Zhu2004:
             # at rest the mean gyro is the bias: a direct measurement of the bias states
             rest = (self.rest_time > p.rest_s) & run
             Sb = P_new[:, 6:, 6:] + np.eye(3) * np.where(rest, p.rest_bias_std_rps**2, 1e12)[:, None, None]
-            Kb = np.swapaxes(np.linalg.solve(Sb, P_new[:, 6:, :]), 1, 2)      # (B, 9, 3)
+            Kb = P_new[:, :, 6:] @ np.linalg.inv(Sb)                          # (B, 9, 3)
             nb = np.where(rest[:, None], self.rest_gyr - x_new[:, 6:], 0.0)
             x_new = x_new + (Kb @ nb[:, :, None])[:, :, 0]
             P_new = P_new - Kb @ P_new[:, 6:, :]
