@@ -76,7 +76,10 @@ class ClockAligner:
         ``restart`` marks samples that begin a new epoch (from the decoder); the batch is split there.
         """
         t_us = np.asarray(t_us, dtype=np.int64)
-        r = np.broadcast_to(np.asarray(r_ns, dtype=np.float64), t_us.shape)
+        if np.ndim(r_ns) == 0:          # one receive time for the whole read (the usual case): no array
+            r = [float(r_ns)] * len(t_us)
+        else:
+            r = np.broadcast_to(np.asarray(r_ns, dtype=np.float64), t_us.shape)
         if restart is not None and restart.any():
             cut = np.flatnonzero(restart)
             out = []
@@ -97,7 +100,7 @@ class ClockAligner:
         # plain Python per sample: a read carries a few samples, where numpy's per-call cost dominates
         win_ns = self.p.window_s * 1e9
         tl = t_us.tolist()
-        rl = r.tolist()
+        rl = r if isinstance(r, list) else r.tolist()
         tdev = [0.0] * n
         changed = self._a is None
         last_raw, wraps = self._last_raw, self._wraps

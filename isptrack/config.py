@@ -41,7 +41,7 @@ class LoopConfig(_Model):
                             description="each tick describes the instant this long before it, ms")
     timeout_ms: float = Field(250.0, gt=0.0, le=60000.0,
                               description="a segment with no sample for this long is invalid, ms")
-    io_period_ms: float = Field(2.0, ge=0.0, le=50.0,
+    io_period_ms: float = Field(4.0, ge=0.0, le=50.0,
                                 description="shortest cycle of the I/O thread: reads come in batches, ms")
 
 

@@ -183,6 +183,8 @@ class _Dev:
     info: Info | None = None
     seq: int | None = None
     t_us: int | None = None
+    scale: object = None         # (9,) counts -> SI, cached for ``scale_of`` (the lsb tuple it was built from)
+    scale_of: object = None
 
 
 class _Tracker:
@@ -251,13 +253,17 @@ class _Tracker:
             arr = np.array(rows, dtype=np.float64)
             vals = arr[:, 3:12]
             if not si:
-                a, g, m = self.devs[d].lsb
-                vals = vals * np.array([a, a, a, g, g, g, m, m, m])
+                st = self.devs[d]
+                if st.scale_of is not st.lsb:          # the SI scale vector, rebuilt when INFO changes it
+                    a, g, m = st.lsb
+                    st.scale, st.scale_of = np.array([a, a, a, g, g, g, m, m, m]), st.lsb
+                vals = vals * st.scale
             n = len(rows)
             c.samples += n
-            batches.append(SampleBatch(np.full(n, d, dtype=np.int64), arr[:, 1].astype(np.int64),
-                                       arr[:, 2].astype(np.int64), np.array(restart_at[d]),
-                                       vals[:, 0:3], vals[:, 3:6], vals[:, 6:9]))
+            ints = arr[:, 1:3].astype(np.int64)
+            batches.append(SampleBatch(np.full(n, d, dtype=np.int64), ints[:, 0], ints[:, 1],
+                                       np.array(restart_at[d], dtype=bool), vals[:, 0:3], vals[:, 3:6],
+                                       vals[:, 6:9]))
 
 
 class _Decoder:

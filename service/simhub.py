@@ -107,6 +107,7 @@ class Hub:
     def __init__(self):
         self.t0_ns = time.monotonic_ns()
         self.bodies: dict[tuple, tuple[object, list[Stream]]] = {}
+        self._sims: dict[tuple, tuple[tuple, BodySim]] = {}   # per body: the live streams' BodySim
         self.lock = threading.Lock()
         self.thread = threading.Thread(target=self._run, name="isptrack-sim", daemon=True)
         self.thread.start()
@@ -153,13 +154,17 @@ class Hub:
 
     def _step(self):
         with self.lock:
-            bodies = [(m, list(s)) for m, s in self.bodies.values()]
+            bodies = [(k, list(s)) for k, (m, s) in self.bodies.items()]
         t = self.now()
-        for _, streams in bodies:
+        for key, streams in bodies:
             live = [s for s in streams if not s.closed]
             if not live:
                 continue
-            out = BodySim([s.isp for s in live]).step(t)
+            ids = tuple(id(s) for s in live)
+            cached = self._sims.get(key)
+            if cached is None or cached[0] != ids:       # a port opened or closed: a new set of ISPs
+                cached = self._sims[key] = (ids, BodySim([s.isp for s in live]))
+            out = cached[1].step(t)
             for s in live:
                 data, _ = out[s.isp.segment]
                 s.pending += data

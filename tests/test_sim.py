@@ -76,6 +76,10 @@ def test_emulated_bytes_decode_without_errors_and_faults_are_counted():
     for k in range(1, 201):
         for data, _ in sim.step(k * 0.01).values():
             d.feed(data)
+    assert sum(len(e.queue.t) for e in isps) > 0          # generated ahead, not yet due
+    for data, _ in sim.step(sim.t_gen).values():          # everything generated so far is due by then
+        d.feed(data)
+    assert sum(len(e.queue.t) for e in isps) == 0
     c = d.counters
     assert c.crc_errors == 0 and c.bytes_discarded == 0 and c.lost_samples == 0
     assert c.samples == sum(e.counts["frames"] for e in isps)
@@ -110,3 +114,39 @@ def test_ascii_emulation():
     d = P.AsciiDecoder()
     out = d.feed(e.bytes_until(2.0)[0])
     assert len(out.samples) == e.counts["frames"] and d.counters.crc_errors == 0
+
+
+def test_grid_truth_matches_the_direct_derivatives():
+    from isptrack.sim.motion import derivatives, derivatives_on_grid
+    from isptrack.sim.sensors import mount_positions
+    mot = make_motion("random", hold_s=0.2, seed=4)
+    rng = np.random.default_rng(5)
+    t = np.sort(rng.uniform(1.0, 1.2, 300))
+    seg = rng.integers(0, len(SEGMENTS), 300)
+    mp = mount_positions(mot)
+    R0, w0, _, a0 = derivatives(mot, t, mp)
+    n = np.arange(len(t))
+    R, w, a = derivatives_on_grid(mot, t, seg, mp)
+    dR = np.swapaxes(R0[n, seg], -1, -2) @ R
+    ang = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert ang.max() < 1e-5                                        # rad
+    assert np.abs(w - w0[n, seg]).max() < 1e-3 * max(1.0, np.abs(w0).max())
+    assert np.abs(a - a0[n, seg]).max() < 2e-2 * max(1.0, np.abs(a0).max())
+
+
+def test_frames_generated_ahead_are_emitted_when_due():
+    mot = make_motion("walk", hold_s=0.2)
+    isps = [EmulatedIsp(mot, s, DeviceParams(rate_hz=1000, dev=i)) for i, s in enumerate(SEGMENTS[:3])]
+    sim = BodySim(isps, lookahead_s=0.04)
+    prev = 0.0
+    emitted = 0
+    for k in range(1, 251):
+        t_end = k * 0.004
+        for data, t_emit in sim.step(t_end).values():
+            assert np.all(t_emit <= t_end) and np.all(t_emit > prev - 1.0)  # INFO may trail its samples
+            assert (len(data) > 0) == (len(t_emit) > 0)
+            emitted += len(t_emit)
+        # what is due now has been handed out: nothing left in the queues is due
+        assert all(not np.any(e.queue.t <= t_end) for e in isps)
+        prev = t_end
+    assert emitted > 3 * 900

@@ -372,3 +372,38 @@ def derivatives(motion: Motion, t: np.ndarray, mount_pos: np.ndarray):
                             W[..., 1, 0] - W[..., 0, 1]], axis=-1)
     acc = np.einsum("k,nkai->nai", _D2, pm)
     return R0, omega, pm[:, _NS // 2], acc
+
+
+def derivatives_on_grid(motion: Motion, t: np.ndarray, seg: np.ndarray, mount_pos: np.ndarray, h: float = _H):
+    """What :func:`derivatives` gives, for many sensors at once, each row its own segment: rows at times
+    t (N,) on segments ``seg`` (N,). The body is evaluated once on a uniform grid of step ``h`` covering
+    the times (central differences on the grid itself), then each row is interpolated: angular velocity
+    and acceleration linearly, orientation by the grid step's rotation scaled to the row's fraction.
+    For N rows spread over many segments this costs one body per grid step instead of three bodies per
+    row; the interpolation error (h^2/8 times the second derivative) is far below any sensor's noise.
+
+    Returns R_world_seg (N,3,3), omega_seg (N,3) rad/s in segment axes, a_mount (N,3) world, m/s^2.
+    """
+    t = np.asarray(t, dtype=float)
+    k0 = int(np.floor(t.min() / h)) - 1
+    k1 = int(np.floor(t.max() / h)) + 2
+    tg = np.arange(k0, k1 + 1) * h                          # G points: the interior ones get derivatives
+    R, P = motion.frames(tg)                                # (G, S, 3, 3), (G, S, 3)
+    pm = P + (R @ mount_pos[None, :, :, None])[..., 0]
+    R0 = R[1:-1]
+    W = np.swapaxes(R0, -1, -2) @ ((R[2:] - R[:-2]) / (2 * h))
+    om = 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
+                         W[..., 1, 0] - W[..., 0, 1]], axis=-1)       # (G-2, S, 3)
+    acc = (pm[2:] - 2 * pm[1:-1] + pm[:-2]) / (h * h)
+    u = t / h - (k0 + 1)
+    i = np.minimum(np.floor(u).astype(np.int64), len(tg) - 4)
+    f = (u - i)[:, None]
+    Ra, Rb = R0[i, seg], R0[i + 1, seg]
+    D = np.swapaxes(Ra, -1, -2) @ Rb                        # the grid step's rotation, a few mrad
+    theta = 0.5 * np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], -1)
+    s = np.sqrt((theta * theta).sum(-1))
+    theta *= (np.arcsin(np.minimum(s, 1.0)) / np.maximum(s, 1e-300))[:, None]   # sin -> angle
+    Rt = Ra @ rot.rotvec_to_matrix(f * theta)
+    w = om[i, seg] + f * (om[i + 1, seg] - om[i, seg])
+    a = acc[i, seg] + f * (acc[i + 1, seg] - acc[i, seg])
+    return Rt, w, a

@@ -15,7 +15,7 @@ import numpy as np
 from isptrack import protocol as wire
 from isptrack import rotations as rot
 from isptrack.body import SEGMENTS
-from isptrack.sim.motion import Motion, derivatives
+from isptrack.sim.motion import Motion, derivatives, derivatives_on_grid
 
 G = 9.80665
 S = len(SEGMENTS)
@@ -191,6 +191,8 @@ class EmulatedIsp:
         self.counts = dict(frames=0, lost=0, corrupted_bytes=0)
         self.quantise = sensors.quantise
         self.last_rows: np.ndarray | None = None   # (n, 10) [t_ns, gyr, acc, mag] of the last emission, SI
+        self.last_ends = np.zeros(0, dtype=np.int64)  # byte offset where each frame of the last emission ends
+        self.queue = _Queue()      # frames BodySim generated ahead of their emission time
 
     def sample_time(self, k: np.ndarray) -> np.ndarray:
         """True time (s) of sample k: nominal ticks of the device clock, plus sampling jitter."""
@@ -242,8 +244,10 @@ class EmulatedIsp:
         d = self.dev
         parts: list[bytes] = []
         times: list[np.ndarray] = []
+        lens: list[np.ndarray] = []               # byte length of every frame, in order
         if self.next_info <= t_end and d.protocol == "binary":
             parts.append(wire.encode_info(self.info()))
+            lens.append(np.array([len(parts[-1])]))
             times.append(np.array([self.next_info]))
             self.next_info += 1.0
         meas = None
@@ -278,10 +282,13 @@ class EmulatedIsp:
                 else:
                     c = np.rint(np.concatenate([acc / d.lsb[0], gyr / d.lsb[1], mag / d.lsb[2]], 1))
                 parts.append(wire.encode_samples(d.dev, k[keep], tu[keep], c[keep]))
+                nk = int(keep.sum())
+                lens.append(np.full(nk, len(parts[-1]) // max(nk, 1)))
             else:
-                parts.append(b"".join(wire.encode_ascii(d.dev, int(kk), int(uu), aa, gg, mm)
-                                      for kk, uu, aa, gg, mm in zip(k[keep], tu[keep], acc[keep],
-                                                                    gyr[keep], mag[keep])))
+                lines = [wire.encode_ascii(d.dev, int(kk), int(uu), aa, gg, mm)
+                         for kk, uu, aa, gg, mm in zip(k[keep], tu[keep], acc[keep], gyr[keep], mag[keep])]
+                parts.append(b"".join(lines))
+                lens.append(np.array([len(x) for x in lines], dtype=np.int64))
             times.append(t[keep])
             self.counts["frames"] += int(keep.sum())
         data = b"".join(parts)
@@ -292,6 +299,7 @@ class EmulatedIsp:
             self.counts["corrupted_bytes"] += len(hit)
             data = arr.tobytes()
         t_emit = np.concatenate(times) if times else np.zeros(0)
+        self.last_ends = np.cumsum(np.concatenate(lens)) if lens else np.zeros(0, dtype=np.int64)
         return data, t_emit
 
     def _field(self, t: np.ndarray):
@@ -308,6 +316,49 @@ class EmulatedIsp:
         return f.unplug_at is not None and f.unplug_at <= t < f.unplug_at + f.unplug_s
 
 
+class _Queue:
+    """Frames generated ahead of time for one ISP, handed out when their emission time comes."""
+
+    def __init__(self):
+        self.data = b""
+        self.t = np.zeros(0)
+        self.ends = np.zeros(0, dtype=np.int64)
+        self.rows: np.ndarray | None = None
+
+    def add(self, data: bytes, t_emit: np.ndarray, ends: np.ndarray, rows: np.ndarray | None) -> None:
+        base = len(self.data)
+        self.data += data
+        self.t = np.concatenate([self.t, t_emit])
+        self.ends = np.concatenate([self.ends, ends + base])
+        if rows is not None and len(rows):
+            self.rows = rows if self.rows is None else np.concatenate([self.rows, rows])
+
+    def pop(self, t_end: float):
+        rows = None
+        if self.rows is not None:
+            nr = int(np.searchsorted(self.rows[:, 0], t_end * 1e9, side="right"))
+            if nr:
+                rows, self.rows = self.rows[:nr], (self.rows[nr:] if nr < len(self.rows) else None)
+        due = self.t <= t_end
+        if not due.any():
+            return b"", np.zeros(0), rows
+        starts = np.concatenate([[0], self.ends[:-1]])
+        n = int(np.argmin(due)) if not due.all() else len(due)
+        if due[:n].all() and not due[n:].any():                    # the usual case: a prefix is due
+            cut = int(self.ends[n - 1])
+            data, self.data = self.data[:cut], self.data[cut:]
+            t, self.t, self.ends = self.t[:n], self.t[n:], self.ends[n:] - cut
+            return data, t, rows
+        idx = np.flatnonzero(due)                                  # an INFO frame not yet due in front
+        data = b"".join(self.data[starts[i]:self.ends[i]] for i in idx)
+        rest = np.flatnonzero(~due)
+        self.data = b"".join(self.data[starts[i]:self.ends[i]] for i in rest)
+        lens = self.ends[rest] - starts[rest]
+        t = self.t[idx]
+        self.t, self.ends = self.t[rest], np.cumsum(lens)
+        return data, t, rows
+
+
 class BodySim:
     """All the ISPs of one body: evaluates the body's truth once per chunk for all of them, and, when
     their sensor models share one parameter set and no disturbance, applies those models to all of them
@@ -316,8 +367,12 @@ class BodySim:
     ``step(t_end)`` -> {segment: (bytes, t_emit)} for every ISP, covering the samples before ``t_end``.
     """
 
-    def __init__(self, isps: list[EmulatedIsp]):
+    def __init__(self, isps: list[EmulatedIsp], lookahead_s: float = 0.04):
         self.isps = isps
+        # samples are generated up to lookahead_s ahead in one batch and handed out when due: the cost of a
+        # batch is mostly per call, so real-time emitters stepping every few ms pay it a tenth as often
+        self.lookahead_s = lookahead_s
+        self.t_gen = -np.inf        # every ISP's samples before this are generated (the queues live on the ISPs)
         self.motion = isps[0].motion if isps else None
         self.mount_pos = isps[0].mount_pos if isps else None
         self.batched = bool(isps) and all(e.model.p == isps[0].model.p and not e.disturbances and
@@ -333,11 +388,26 @@ class BodySim:
             self.field = np.array([x.field for x in m])
 
     def step(self, t_end: float) -> dict[str, tuple[bytes, np.ndarray]]:
+        if t_end > self.t_gen:
+            t_gen = t_end + self.lookahead_s
+            for e, (data, t_emit) in zip(self.isps, self._generate(t_gen).values()):
+                e.queue.add(data, t_emit, e.last_ends, e.last_rows)
+            self.t_gen = t_gen
+        out = {}
+        for e in self.isps:
+            data, t_emit, rows = e.queue.pop(t_end)
+            e.last_rows = rows
+            out[e.segment] = (data, t_emit)
+        return out
+
+    def _generate(self, t_end: float) -> dict[str, tuple[bytes, np.ndarray]]:
         pend = [e.pending(t_end) for e in self.isps]
         allt = np.concatenate([t for _, t in pend]) if pend else np.zeros(0)
         out = {}
         if len(allt):
-            R, w, _, a = derivatives(self.motion, allt, self.mount_pos)
+            # each row's own segment, from one evaluation of the body per grid step
+            seg = np.repeat(np.array([e.i for e in self.isps]), [len(t) for _, t in pend])
+            R, w, a = derivatives_on_grid(self.motion, allt, seg, self.mount_pos)
             if self.batched:
                 meas = self._measure(pend, R, w, a)
         o = 0
@@ -350,21 +420,20 @@ class BodySim:
             elif self.batched:
                 tr = (k, t, (meas[0][sl], meas[1][sl], meas[2][sl]))
             else:
-                tr = (k, t, R[sl, e.i], w[sl, e.i], a[sl, e.i])
+                tr = (k, t, R[sl], w[sl], a[sl])
             out[e.segment] = e.bytes_until(t_end, tr)
         return out
 
     def _measure(self, pend, R, w, a):
-        """SensorModel.apply for every ISP's rows at once (the same equations)."""
+        """SensorModel.apply for every ISP's rows at once (the same equations); R, w, a per row (its own
+        segment's truth)."""
         ns = np.array([len(t) for _, t in pend])
         isp = np.repeat(np.arange(len(self.isps)), ns)
-        rows = np.arange(len(isp))
-        seg = self.seg[isp]
         Rm = self.mount[isp]
-        R_ws = R[rows, seg] @ Rm
-        om = np.einsum("nji,nj->ni", Rm, w[rows, seg])
+        R_ws = R @ Rm
+        om = np.einsum("nji,nj->ni", Rm, w)
         Rt = np.swapaxes(R_ws, -1, -2)
-        acc = np.einsum("nij,nj->ni", Rt, a[rows, seg] + np.array([0.0, 0.0, G]))
+        acc = np.einsum("nij,nj->ni", Rt, a + np.array([0.0, 0.0, G]))
         mag = np.einsum("nij,nj->ni", Rt, self.field[isp])
         p = self.isps[0].model.p
         sq = np.sqrt(self.isps[0].model.dt)
