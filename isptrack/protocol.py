@@ -160,11 +160,14 @@ class SampleBatch:
     @staticmethod
     def concat(batches: list["SampleBatch"]) -> "SampleBatch":
         if not batches:
-            return SampleBatch.empty()
+            return _EMPTY
         if len(batches) == 1:
             return batches[0]
         return SampleBatch(*(np.concatenate([getattr(b, f) for b in batches])
                              for f in ("dev", "seq", "t_us", "restart", "acc", "gyr", "mag")))
+
+
+_EMPTY = SampleBatch.empty()     # shared: zero-length arrays nobody can write into
 
 
 @dataclass
@@ -293,7 +296,7 @@ class BinaryDecoder(_Decoder):
         buf += data
         n = len(buf)
         mv = memoryview(buf)
-        out = Decoded(SampleBatch.empty())
+        out = Decoded(_EMPTY)
         batches: list[SampleBatch] = []
         raw: list[tuple] = []
         unpack = _SAMPLE_BODY.unpack_from
@@ -398,7 +401,7 @@ class AsciiDecoder(_Decoder):
         self._buf += data
         lines = self._buf.split(b"\n")
         tail = lines.pop()
-        out = Decoded(SampleBatch.empty())
+        out = Decoded(_EMPTY)
         rows = []
         for line in lines:
             if self._skip:

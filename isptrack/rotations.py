@@ -197,17 +197,23 @@ def triad(g: np.ndarray, h: np.ndarray) -> np.ndarray:
     """
     g = np.asarray(g, dtype=float)
     h = np.asarray(h, dtype=float)
-    up = _unit(g)
-    up = np.where((up * up).sum(-1)[..., None] > 0.5, up, np.array([0.0, 0.0, 1.0]))  # no g yet: level
+    gn2 = (g * g).sum(-1)[..., None]
+    up = g / np.sqrt(np.maximum(gn2, _EPS))
+    if gn2.min() <= _EPS:                                   # no g yet: level
+        up = np.where(gn2 > _EPS, up, np.array([0.0, 0.0, 1.0]))
     east = cross(h, up)
     n2 = (east * east).sum(-1)[..., None]
     bad = n2 <= 1e-18 * np.maximum((h * h).sum(-1)[..., None], _EPS)
-    if np.any(bad):  # field parallel to gravity (or none): heading undetermined, keep any horizontal axis
+    if bad.any():  # field parallel to gravity (or none): heading undetermined, keep any horizontal axis
         alt = cross(np.where(np.abs(up[..., :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0])), up)
         east = np.where(bad, alt, east)
-    east = _unit(east)
-    north = cross(up, east)
-    return np.stack([east, north, up], axis=-2)  # rows: world axes in sensor coordinates
+        n2 = (east * east).sum(-1)[..., None]
+    east = east / np.sqrt(np.maximum(n2, _EPS))
+    out = np.empty(g.shape[:-1] + (3, 3))
+    out[..., 0, :] = east
+    out[..., 2, :] = up
+    out[..., 1, :] = cross(up, east)
+    return out  # rows: world axes in sensor coordinates
 
 
 def wahba(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:

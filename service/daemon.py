@@ -434,13 +434,19 @@ class Daemon:
         self.pub_frame.put(data)
         if self.frames_out is not None:
             self.frames_out.write(data)
+        # per-key messages only where somebody subscribes (zenoh's matching status, 0.5 us a check): the
+        # packing is the cost, and most consumers take whole frames
         if self.pub_joint:
             for j, pub in enumerate(self.pub_joint.values()):
+                if not pub.matching_status.matching:
+                    continue
                 pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "parent": st["parent"][j],
                                   "child": st["child"][j], "angle": fr["angle"][j], "axis": fr["axis"][j],
                                   "valid": fr["joint_valid"][j], "limit": fr["limit"][j]}))
         if self.pub_segment:
             for i, pub in enumerate(self.pub_segment.values()):
+                if not pub.matching_status.matching:
+                    continue
                 pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "q": fr["q"][i],
                                   "p_prox": fr["p_prox"][i], "p_dist": fr["p_dist"][i],
                                   "valid": fr["valid"][i], "flags": fr["flags"][i]}))

@@ -242,6 +242,19 @@ def test_many_consumers_and_a_stalled_one(run):
     assert (h1["overruns"] - h0["overruns"]) <= 0.05 * (h1["ticks"] - h0["ticks"])
 
 
+def test_per_joint_and_per_segment_keys_reach_their_subscribers(run):
+    """Per-key messages are published to whoever subscribes (and skipped while nobody does)."""
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "zclient.py"), run.endpoint, "--seconds", "3",
+                               "--key", key], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+             for key in ("body/s1/joint/knee_r", "body/s1/segment/hand_l")]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready"
+    for p in procs:
+        ticks = json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1])["ticks"]
+        assert len(ticks) > 2 * LOOP_HZ
+        assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
+
+
 def test_zz_sigterm_stops_cleanly_and_liveliness_goes(run):
     run.wait_sim(UNPLUG[1] + UNPLUG[2] + 3.0)
     t = time.monotonic()

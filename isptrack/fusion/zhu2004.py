@@ -335,13 +335,12 @@ class Zhu2004:
 
     def matrix(self, dt_ahead=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""
-        g, h = self.x[:, :3], self.x[:, 3:6]
-        if dt_ahead is not None:
-            w = self.last_gyr - self.bias
-            Phi = rot.rotvec_to_matrix(-w * np.asarray(dt_ahead, dtype=float)[..., None])
-            g = np.einsum("bij,bj->bi", Phi, g)
-            h = np.einsum("bij,bj->bi", Phi, h)
-        return rot.triad(g, h)
+        if dt_ahead is None:
+            return rot.triad(self.x[:, :3], self.x[:, 3:6])
+        w = self.last_gyr - self.bias
+        Phi = rot.rotvec_to_matrix(-w * np.asarray(dt_ahead, dtype=float)[..., None])
+        X = self.x[:, :6].reshape(self.n, 2, 3) @ np.swapaxes(Phi, 1, 2)   # rows: Phi g, Phi h
+        return rot.triad(X[:, 0], X[:, 1])
 
     def quat(self, dt_ahead=None) -> np.ndarray:
         return rot.quat_from_matrix(self.matrix(dt_ahead))
