@@ -53,8 +53,8 @@ class GyroIntegration:
             self.initialised |= new
             self.last_gyr[new] = gyr[new]
         old = m & ~new
-        w = 0.5 * (gyr + self.last_gyr)  # rate over the interval: mean of its two ends
-        Rn = self.R @ rot.rotvec_to_matrix(w * dt[:, None])
+        # each sample is the mean rate over the interval it ends (Zhu2004Params.gyr_prev_weight = 0)
+        Rn = self.R @ rot.rotvec_to_matrix(gyr * dt[:, None])
         self.R = np.where(old[:, None, None], Rn, self.R)
         self.last_gyr = np.where(m[:, None], gyr, self.last_gyr)
 

@@ -59,6 +59,10 @@ class Zhu2004Params:
     rest_bias_std_rps: float = 0.002       # std of the rest measurement of the bias
     bias_rw_rps_rts: float = 2e-4          # gyro bias random walk, rad/s/sqrt(s)
     bias0_rps: float = 0.02                # initial bias uncertainty, rad/s (about 1 deg/s)
+    gyr_prev_weight: float = 0.0           # rate over a sample interval = (1 - c) * this sample + c * the
+                                           # previous: 0 for samples that are the interval's mean rate (as
+                                           # digital gyros deliver them, and the simulator models), 0.5 for
+                                           # instantaneous samples (trapezoid)
 
     @classmethod
     def plain(cls, **kw) -> "Zhu2004Params":
@@ -160,7 +164,8 @@ class Zhu2004:
         m, run = self._start(gyr, acc, mag, mask)
         if not run.any():
             return
-        w = 0.5 * (gyr + self.last_gyr) - self.bias   # rate over the interval: mean of its two ends
+        c = self.p.gyr_prev_weight
+        w = (1.0 - c) * gyr + c * self.last_gyr - self.bias   # rate over the interval
         if m is self._all:
             self.last_gyr[:] = gyr
         else:
@@ -188,7 +193,8 @@ class Zhu2004:
         B = self.n
         on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
         prev = np.concatenate([self.last_gyr[:, None], gyr[:, :-1]], axis=1)
-        w = 0.5 * (gyr + prev) - self.bias[:, None]
+        c = self.p.gyr_prev_weight
+        w = (1.0 - c) * gyr + c * prev - self.bias[:, None]
         # every interval's rotation in one call; padded samples get dt = 0, the identity
         Phis = rot.rotvec_to_matrix(w * (-np.where(on, dt, 0.0))[:, :, None])  # (B, K, 3, 3)
         z_all = np.concatenate([acc, mag], axis=2).reshape(B, K, 2, 3) * on[:, :, None, None]

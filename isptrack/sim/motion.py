@@ -407,3 +407,13 @@ def derivatives_on_grid(motion: Motion, t: np.ndarray, seg: np.ndarray, mount_po
     w = om[i, seg] + f * (om[i + 1, seg] - om[i, seg])
     a = acc[i, seg] + f * (acc[i + 1, seg] - acc[i, seg])
     return Rt, w, a
+
+
+def interval_rates(R_prev: np.ndarray, R: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """The mean angular velocity over each sample interval, in segment axes (N, 3) rad/s: the rotation
+    vector of R_prev^T R (both world_seg, (N, 3, 3)) divided by dt (N,). Integrating it reproduces the
+    orientations exactly: what a gyro that averages over its sample interval (a digital MEMS part's
+    decimation filter, an integrating ADC) delivers."""
+    q = rot.quat_from_matrix(np.swapaxes(R_prev, -1, -2) @ R)
+    axis, theta = rot.axis_angle_from_quat(q)
+    return axis * (theta / np.maximum(dt, 1e-12))[:, None]

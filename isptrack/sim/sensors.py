@@ -15,7 +15,7 @@ import numpy as np
 from isptrack import protocol as wire
 from isptrack import rotations as rot
 from isptrack.body import SEGMENTS
-from isptrack.sim.motion import Motion, derivatives, derivatives_on_grid
+from isptrack.sim.motion import Motion, derivatives, derivatives_on_grid, interval_rates
 
 G = 9.80665
 S = len(SEGMENTS)
@@ -47,6 +47,8 @@ class SensorParams:
     field_ut: float = 50.0
     dip_deg: float = 65.0
     quantise: bool = True                # counts and saturation at PROTOCOL.md's ranges
+    gyr_mean: bool = True                # a gyro sample is the mean rate over its sample interval (digital
+                                         # parts average); False: the instantaneous rate at the sample time
 
     @classmethod
     def ideal(cls, **kw) -> "SensorParams":
@@ -193,6 +195,7 @@ class EmulatedIsp:
         self.last_rows: np.ndarray | None = None   # (n, 10) [t_ns, gyr, acc, mag] of the last emission, SI
         self.last_ends = np.zeros(0, dtype=np.int64)  # byte offset where each frame of the last emission ends
         self.queue = _Queue()      # frames BodySim generated ahead of their emission time
+        self.last_t: float | None = None   # true time of the last sample generated
 
     def sample_time(self, k: np.ndarray) -> np.ndarray:
         """True time (s) of sample k: nominal ticks of the device clock, plus sampling jitter."""
@@ -206,12 +209,26 @@ class EmulatedIsp:
         d = self.dev
         return (d.clock0_us + np.floor(t * (1.0 + d.drift_ppm * 1e-6) * 1e6)).astype(np.int64)
 
-    def truth(self, t: np.ndarray):
-        """True R_world_sensor (n,3,3), gyro truth (n,3), world acceleration (n,3) at the pack."""
-        R, w, _, a = derivatives(self.motion, t, self.mount_pos)
-        R = R[:, self.i] @ self.R_seg_sensor
-        w = np.einsum("ji,nj->ni", self.R_seg_sensor, w[:, self.i])
-        return R, w, a[:, self.i]
+    def prev_times(self, t: np.ndarray, continuing: bool = False) -> np.ndarray:
+        """The instant of the sample before each of ``t`` (a run of consecutive samples): the run's own
+        previous element, and for the first the last sample emitted (``continuing``) or one nominal
+        period earlier."""
+        first = self.last_t if continuing and self.last_t is not None else \
+            t[0] - 1.0 / (self.dev.rate_hz * (1.0 + self.dev.drift_ppm * 1e-6))
+        return np.concatenate([[first], t[:-1]])
+
+    def truth(self, t: np.ndarray, t_prev: np.ndarray | None = None):
+        """True R_world_sensor (n,3,3), gyro truth (n,3) (the mean rate over each sample interval, or the
+        instantaneous rate without ``gyr_mean``), world acceleration (n,3) at the pack; ``t`` a run of
+        consecutive samples whose predecessors are at ``t_prev``."""
+        t = np.asarray(t, dtype=float)
+        mean = self.model.p.gyr_mean and len(t)
+        tt = np.concatenate([t, self.prev_times(t) if t_prev is None else t_prev]) if mean else t
+        R, w, _, a = derivatives(self.motion, tt, self.mount_pos)
+        n = len(t)
+        Rs = R[:n, self.i]
+        ws = interval_rates(R[n:, self.i], Rs, t - tt[n:]) if mean else w[:n, self.i]
+        return Rs @ self.R_seg_sensor, np.einsum("ji,nj->ni", self.R_seg_sensor, ws), a[:n, self.i]
 
     def measure(self, t: np.ndarray):
         """Measured (acc, gyr, mag) in SI at true times t."""
@@ -265,12 +282,13 @@ class EmulatedIsp:
                 acc, gyr, mag = meas
             else:
                 if R is None:
-                    R, w, a = self.truth(t)
+                    R, w, a = self.truth(t, self.prev_times(t, continuing=True))
                 else:
                     R = R @ self.R_seg_sensor
                     w = np.einsum("ji,nj->ni", self.R_seg_sensor, w)
                 acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
             self.last_rows = np.concatenate([np.round(t * 1e9)[:, None], gyr, acc, mag], axis=1)
+            self.last_t = float(t[-1])
             keep = np.ones(len(k), dtype=bool)
             if self.faults.frame_loss:
                 keep = self.rng.random(len(k)) >= self.faults.frame_loss
@@ -407,7 +425,16 @@ class BodySim:
         if len(allt):
             # each row's own segment, from one evaluation of the body per grid step
             seg = np.repeat(np.array([e.i for e in self.isps]), [len(t) for _, t in pend])
-            R, w, a = derivatives_on_grid(self.motion, allt, seg, self.mount_pos)
+            if self.isps[0].model.p.gyr_mean:    # and each sample's predecessor, for the interval's mean rate
+                tp = np.concatenate([e.prev_times(t, continuing=True) for e, (_, t) in zip(self.isps, pend)
+                                     if len(t)])
+                n = len(allt)
+                R2, w, a2 = derivatives_on_grid(self.motion, np.concatenate([allt, tp]), np.concatenate([seg, seg]),
+                                                self.mount_pos)
+                R, a = R2[:n], a2[:n]
+                w = interval_rates(R2[n:], R, allt - tp)
+            else:
+                R, w, a = derivatives_on_grid(self.motion, allt, seg, self.mount_pos)
             if self.batched:
                 meas = self._measure(pend, R, w, a)
         o = 0
