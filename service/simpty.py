@@ -81,7 +81,7 @@ class PtyPort:
 
 def run(directory: str, opts: SimOptions, segments: list[str], rates: dict[str, float], truth: str | None,
         truth_hz: float, duration: float | None, unplug: list[tuple[str, float, float]],
-        period_s: float = 0.002) -> int:
+        period_s: float = 0.004) -> int:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     motion = make_motion(opts.motion, hold_s=opts.hold, heading_deg=opts.heading, seed=opts.seed)
