@@ -73,7 +73,7 @@ def fk_cost():
 
 def main():
     print(__doc__.strip().splitlines()[0])
-    seeds = (1, 2, 3, 4, 5)
+    seeds = tuple(range(1, 11))
     print(f"RMS error of the lower arm's end over {len(seeds)} noise realisations (seeds), mm")
     print(f"{'line':<11} {'method':<15} {'mean RMS':>9} {'worst RMS':>10} {'worst p95':>10} {'worst max':>10}")
     for method in ("zhu2004_robust", "zhu2004_bias", "zhu2004"):
