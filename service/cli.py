@@ -236,6 +236,9 @@ def cmd_record(args) -> int:
     if rc:
         return rc
     extra = f", {raw.samples} raw samples" if raw is not None else ""
+    if raw is not None and raw.n == 0:
+        print(f"isptrack record: no raw samples arrived on body/{args.subject}/raw/* (is [publish] raw = true "
+              "in the daemon's configuration?)", file=sys.stderr)
     print(f"{n['frames']} frames{extra} -> {args.out}")
     return 0
 
