@@ -23,13 +23,16 @@ class ClockParams:
     history: int = 120          # envelope points kept for the line fit (60 s at the default window)
     min_points: int = 3         # below this, drift is taken as 0
     max_drift_ppm: float = 150.0  # fitted drift is clipped to this (PROTOCOL.md: crystals within 100 ppm)
+    converged_s: float = 30.0   # the fit spans this much device time: its drift is trustworthy
 
 
 class ClockAligner:
     """Online device-to-host time mapping of one device. Times in ns (host) and us (device).
 
     Diagnostics: ``offset_ns`` (host minus device time at the newest sample), ``drift_ppm``,
-    ``epochs`` (restarts seen), ``points`` (envelope points in the fit).
+    ``epochs`` (restarts seen), ``points`` (envelope points in the fit), ``span_s`` (device time they
+    cover) and ``converged`` (span of at least ``converged_s``: before that the drift may be far off when
+    delivery is periodic, see docs/daemon.md).
     """
 
     def __init__(self, params: ClockParams = ClockParams()):
@@ -52,6 +55,11 @@ class ClockAligner:
         self.offset_ns = 0.0
         self.drift_ppm = 0.0
         self.points = 0
+        self.span_s = 0.0
+
+    @property
+    def converged(self) -> bool:
+        return self.span_s >= self.p.converged_s
 
     def restart(self):
         """The device restarted: forget the old epoch."""
@@ -148,6 +156,7 @@ class ClockAligner:
         t = np.array(self._pts_t + ([self._win_t] if np.isfinite(self._win_min) else []))
         y = np.array(self._pts_y + ([self._win_min] if np.isfinite(self._win_min) else []))
         self.points = len(t)
+        self.span_s = float(t[-1] - t[0]) * 1e-9 if len(t) else 0.0
         if len(t) == 0:
             return
         if len(self._pts_t) < self.p.min_points:

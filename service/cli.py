@@ -381,8 +381,9 @@ def cmd_health(args) -> int:
         print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7}  ignoring")
         for x in h["isp"]:
             age = "-" if x["last_sample_age_s"] is None else f"{x['last_sample_age_s']:.3f}"
+            unit = "p" if x.get("clock_converged", True) else "?"      # ?: the clock fit is still young
             print(f"{x['segment']:<12} {'yes' if x['valid'] else 'NO':<3} {x['rate_hz']:>7.1f} {x['lost']:>6} "
-                  f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}p {age:>7}  {','.join(x['ignoring'])}")
+                  f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}{unit} {age:>7}  {','.join(x['ignoring'])}")
     return 0 if h["state"] == "running" else 1
 
 

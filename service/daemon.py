@@ -401,6 +401,7 @@ class Daemon:
                 "corrupt": c.crc_errors + c.malformed + c.bad_length,
                 "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
                 "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
+                "clock_converged": d.aligner.converged,
                 "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
                 "ignoring": ignoring, "last_error": p.last_error or None,
                 "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),

@@ -37,3 +37,16 @@ def test_lower_envelope_line():
     a, d, tr = lower_envelope_line(t, y)
     line = a + d * (t - tr)
     assert np.all(line <= y + 1e-12) and np.isclose(d, 0.5)
+
+
+def test_converged_only_after_the_fit_spans_thirty_seconds():
+    a = ClockAligner()
+    rate = 100
+    for k in range(0, 40 * rate, 10):                  # reads of 10 samples, 40 s
+        t_us = (np.arange(k, k + 10) * 10_000).astype(np.int64)
+        a.update(t_us, 5_000_000_000 + (k + 10) * 10_000_000)
+        if k == 20 * rate:
+            assert not a.converged and 15 < a.span_s < 25
+    assert a.converged and a.span_s >= 30
+    a.restart()
+    assert not a.converged

@@ -164,6 +164,8 @@ def test_health_and_status(run):
         assert abs(by[s]["rate_hz"] - r) < 0.1 * r, (s, by[s]["rate_hz"])
         assert by[s]["corrupt"] == 0
         assert abs(by[s]["clock_drift_ppm"]) <= 150
+        if h.uptime_s < 25:
+            assert by[s]["clock_converged"] is False       # the clock fit spans 30 s only after 30 s
     assert h.loop["overruns"] <= h.loop["ticks"] * 0.05
     assert run.status, "no status published"
     st = Status.model_validate(msgpack.unpackb(run.status[-1]))
