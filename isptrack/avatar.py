@@ -36,9 +36,6 @@ BONE_OF: dict[str, str] = {
 FILLER: dict[str, tuple[str, ...]] = {"Chest": ("upper_trunk",), "Neck": ("head",),
                                       "RightShoulder": ("upper_arm_r",), "LeftShoulder": ("upper_arm_l",)}
 
-M = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, 1.0, 0]])
-
-
 def vec_to_unity(v: np.ndarray) -> np.ndarray:
     """(..., 3) our world/segment axes -> Unity axes."""
     return v[..., [0, 2, 1]]

@@ -23,19 +23,6 @@ from isptrack.body import BodyModel, Geometry
 log = logging.getLogger("isptrack.bridge")
 
 
-def parse_target(s: str, default_port: int) -> tuple[str, int]:
-    host, _, port = s.rpartition(":")
-    if not host:
-        host, port = s, str(default_port)
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"--target {s!r}: the port must be a number (HOST:PORT)") from None
-    if not 0 < p < 65536:
-        raise ValueError(f"--target {s!r}: port out of range")
-    return host.strip("[]"), p
-
-
 class _Osc:
     """python-osc's builders, imported on first use (an optional extra)."""
 
@@ -160,13 +147,11 @@ class Bridge:
 def run(args) -> int:
     import sys
 
-    import zenoh
-
-    from service.zsession import config_from_args
+    from service.zsession import open_when_available, parse_hostport
     try:
-        target = parse_target(args.target, 39539 if args.kind == "vmc" else 9000)
+        target = parse_hostport(args.target, 39539 if args.kind == "vmc" else 9000)
     except ValueError as e:
-        print(f"isptrack bridge: {e}", file=sys.stderr)
+        print(f"isptrack bridge: --target {e}", file=sys.stderr)
         return 2
     try:
         enc = VmcEncoder(args.height) if args.kind == "vmc" else OscEncoder()
@@ -176,29 +161,16 @@ def run(args) -> int:
     br = Bridge(enc, target, args.rate)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    t_end = time.monotonic() + args.duration if args.duration else None
-
-    def left() -> float:
-        return 1.0 if t_end is None else max(0.0, min(1.0, t_end - time.monotonic()))
-    warned = False
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    while not stop.is_set() and left() > 0:
-        try:
-            s = zenoh.open(config_from_args(args))
-        except zenoh.ZError as e:      # nothing to connect to yet: wait for the daemon, as it restarts
-            if not warned:
-                print(f"isptrack bridge: zenoh: {e}; retrying every second", file=sys.stderr, flush=True)
-                warned = True
-            stop.wait(left())
-            continue
+    deadline = time.monotonic() + args.duration if args.duration else None
+    s = open_when_available(args, stop, "bridge", deadline)
+    if s is not None:
         with s:
             sub = s.declare_subscriber(f"body/{args.subject}/frame", br.on_frame)
             print(f"bridging body/{args.subject}/frame -> {args.kind} udp {target[0]}:{target[1]} at "
                   f"{args.rate:g} Hz", flush=True)
-            while not stop.wait(left()) and left() > 0:
-                pass
+            stop.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
             sub.undeclare()
-        break
     print(f"{br.received} frames received, {br.sent} bundles sent, {br.errors} send errors, {br.bad} bad frames",
           flush=True)
     return 0

@@ -188,7 +188,6 @@ def cmd_plot(args) -> int:
 
 
 def cmd_record(args) -> int:
-    import zenoh
 
     from isptrack import messages
 
@@ -198,13 +197,11 @@ def cmd_record(args) -> int:
     f = open(args.out, "ab")
     raw = _RawWriter(f) if args.raw else None
     if raw is not None:
-        try:       # the header: the configuration and calibrations in effect, the daemon's clock
-            with _session(args) as s:
-                replies = [r.ok for r in s.get(f"body/{args.subject}/record?action=header", timeout=args.timeout)
-                           if r.ok is not None]
-        except zenoh.ZError as e:
-            print(f"isptrack record: zenoh: {e}", file=sys.stderr)
+        # the header: the configuration and calibrations in effect, the daemon's clock
+        got = _query(args, f"body/{args.subject}/record?action=header", "record")
+        if got is None:
             return 69
+        replies = [r.ok for r in got if r.ok is not None]
         if not replies:
             print(f"isptrack record: no daemon answered body/{args.subject}/record (is it running? does "
                   "its access control let you record?)", file=sys.stderr)
@@ -245,13 +242,8 @@ def cmd_record(args) -> int:
 
 def cmd_recording(args) -> int:
     """Start, stop or inquire the daemon's own raw recording (on its disk)."""
-    import zenoh
-
-    try:
-        with _session(args) as s:
-            replies = list(s.get(f"body/{args.subject}/record?action={args.action}", timeout=args.timeout))
-    except zenoh.ZError as e:
-        print(f"isptrack recording: zenoh: {e}", file=sys.stderr)
+    replies = _query(args, f"body/{args.subject}/record?action={args.action}", "recording")
+    if replies is None:
         return 69
     for r in replies:
         if r.ok is not None:
@@ -296,6 +288,18 @@ def _session(args):
 
     from service.zsession import config_from_args
     return zenoh.open(config_from_args(args))
+
+
+def _query(args, selector: str, name: str) -> list | None:
+    """The replies to one zenoh get (``args.timeout``), or None after printing why zenoh failed."""
+    import zenoh
+
+    try:
+        with _session(args) as s:
+            return list(s.get(selector, timeout=args.timeout))
+    except zenoh.ZError as e:
+        print(f"isptrack {name}: zenoh: {e}", file=sys.stderr)
+        return None
 
 
 def _decode_payload(sample) -> object:
@@ -357,13 +361,8 @@ def _subscribe_until(args, keyexpr: str | list[str], callback, done: threading.E
 
 
 def cmd_health(args) -> int:
-    import zenoh
-
-    try:
-        with _session(args) as s:
-            replies = list(s.get(f"body/{args.subject}/health", timeout=args.timeout))
-    except zenoh.ZError as e:
-        print(f"isptrack health: zenoh: {e}", file=sys.stderr)
+    replies = _query(args, f"body/{args.subject}/health", "health")
+    if replies is None:
         return 69
     ok = [r.ok for r in replies if r.ok is not None]
     if not ok:

@@ -30,6 +30,7 @@ class Recorder:
         self.records = 0
         self.files: list[str] = []
         self._lock = threading.Lock()     # written by the I/O thread, stopped from a zenoh query
+        self.closed = False
 
     def _open(self):
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -51,31 +52,26 @@ class Recorder:
 
     def write(self, rec: dict) -> None:
         with self._lock:
-            self._write_locked(rec)
-
-    def _write_locked(self, rec: dict) -> None:
-        if self.closed:
-            return
-        try:
-            now = time.monotonic()
-            if self.f is None:
-                self._open()
-            elif self._bytes >= self.max_bytes or now - self._opened >= self.max_s:
-                self.f.close()
-                self.part += 1
-                self._bytes = 0
-                self._open()
-            self._write(rec)
-            self.records += 1
-            if now - self._flushed >= 1.0:
-                self.f.flush()
-                self._flushed = now
-        except OSError as e:   # a full disk must not stop the daemon
-            self.errors += 1
-            if self.errors == 1:
-                log.error("recording failed: %s", e)
-
-    closed = False
+            if self.closed:
+                return
+            try:
+                now = time.monotonic()
+                if self.f is None:
+                    self._open()
+                elif self._bytes >= self.max_bytes or now - self._opened >= self.max_s:
+                    self.f.close()
+                    self.part += 1
+                    self._bytes = 0
+                    self._open()
+                self._write(rec)
+                self.records += 1
+                if now - self._flushed >= 1.0:
+                    self.f.flush()
+                    self._flushed = now
+            except OSError as e:   # a full disk must not stop the daemon
+                self.errors += 1
+                if self.errors == 1:
+                    log.error("recording failed: %s", e)
 
     def open(self) -> None:
         """Open the first file now (else at the first sample); OSError if the directory is not writable."""

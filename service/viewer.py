@@ -52,12 +52,20 @@ class Hub:
         self.version += 1
         self.cond.notify_all()
 
-    def on_frame(self, sample) -> None:
+    @staticmethod
+    def _decode(sample) -> tuple[str, dict] | None:
+        """(subject, message) of a msgpack message naming its subject; None for anything else."""
         try:
-            fr = messages.unpack(sample.payload.to_bytes())
-            name = str(fr["subject"])
+            m = messages.unpack(sample.payload.to_bytes())
+            return str(m["subject"]), m
         except Exception:
+            return None
+
+    def on_frame(self, sample) -> None:
+        got = self._decode(sample)
+        if got is None:
             return
+        name, fr = got
         now = time.time_ns()
         with self.cond:
             s = self._sub(name)
@@ -70,13 +78,11 @@ class Hub:
             self._bump()
 
     def on_status(self, sample) -> None:
-        try:
-            st = messages.unpack(sample.payload.to_bytes())
-            name = str(st["subject"])
-        except Exception:
+        got = self._decode(sample)
+        if got is None:
             return
         with self.cond:
-            self._sub(name)["status"] = st
+            self._sub(got[0])["status"] = got[1]
             self._bump()
 
     def on_alive(self, sample) -> None:
@@ -196,9 +202,7 @@ def _poll_health(session, hub: Hub, stop: threading.Event, every_s: float = 2.0)
 
 
 def run(args) -> int:
-    import zenoh
-
-    from service.zsession import config_from_args
+    from service.zsession import open_when_available, parse_hostport
     # --listen HOST:PORT is the page's address; --listen PROTO/ADDR (tcp/..., a zenoh endpoint) is zenoh's
     listen = args.listen or []
     http = [x for x in listen if "/" not in x]
@@ -206,15 +210,11 @@ def run(args) -> int:
     if len(http) > 1:
         print(f"isptrack view: one web address, not {http}", file=sys.stderr)
         return 2
-    addr = http[0] if http else "127.0.0.1:8080"
-    host, _, port = addr.rpartition(":")
     try:
-        port_n = int(port)
-    except ValueError:
-        print(f"isptrack view: --listen {addr!r}: expected HOST:PORT (or a zenoh endpoint tcp/HOST:PORT)",
-              file=sys.stderr)
+        host, port = parse_hostport(http[0] if http else "127.0.0.1:8080", 8080)
+    except ValueError as e:
+        print(f"isptrack view: --listen {e} (or a zenoh endpoint tcp/HOST:PORT)", file=sys.stderr)
         return 2
-    host = host.strip("[]")
     try:
         import websockets  # noqa: F401
     except ImportError:
@@ -225,23 +225,15 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        server = make_server(hub, host or "127.0.0.1", port_n, args.max_hz)
+        server = make_server(hub, host, port, args.max_hz)
     except OSError as e:
-        print(f"isptrack view: cannot listen on {addr}: {e}", file=sys.stderr)
+        print(f"isptrack view: cannot listen on {host}:{port}: {e}", file=sys.stderr)
         return 71
     threading.Thread(target=server.serve_forever, name="view-http", daemon=True).start()
-    print(f"isptrack view: open http://{host or '127.0.0.1'}:{port_n}/ in a browser", flush=True)
-    warned = False
+    print(f"isptrack view: open http://{host}:{port}/ in a browser", flush=True)
     try:
-        while not stop.is_set():
-            try:
-                s = zenoh.open(config_from_args(args))
-            except zenoh.ZError as e:   # the daemon is not up yet: the page shows "no subject" meanwhile
-                if not warned:
-                    print(f"isptrack view: zenoh: {e}; retrying every second", file=sys.stderr, flush=True)
-                    warned = True
-                stop.wait(1.0)
-                continue
+        s = open_when_available(args, stop, "view")    # meanwhile the page shows "no subject"
+        if s is not None:
             with s:
                 subs = [s.declare_subscriber("body/*/frame", hub.on_frame),
                         s.declare_subscriber("body/*/status", hub.on_status),

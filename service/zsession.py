@@ -44,3 +44,35 @@ def config_from_args(args) -> zenoh.Config:
     connect = args.connect if args.connect is not None else (
         args._default_connect if args.mode != "router" and not args.zenoh_config else None)
     return make_config(args.mode, args.listen, connect, args.zenoh_config)
+
+
+def parse_hostport(s: str, default_port: int) -> tuple[str, int]:
+    """``HOST[:PORT]`` (IPv6 in brackets) -> (host, port); ValueError naming the bad part."""
+    host, sep, port = s.rpartition(":")
+    if not sep or "]" in port:
+        host, port = s, str(default_port)
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"{s!r}: the port must be a number (HOST:PORT)") from None
+    if not 0 < p < 65536:
+        raise ValueError(f"{s!r}: port out of range")
+    return (host.strip("[]") or "127.0.0.1"), p
+
+
+def open_when_available(args, stop, name: str, deadline: float | None = None) -> zenoh.Session | None:
+    """A session from the tool's options, retried every second while nothing answers (a long-running
+    consumer started before the daemon, or while it restarts). None when ``stop`` (a threading.Event) is
+    set or the monotonic ``deadline`` passes first. Once open, zenoh reconnects by itself."""
+    import sys
+    import time
+    warned = False
+    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+        try:
+            return zenoh.open(config_from_args(args))
+        except zenoh.ZError as e:
+            if not warned:
+                print(f"isptrack {name}: zenoh: {e}; retrying every second", file=sys.stderr, flush=True)
+                warned = True
+            stop.wait(1.0 if deadline is None else max(0.0, min(1.0, deadline - time.monotonic())))
+    return None

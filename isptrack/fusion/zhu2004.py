@@ -164,8 +164,8 @@ class Zhu2004:
         m, run = self._start(gyr, acc, mag, mask)
         if not run.any():
             return
-        c = self.p.gyr_prev_weight
-        w = (1.0 - c) * gyr + c * self.last_gyr - self.bias   # rate over the interval
+        c = self.p.gyr_prev_weight                            # rate over the interval
+        w = gyr - self.bias if c == 0 else (1.0 - c) * gyr + c * self.last_gyr - self.bias
         if m is self._all:
             self.last_gyr[:] = gyr
         else:
@@ -192,9 +192,12 @@ class Zhu2004:
         _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
         B = self.n
         on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
-        prev = np.concatenate([self.last_gyr[:, None], gyr[:, :-1]], axis=1)
         c = self.p.gyr_prev_weight
-        w = (1.0 - c) * gyr + c * prev - self.bias[:, None]
+        if c == 0:
+            w = gyr - self.bias[:, None]
+        else:
+            prev = np.concatenate([self.last_gyr[:, None], gyr[:, :-1]], axis=1)
+            w = (1.0 - c) * gyr + c * prev - self.bias[:, None]
         # every interval's rotation in one call; padded samples get dt = 0, the identity
         Phis = rot.rotvec_to_matrix(w * (-np.where(on, dt, 0.0))[:, :, None])  # (B, K, 3, 3)
         z_all = np.concatenate([acc, mag], axis=2).reshape(B, K, 2, 3) * on[:, :, None, None]

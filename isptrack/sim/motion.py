@@ -367,14 +367,19 @@ def derivatives(motion: Motion, t: np.ndarray, mount_pos: np.ndarray):
     pm = P + np.einsum("nkaij,aj->nkai", R, mount_pos)
     Rdot = np.einsum("k,nkaij->naij", _D1, R)
     R0 = R[:, _NS // 2]
-    W = np.swapaxes(R0, -1, -2) @ Rdot
-    omega = 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
-                            W[..., 1, 0] - W[..., 0, 1]], axis=-1)
+    omega = _vee(np.swapaxes(R0, -1, -2) @ Rdot)
     acc = np.einsum("k,nkai->nai", _D2, pm)
     return R0, omega, pm[:, _NS // 2], acc
 
 
-def derivatives_on_grid(motion: Motion, t: np.ndarray, seg: np.ndarray, mount_pos: np.ndarray, h: float = _H):
+def _vee(W: np.ndarray) -> np.ndarray:
+    """The vector of the antisymmetric part of (..., 3, 3) matrices: R^T dR/dt -> omega."""
+    return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]],
+                          axis=-1)
+
+
+def derivatives_on_grid(motion: Motion, t: np.ndarray, seg: np.ndarray, mount_pos: np.ndarray, h: float = _H,
+                        t_prev: np.ndarray | None = None):
     """What :func:`derivatives` gives, for many sensors at once, each row its own segment: rows at times
     t (N,) on segments ``seg`` (N,). The body is evaluated once on a uniform grid of step ``h`` covering
     the times (central differences on the grid itself), then each row is interpolated: angular velocity
@@ -382,31 +387,44 @@ def derivatives_on_grid(motion: Motion, t: np.ndarray, seg: np.ndarray, mount_po
     For N rows spread over many segments this costs one body per grid step instead of three bodies per
     row; the interpolation error (h^2/8 times the second derivative) is far below any sensor's noise.
 
-    Returns R_world_seg (N,3,3), omega_seg (N,3) rad/s in segment axes, a_mount (N,3) world, m/s^2.
+    Returns R_world_seg (N,3,3), omega_seg (N,3) rad/s in segment axes, a_mount (N,3) world, m/s^2. With
+    ``t_prev`` (N,), each row's previous sample instant, omega is instead the mean rate over
+    [t_prev, t] (:func:`interval_rates`).
     """
     t = np.asarray(t, dtype=float)
-    k0 = int(np.floor(t.min() / h)) - 1
+    lo = t.min() if t_prev is None else min(t.min(), np.min(t_prev))
+    k0 = int(np.floor(lo / h)) - 1
     k1 = int(np.floor(t.max() / h)) + 2
     tg = np.arange(k0, k1 + 1) * h                          # G points: the interior ones get derivatives
     R, P = motion.frames(tg)                                # (G, S, 3, 3), (G, S, 3)
-    pm = P + (R @ mount_pos[None, :, :, None])[..., 0]
     R0 = R[1:-1]
-    W = np.swapaxes(R0, -1, -2) @ ((R[2:] - R[:-2]) / (2 * h))
-    om = 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
-                         W[..., 1, 0] - W[..., 0, 1]], axis=-1)       # (G-2, S, 3)
+
+    def at(tt):                                             # grid index and fraction of each time
+        u = tt / h - (k0 + 1)
+        i = np.minimum(np.floor(u).astype(np.int64), len(tg) - 4)
+        return i, (u - i)[:, None]
+
+    def orientation(i, f):
+        Ra = R0[i, seg]
+        theta, _ = rotvec_between(Ra, R0[i + 1, seg])       # the grid step's rotation, a few mrad
+        return Ra @ rot.rotvec_to_matrix(f * theta)
+
+    i, f = at(t)
+    Rt = orientation(i, f)
+    pm = P + (R @ mount_pos[None, :, :, None])[..., 0]
     acc = (pm[2:] - 2 * pm[1:-1] + pm[:-2]) / (h * h)
-    u = t / h - (k0 + 1)
-    i = np.minimum(np.floor(u).astype(np.int64), len(tg) - 4)
-    f = (u - i)[:, None]
-    Ra, Rb = R0[i, seg], R0[i + 1, seg]
-    D = np.swapaxes(Ra, -1, -2) @ Rb                        # the grid step's rotation, a few mrad
-    theta = 0.5 * np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], -1)
-    s = np.sqrt((theta * theta).sum(-1))
-    theta *= (np.arcsin(np.minimum(s, 1.0)) / np.maximum(s, 1e-300))[:, None]   # sin -> angle
-    Rt = Ra @ rot.rotvec_to_matrix(f * theta)
-    w = om[i, seg] + f * (om[i + 1, seg] - om[i, seg])
     a = acc[i, seg] + f * (acc[i + 1, seg] - acc[i, seg])
+    if t_prev is not None:
+        return Rt, interval_rates(orientation(*at(np.asarray(t_prev, dtype=float))), Rt, t - t_prev), a
+    om = _vee(np.swapaxes(R0, -1, -2) @ ((R[2:] - R[:-2]) / (2 * h)))   # (G-2, S, 3)
+    w = om[i, seg] + f * (om[i + 1, seg] - om[i, seg])
     return Rt, w, a
+
+
+def rotvec_between(Ra: np.ndarray, Rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation vector (N, 3) and angle (N,) of Ra^T Rb, in Ra's axes."""
+    axis, theta = rot.axis_angle_from_matrix(np.swapaxes(Ra, -1, -2) @ Rb)
+    return axis * theta[:, None], theta
 
 
 def interval_rates(R_prev: np.ndarray, R: np.ndarray, dt: np.ndarray) -> np.ndarray:
@@ -414,6 +432,5 @@ def interval_rates(R_prev: np.ndarray, R: np.ndarray, dt: np.ndarray) -> np.ndar
     vector of R_prev^T R (both world_seg, (N, 3, 3)) divided by dt (N,). Integrating it reproduces the
     orientations exactly: what a gyro that averages over its sample interval (a digital MEMS part's
     decimation filter, an integrating ADC) delivers."""
-    q = rot.quat_from_matrix(np.swapaxes(R_prev, -1, -2) @ R)
-    axis, theta = rot.axis_angle_from_quat(q)
-    return axis * (theta / np.maximum(dt, 1e-12))[:, None]
+    rv, _ = rotvec_between(R_prev, R)
+    return rv / np.maximum(dt, 1e-12)[:, None]

@@ -360,13 +360,13 @@ class _Queue:
         due = self.t <= t_end
         if not due.any():
             return b"", np.zeros(0), rows
-        starts = np.concatenate([[0], self.ends[:-1]])
-        n = int(np.argmin(due)) if not due.all() else len(due)
-        if due[:n].all() and not due[n:].any():                    # the usual case: a prefix is due
+        n = len(due) if due.all() else int(np.argmin(due))        # the due frames in front
+        if not due[n:].any():                                      # the usual case: only those
             cut = int(self.ends[n - 1])
             data, self.data = self.data[:cut], self.data[cut:]
             t, self.t, self.ends = self.t[:n], self.t[n:], self.ends[n:] - cut
             return data, t, rows
+        starts = np.concatenate([[0], self.ends[:-1]])
         idx = np.flatnonzero(due)                                  # an INFO frame not yet due in front
         data = b"".join(self.data[starts[i]:self.ends[i]] for i in idx)
         rest = np.flatnonzero(~due)
@@ -425,16 +425,9 @@ class BodySim:
         if len(allt):
             # each row's own segment, from one evaluation of the body per grid step
             seg = np.repeat(np.array([e.i for e in self.isps]), [len(t) for _, t in pend])
-            if self.isps[0].model.p.gyr_mean:    # and each sample's predecessor, for the interval's mean rate
-                tp = np.concatenate([e.prev_times(t, continuing=True) for e, (_, t) in zip(self.isps, pend)
-                                     if len(t)])
-                n = len(allt)
-                R2, w, a2 = derivatives_on_grid(self.motion, np.concatenate([allt, tp]), np.concatenate([seg, seg]),
-                                                self.mount_pos)
-                R, a = R2[:n], a2[:n]
-                w = interval_rates(R2[n:], R, allt - tp)
-            else:
-                R, w, a = derivatives_on_grid(self.motion, allt, seg, self.mount_pos)
+            tp = (np.concatenate([e.prev_times(t, continuing=True) for e, (_, t) in zip(self.isps, pend) if len(t)])
+                  if self.isps[0].model.p.gyr_mean else None)  # each sample's predecessor: the interval's mean rate
+            R, w, a = derivatives_on_grid(self.motion, allt, seg, self.mount_pos, t_prev=tp)
             if self.batched:
                 meas = self._measure(pend, R, w, a)
         o = 0
