@@ -101,15 +101,15 @@ def main(argv=None):
             worst = f"{ratio[dist].max():.2f}" if dist.any() else ""
         table[m] = {"total": float(e[:, 0].mean()), "heading": float(e[:, 1].mean()),
                     "inclination": float(e[:, 2].mean()), "per_trial": e.tolist()}
-        print(f"{m:<24}{e[:, 0].mean():10.2f}{e[:, 1].mean():10.2f}{e[:, 2].mean():13.2f}{worst:>17}"
+        print(f"{m:<24}{e[:, 0].mean():10.3f}{e[:, 1].mean():10.3f}{e[:, 2].mean():13.3f}{worst:>17}"
               f"{secs[m]:8.1f}")
     if "vqf" in table and fusion.DEFAULT in table:
         d, v = table[fusion.DEFAULT], table["vqf"]
         w = max(float(x) for x in [0.0] + [a[0] / b[0] for a, b, t in zip(d["per_trial"], v["per_trial"], trials)
                                           if "_disturbed_" in t[0]])
-        print(f"default ({fusion.DEFAULT}) against VQF in this run: total {d['total']:.2f} vs {v['total']:.2f} "
-              f"({'PASS' if d['total'] < v['total'] else 'FAIL'}), inclination {d['inclination']:.2f} vs "
-              f"{v['inclination']:.2f} ({'PASS' if d['inclination'] <= v['inclination'] else 'FAIL'}), worst "
+        print(f"default ({fusion.DEFAULT}) against VQF in this run: total {d['total']:.3f} vs {v['total']:.3f} "
+              f"({'PASS' if d['total'] < v['total'] else 'FAIL'}), inclination {d['inclination']:.3f} vs "
+              f"{v['inclination']:.3f} ({'PASS' if d['inclination'] <= v['inclination'] else 'FAIL'}), worst "
               f"disturbed trial {w:.2f}x VQF ({'PASS' if w <= 1.2 else 'FAIL'})")
     print("published: VQF 2.44 / 2.29 / 0.72 deg; Madgwick (beta 0.12) 5.38 / 4.42 / 2.70 deg")
     if a.json:

@@ -109,3 +109,76 @@ def test_every_method_runs_in_the_tracker(method):
     res = tr.tick(int(2.5e7))
     assert res.valid.all() and np.allclose(np.linalg.norm(res.pose.quat, axis=1), 1.0)
     assert np.allclose(res.pose.joint_angle, 0.0, atol=1e-6)     # both packs agree: no joint rotation
+
+
+def _swung_on_an_arm(r_s, rate=286.0, dur=40.0):
+    """A sensor held still for 2 s, then swung up to +-60 deg at 1 Hz about the world's x axis (its own x
+    axis), sitting at r_s (m, sensor axes) from that axis: gyro (interval means), accelerometer (gravity
+    plus the lever's centripetal and tangential acceleration), magnetometer, and the true quaternions."""
+    t = np.arange(int(dur * rate)) / rate
+    ramp = np.clip((t - 2.0) / 3.0, 0.0, 1.0)
+    th = np.radians(60.0) * ramp * ramp * np.sin(2 * np.pi * t)
+    gyr = np.zeros((len(t), 3))
+    gyr[1:, 0] = np.diff(th) * rate
+    w = np.zeros((len(t), 3))
+    w[:, 0] = np.gradient(th, 1 / rate)
+    w_dot = np.gradient(w, 1 / rate, axis=0)
+    r = np.broadcast_to(r_s, w.shape)
+    R_ws = rot.rot_axis_angle(np.array([1.0, 0.0, 0.0]), th)
+    up = np.einsum("nji,j->ni", R_ws, np.array([0.0, 0.0, 9.80665]))
+    acc = up + rot.cross(w, rot.cross(w, r)) + rot.cross(w_dot, r)
+    mag = np.einsum("nji,j->ni", R_ws, np.array([0.0, 20.0, -40.0]))
+    return t, gyr, acc, mag, rot.quat_from_matrix(R_ws)
+
+
+def test_robust_learns_the_lever_arm_and_keeps_inclination_on_a_swinging_arm():
+    r_s = np.array([0.0, 0.13, 0.05])
+    t, gyr, acc, mag, qt = _swung_on_an_arm(r_s)
+    late = t > 20
+    rms = lambda e: np.sqrt(np.mean(e[late] ** 2))  # noqa: E731
+    # a light ridge and a long memory: the fit itself recovers r (its y and z; x lies on the swing's axis)
+    P = fusion.RobustParams(lever_ridge_s4=30.0, lever_tau_s=5.0)
+    f = fusion.make_filter("zhu2004_robust", 1, P, rate_hz=286.0)
+    for k in range(len(t)):
+        f.update(gyr[k:k + 1], acc[k:k + 1], mag[k:k + 1], np.array([1 / 286.0]))
+    np.testing.assert_allclose(f.lever[0, 1:], r_s[1:], atol=0.01)
+    assert abs(f.lever[0, 0]) < 0.01
+    # the default (heavily regularised, short memory) keeps inclination within a fifth of a degree
+    _, inc = errors(fusion.estimate(gyr, acc, mag, 286.0, "zhu2004_robust"), qt)
+    assert rms(inc) < 0.2
+
+
+def test_robust_masked_segments_keep_their_own_state():
+    t, gyr, acc, mag, qt = record("random", SensorParams(), dur=8)
+    qb = fusion.estimate(gyr, acc, mag, 100.0, "zhu2004_robust")
+    f = fusion.make_filter("zhu2004_robust", 2)
+    for k in range(len(t)):
+        f.update(np.repeat(gyr[k:k + 1], 2, 0), np.repeat(acc[k:k + 1], 2, 0), np.repeat(mag[k:k + 1], 2, 0),
+                 np.full(2, 0.01), mask=np.array([True, k % 2 == 0]))
+    np.testing.assert_allclose(f.quat()[0], qb[-1], atol=1e-9)
+    assert not np.allclose(f.quat()[1], qb[-1], atol=1e-6)
+
+
+def test_robust_batched_steps_of_varying_size_agree_with_sample_steps():
+    # the daemon's ticks hand each segment 1..K samples at once, over intervals that vary: the low-pass and
+    # the lever fit must mean the same thing whatever the step
+    t, gyr, acc, mag, qt = record("walk", SensorParams(), dur=12)
+    one = fusion.make_filter("zhu2004_robust", 1)
+    many = fusion.make_filter("zhu2004_robust", 1)
+    rng = np.random.default_rng(3)
+    sizes = []
+    k = 0
+    while k < len(t):
+        n = min(int(rng.integers(1, 6)), len(t) - k)
+        sizes.append(n)
+        for j in range(k, k + n):
+            one.update(gyr[j:j + 1], acc[j:j + 1], mag[j:j + 1], np.array([0.01]))
+        many.update_many(gyr[None, k:k + n], acc[None, k:k + n], mag[None, k:k + n], np.full((1, n), 0.01),
+                         np.array([n]))
+        k += n
+        if k > 300:            # after the first 3 s: the gravity estimate stays on the low-pass, both ways
+            assert np.linalg.norm(many.acc_lpf[0] - many.x[0, :3]) < 0.2
+    tot, _ = errors(many.quat(), one.quat())
+    assert tot[0] < 0.3
+    _, inc = errors(many.quat(), qt[-1:])
+    assert inc[0] < 1.0

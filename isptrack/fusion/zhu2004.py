@@ -47,10 +47,17 @@ class Zhu2004Params:
     mag_dip_reject_gain: float = 1.0       # std added per degree of dip departure at 100 Hz (adaptive)
     fading_max: float = 1.2                # cap of the fading factor lambda
     field_learn_s: float = 10.0            # time constant of the learned field norm and dip
-    flag_ratio: float = 4.0                # a measurement is flagged when its std grew by this factor
+    flag_ratio: float = 4.0                # a measurement is flagged when its std grew by this factor ...
+    acc_flag_mps2: float = 1.0             # ... and, for the accelerometer, its sample is this far from g
     estimate_bias: bool = False            # gyro bias as three more states (see Zhu2004Bias)
     acc_lpf_s: float = 0.0                 # >0: measure gravity by the accelerometer low-passed in the
-                                           # gyro-stabilised frame with this time constant (s)
+                                           # gyro-stabilised frame: second-order Butterworth, cutoff
+                                           # sqrt(2) / (2 pi acc_lpf_s) Hz as VQF's tauAcc (s)
+    lever_tau_s: float = 0.0               # >0: learn the lever arm from a centre of rotation to the sensor
+                                           # (m) with this memory (s) and remove its centripetal and
+                                           # tangential accelerations before the low-pass
+    lever_ridge_s4: float = 1e4            # regularisation of that fit, in units of |omega|^4 (rad^4/s^4):
+                                           # slow rotation teaches it nothing
     mag_heading_only: bool = False         # the magnetometer corrects heading only, never inclination
     rest_bias: bool = False                # at rest, the mean gyro measures the bias
     rest_gyr_rps: float = 0.035            # rest: gyro within this of its 0.5 s mean (2 deg/s) ...
@@ -103,6 +110,7 @@ class Zhu2004:
             self._F[:, 6:, 6:] = np.eye(3)
         self._d6 = np.arange(6)
         self._d3 = np.arange(6, 9)
+        self._i3 = np.arange(3)
         self._noflags = np.zeros(n, dtype=np.uint8)
         self._ones = np.ones(n)
         self._eye6 = np.eye(6)
@@ -111,6 +119,14 @@ class Zhu2004:
         self._acc_m2 = params.acc_motion_std_mps2**2
         self._mag_w2 = params.mag_noise_ut_rthz**2
         self.acc_lpf = np.zeros((n, 3))     # accelerometer low-passed in the gyro-stabilised frame
+        self.acc_lpf_rate = np.zeros((n, 3))   # and its rate of change, m/s^3 (the low-pass's second state)
+        self.lever = np.zeros((n, 3))       # lever arm from the centre of rotation, m (sensor axes)
+        self._lever_A = np.repeat(np.eye(3)[None], n, axis=0) * params.lever_ridge_s4   # normal equations
+        self._lever_b = np.zeros((n, 3))
+        self._ridge = np.eye(3) * params.lever_ridge_s4
+        self._eye3 = np.eye(3)
+        wc = np.sqrt(2.0) / params.acc_lpf_s if params.acc_lpf_s > 0 else 0.0
+        self._lpf_k = (wc * wc, np.sqrt(2.0) * wc)   # y'' = wc^2 (x - y) - sqrt(2) wc y'
         self.rest_gyr = np.zeros((n, 3))    # 0.5 s means for rest detection
         self.rest_acc = np.zeros((n, 3))
         self.rest_time = np.zeros(n)        # how long the segment has been at rest, s
@@ -137,6 +153,10 @@ class Zhu2004:
         if self.ns == 9:
             self.P[m, 6:, 6:] = np.eye(3) * self.p.bias0_rps**2
         self.acc_lpf[m] = acc[m]
+        self.acc_lpf_rate[m] = 0.0
+        self.lever[m] = 0.0
+        self._lever_A[m] = self._ridge
+        self._lever_b[m] = 0.0
         self.rest_acc[m] = acc[m]
         self.rest_gyr[m] = 0.0
         self.rest_time[m] = 0.0
@@ -145,6 +165,20 @@ class Zhu2004:
         self.field_norm[m] = h
         self.field_dip[m] = np.degrees(np.arcsin(np.clip(-(acc[m] * mag[m]).sum(-1) / (g * h), -1, 1)))
         self.initialised |= m
+
+    @staticmethod
+    def _keep(full, run, new, old):
+        """``new`` where the segment ran this step, ``old`` elsewhere (rows of (B, ...) arrays)."""
+        if full:
+            return new
+        return np.where(run.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+    def _lever_matrix(self, w, w_dot):
+        """M (B, 3, 3) with M r = w x (w x r) + w_dot x r: the acceleration of a sensor at r from a centre of
+        rotation, from the rate w (B, 3) rad/s and its derivative w_dot (B, 3) rad/s^2."""
+        M = w[:, :, None] * w[:, None, :] + rot.skew(w_dot)
+        M[:, self._i3, self._i3] -= (w * w).sum(-1)[:, None]
+        return M
 
     def _start(self, gyr, acc, mag, mask):
         m = self._all if mask is None else np.asarray(mask, dtype=bool)
@@ -166,15 +200,16 @@ class Zhu2004:
             return
         c = self.p.gyr_prev_weight                            # rate over the interval
         w = gyr - self.bias if c == 0 else (1.0 - c) * gyr + c * self.last_gyr - self.bias
+        dt = np.asarray(dt, dtype=float)
+        if dt.shape != (self.n,):
+            dt = np.full(self.n, dt)
+        M = self._lever_matrix(w, (gyr - self.last_gyr) / dt[:, None]) if self.p.lever_tau_s > 0 else None
         if m is self._all:
             self.last_gyr[:] = gyr
         else:
             self.last_gyr[m] = gyr[m]
-        dt = np.asarray(dt, dtype=float)
-        if dt.shape != (self.n,):
-            dt = np.full(self.n, dt)
         Phi = rot.rotvec_to_matrix(w * (-dt)[:, None])
-        self._step(Phi, dt, acc, mag, run, self._ones, gyr)
+        self._step(Phi, dt, acc, mag, run, self._ones, gyr, M)
 
     def update_many(self, gyr, acc, mag, dt, counts):
         """Consume up to K samples per segment in one Kalman step: (B, K, 3) arrays, dt (B, K), counts
@@ -210,18 +245,26 @@ class Zhu2004:
         zs = zs.reshape(B, 6)
         idx = np.maximum(counts - 1, 0)
         last = np.where(have[:, None], gyr[np.arange(B), idx], self.last_gyr)
-        T = np.where(on, dt, 0.0).sum(axis=1)
-        self.last_gyr = last
+        T = np.maximum(np.where(on, dt, 0.0).sum(axis=1), 1e-6)
         nz = np.maximum(counts, 1).astype(float)
+        M = None
+        if self.p.lever_tau_s > 0:
+            # the lever acceleration is linear in M: its mean over the samples uses the mean of M
+            wo = w * on[:, :, None]
+            M = self._lever_matrix(np.zeros((B, 3)), (last - self.last_gyr) / T[:, None])
+            M += np.einsum("bki,bkj->bij", wo, wo) / nz[:, None, None]
+            M[:, self._i3, self._i3] -= ((wo * wo).sum((1, 2)) / nz)[:, None]
+        self.last_gyr = last
         z = zs / nz[:, None]
         gm = (gyr * on[:, :, None]).sum(1) / nz[:, None]
-        self._step(C, np.maximum(T, 1e-6), z[:, :3], z[:, 3:], run, nz, gm)
+        self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M)
 
-    def _step(self, Phi, dt, acc, mag, run, navg, gyr):
+    def _step(self, Phi, dt, acc, mag, run, navg, gyr, M=None):
         """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
-        ``navg`` samples) measurement."""
+        ``navg`` samples) measurement; ``M`` (B,3,3) maps the lever arm to its acceleration."""
         p = self.p
         B, ns = self.n, self.ns
+        full = bool(run.all())
         X = self.x[:, :6].reshape(B, 2, 3)
         Xp = X @ np.swapaxes(Phi, 1, 2)                                      # rows: Phi g, Phi H
         if ns == 6:
@@ -250,20 +293,37 @@ class Zhu2004:
         # with the average of navg samples, and so does the linear-acceleration allowance
         a_base = np.sqrt(self._acc_w2 / dt + self._acc_m2 / navg)
         m_base = np.sqrt(self._mag_w2 / dt)
+        acc_raw = acc
+        if M is not None:
+            # a sensor at r from a centre of rotation feels w x (w x r) + w_dot x r = M r on top of gravity:
+            # fit r to the accelerometer's departure from the predicted gravity (ridge regression with
+            # exponential forgetting; only fast rotation makes M large enough to teach it), then remove it
+            a = np.minimum(1.0, dt / p.lever_tau_s) if full else np.minimum(1.0, dt / p.lever_tau_s) * run
+            Mt = np.swapaxes(M, 1, 2)
+            self._lever_A += a[:, None, None] * (Mt @ M + self._ridge - self._lever_A)
+            self._lever_b += a[:, None] * ((Mt @ (acc - x_pred[:, :3])[:, :, None])[:, :, 0] - self._lever_b)
+            self.lever = np.linalg.solve(self._lever_A, self._lever_b[:, :, None])[:, :, 0]
+            acc = acc - (M @ self.lever[:, :, None])[:, :, 0]
         if p.acc_lpf_s > 0:
-            # gravity is constant in the gyro-stabilised frame, linear acceleration averages out there
-            a = np.minimum(1.0, dt / p.acc_lpf_s)[:, None]
-            lp = (Phi @ self.acc_lpf[:, :, None])[:, :, 0]
-            lp = lp + a * (acc - lp)
-            self.acc_lpf = np.where(run[:, None], lp, self.acc_lpf)
+            # gravity is constant in the gyro-stabilised frame, linear acceleration averages out there: a
+            # second-order Butterworth low-pass, y'' = wc^2 (x - y) - sqrt(2) wc y', in state-space form so
+            # that its two states (the output and its rate, both vectors that turn with the sensor) keep their
+            # meaning when the step changes; semi-implicit Euler (wc dt < 0.03 at 20 Hz)
+            st = np.stack([self.acc_lpf, self.acc_lpf_rate], 1) @ np.swapaxes(Phi, 1, 2)
+            k2, k1 = self._lpf_k
+            d = dt[:, None]
+            v = st[:, 1] + d * (k2 * (acc - st[:, 0]) - k1 * st[:, 1])
+            lp = st[:, 0] + d * v
+            self.acc_lpf_rate = self._keep(full, run, v, self.acc_lpf_rate)
+            self.acc_lpf = self._keep(full, run, lp, self.acc_lpf)
             acc = lp
         if p.rest_bias:
             a = np.minimum(1.0, dt / 0.5)[:, None]
-            self.rest_gyr = np.where(run[:, None], self.rest_gyr + a * (gyr - self.rest_gyr), self.rest_gyr)
-            self.rest_acc = np.where(run[:, None], self.rest_acc + a * (acc - self.rest_acc), self.rest_acc)
-            still = (np.sqrt(((gyr - self.rest_gyr) ** 2).sum(-1)) < p.rest_gyr_rps) & \
-                (np.sqrt(((acc - self.rest_acc) ** 2).sum(-1)) < p.rest_acc_mps2)
-            self.rest_time = np.where(run, np.where(still, self.rest_time + dt, 0.0), self.rest_time)
+            self.rest_gyr = self._keep(full, run, self.rest_gyr + a * (gyr - self.rest_gyr), self.rest_gyr)
+            self.rest_acc = self._keep(full, run, self.rest_acc + a * (acc - self.rest_acc), self.rest_acc)
+            dg, da = gyr - self.rest_gyr, acc - self.rest_acc
+            still = ((dg * dg).sum(-1) < p.rest_gyr_rps**2) & ((da * da).sum(-1) < p.rest_acc_mps2**2)
+            self.rest_time = self._keep(full, run, np.where(still, self.rest_time + dt, 0.0), self.rest_time)
         z = np.concatenate([acc, mag], axis=1)
         nu = z - x_pred[:, :6]
         if p.mag_heading_only:
@@ -286,7 +346,9 @@ class Zhu2004:
             m_std = np.sqrt(m_base**2 + ((p.mag_reject_gain * n_dev) ** 2 + (p.mag_dip_reject_gain * d_dev) ** 2)
                             * ref**2)
             mag_bad = m_std > p.flag_ratio * m_base
-            flags = ((a_std > p.flag_ratio * a_base) * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
+            acc_bad = (a_std > p.flag_ratio * a_base) & \
+                (((acc_raw - g) ** 2).sum(-1) > p.acc_flag_mps2 ** 2)
+            flags = (acc_bad * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
             # learn the undisturbed field slowly, only while it looks undisturbed and acc is quiet
             k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0) * run
             self.field_norm += k * (hn - self.field_norm)
@@ -325,13 +387,13 @@ class Zhu2004:
         if p.rest_bias and ns == 9 and (self.rest_time > p.rest_s).any():
             # at rest the mean gyro is the bias: a direct measurement of the bias states
             rest = (self.rest_time > p.rest_s) & run
-            Sb = P_new[:, 6:, 6:] + np.eye(3) * np.where(rest, p.rest_bias_std_rps**2, 1e12)[:, None, None]
+            Sb = P_new[:, 6:, 6:] + self._eye3 * np.where(rest, p.rest_bias_std_rps**2, 1e12)[:, None, None]
             Kb = P_new[:, :, 6:] @ np.linalg.inv(Sb)                          # (B, 9, 3)
             nb = np.where(rest[:, None], self.rest_gyr - x_new[:, 6:], 0.0)
             x_new = x_new + (Kb @ nb[:, :, None])[:, :, 0]
             P_new = P_new - Kb @ P_new[:, 6:, :]
         P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
-        if run.all():
+        if full:
             self.x, self.P = x_new, P_new
             self.r_acc, self.r_mag, self.lam, self.flags = a_std, m_std, lam, flags
         else:
@@ -382,11 +444,13 @@ class Zhu2004Bias(Zhu2004):
 class RobustParams(BiasParams):
     """Tunables of :class:`Zhu2004Robust`."""
 
-    acc_lpf_s: float = 3.0
+    acc_lpf_s: float = 3.5
+    lever_tau_s: float = 1.0
     mag_heading_only: bool = True
     rest_bias: bool = True
-    # one parameter set for every recording, chosen on the BROAD benchmark (bench/broad.py)
-    acc_noise_mps2_rthz: float = 0.1
+    # one parameter set for every recording, chosen on the BROAD benchmark (bench/broad.py) and the paper's
+    # experiments (bench/bench_fusion.py)
+    acc_noise_mps2_rthz: float = 0.01
     acc_reject_gain: float = 1.0
     mag_noise_ut_rthz: float = 2.0
     bias_rw_rps_rts: float = 1e-4
