@@ -25,6 +25,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from isptrack import config
 from isptrack.body import SEGMENTS
 
 BIN = Path(sys.executable).parent
@@ -49,10 +50,14 @@ def free_port():
         return s.getsockname()[1]
 
 
-def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, seconds: float = 8.0):
+def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float | None = None,
+         seconds: float = 8.0):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
-    lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}", "[zenoh]",
+    lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}"]
+    if io_ms is not None:
+        lines.append(f"io_period_ms = {io_ms}")
+    lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
              f"segments = {str(per_key).lower()}", "[calibration]", "on_start = false"]
     for s in SEGMENTS:
@@ -113,15 +118,20 @@ def main():
         while not all((tmp / "ports" / s).exists() for s in SEGMENTS):
             time.sleep(0.05)
         try:
-            print(f"{'loop':>6} {'delay':>6} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | {'jit p50':>8} "
+            print(f"{'loop':>6} {'delay':>6} {'io':>5} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | {'jit p50':>8} "
                   f"{'jit p99':>8} {'overrun':>8} | {'lat p50':>8} {'lat p99':>8} | min ISP rate")
-            for loop_hz, delay, per_key in ((100, 10, True), (240, 10, True), (240, 2, False), (240, 2, True),
-                                            (1000, 2, False)):
+            # the second row is the first 240 Hz row with the I/O cycle of the previous default (4 ms): a
+            # baseline in the same run for the default 8 ms
+            for loop_hz, delay, per_key, io in ((100, 10, True, None), (240, 10, True, None), (240, 10, True, 4),
+                                                (240, 2, False, None), (240, 2, True, None), (1000, 2, False, None)):
                 s0 = cpu_s(sim.pid)
                 t0 = time.monotonic()
-                r = case(tmp, loop_hz, delay, per_key)
+                r = case(tmp, loop_hz, delay, per_key, io)
                 sim_cpu = 100 * (cpu_s(sim.pid) - s0) / (time.monotonic() - t0)
-                print(f"{loop_hz:6.0f} {delay:5.0f}ms {str(per_key):>7} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
+                io_kw = {} if io is None else {"io_period_ms": io}
+                io_s = config.LoopConfig(delay_ms=delay, **io_kw).io_period_s
+                print(f"{loop_hz:6.0f} {delay:5.0f}ms {io_s * 1e3:3.1f}ms {str(per_key):>7} | "
+                      f"{r['cpu']:6.1f} {r['rss']:7.1f} | "
                       f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:4d}/{r['ticks']:<5d}| "
                       f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['rate']:.0f} Hz   (simulator {sim_cpu:.0f} %)",
                       flush=True)

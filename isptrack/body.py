@@ -190,8 +190,8 @@ class BodyModel:
         prox[self.index[self.top]] = self.root_pos
         for lev in self.levels:
             par = self.parent_idx[lev]
-            prox[lev] = prox[par] + np.einsum("nij,nj->ni", R_world_seg[par], self.offset[lev])
-        dist = prox + np.einsum("nij,nj->ni", R_world_seg, self.distal)
+            prox[lev] = prox[par] + (R_world_seg[par] @ self.offset[lev][:, :, None])[:, :, 0]
+        dist = prox + (R_world_seg @ self.distal[:, :, None])[:, :, 0]
         if self.pin is not None or self.anchor == "stance_foot":
             shift = self._anchor_shift(prox, dist)
             prox += shift

@@ -41,8 +41,15 @@ class LoopConfig(_Model):
                             description="each tick describes the instant this long before it, ms")
     timeout_ms: float = Field(250.0, gt=0.0, le=60000.0,
                               description="a segment with no sample for this long is invalid, ms")
-    io_period_ms: float = Field(4.0, ge=0.0, le=50.0,
-                                description="shortest cycle of the I/O thread: reads come in batches, ms")
+    io_period_ms: float = Field(8.0, ge=0.0, le=50.0,
+                                description="shortest cycle of the I/O thread: reads come in batches, ms "
+                                            "(at most 0.8 delay_ms is used)")
+
+    @property
+    def io_period_s(self) -> float:
+        """The I/O cycle used, s: ``io_period_ms``, but at most 0.8 ``delay_ms`` so that a batch of samples
+        is read before the instant its tick describes."""
+        return min(self.io_period_ms, 0.8 * self.delay_ms) / 1e3
 
 
 class ZenohConfig(_Model):

@@ -140,7 +140,7 @@ class Daemon:
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz)
         self.calstore = sensorcal.Store(state_dir() / "sensors")
-        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_ms / 1e3, calstore=self.calstore)
+        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore)
         self.procedure: sensorcal.Procedure | None = None
         self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):

@@ -35,6 +35,14 @@ def test_minimal_config_gets_defaults():
     assert cfg.zenoh.mode == "router"
 
 
+def test_io_cycle_stays_below_the_loop_delay():
+    assert config.loads(BASE).loop.io_period_s == pytest.approx(0.008)        # defaults: 8 ms, delay 10 ms
+    cfg = config.loads(BASE.replace("rate_hz = 100", "rate_hz = 100\ndelay_ms = 2"))
+    assert cfg.loop.io_period_s == pytest.approx(0.0016)                      # a short delay shortens it
+    cfg = config.loads(BASE.replace("rate_hz = 100", "rate_hz = 100\nio_period_ms = 3"))
+    assert cfg.loop.io_period_s == pytest.approx(0.003)
+
+
 def test_unknown_key_is_named():
     p = problems(BASE + "\n[[isp]]\nsegment='head'\nport='x'\nbaudrate=9600\n")
     assert p == {"isp[1].baudrate": "unknown key"}
