@@ -85,7 +85,8 @@ class Zhu2004Params:
 class Zhu2004:
     """Batched filter for B segments. State is exposed for diagnostics: ``x`` (B,6) or (B,9) with the
     bias, ``P`` (B,n,n), ``r_acc``/``r_mag`` (B,) the measurement stds used for the last update, ``lam``
-    (B,) fading factor, ``field_norm``/``field_dip`` (B,) the learned undisturbed field."""
+    (B,) fading factor, ``field_norm``/``field_dip`` (B,) the learned undisturbed field, ``acc_lpf`` (B,3)
+    the low-passed accelerometer, m/s^2, and ``lever`` (B,3) the fitted lever arm, m."""
 
     def __init__(self, n: int, params: Zhu2004Params = Zhu2004Params(), rate_hz: float = 100.0):
         self.n = n
@@ -298,7 +299,9 @@ class Zhu2004:
             # a sensor at r from a centre of rotation feels w x (w x r) + w_dot x r = M r on top of gravity:
             # fit r to the accelerometer's departure from the predicted gravity (ridge regression with
             # exponential forgetting; only fast rotation makes M large enough to teach it), then remove it
-            a = np.minimum(1.0, dt / p.lever_tau_s) if full else np.minimum(1.0, dt / p.lever_tau_s) * run
+            a = np.minimum(1.0, dt / p.lever_tau_s)
+            if not full:
+                a = a * run
             Mt = np.swapaxes(M, 1, 2)
             self._lever_A += a[:, None, None] * (Mt @ M + self._ridge - self._lever_A)
             self._lever_b += a[:, None] * ((Mt @ (acc - x_pred[:, :3])[:, :, None])[:, :, 0] - self._lever_b)
@@ -444,14 +447,14 @@ class Zhu2004Bias(Zhu2004):
 class RobustParams(BiasParams):
     """Tunables of :class:`Zhu2004Robust`."""
 
-    acc_lpf_s: float = 3.5
+    acc_lpf_s: float = 2.5
     lever_tau_s: float = 1.0
     mag_heading_only: bool = True
     rest_bias: bool = True
-    # one parameter set for every recording, chosen on the BROAD benchmark (bench/broad.py) and the paper's
-    # experiments (bench/bench_fusion.py)
+    # one parameter set for every recording, chosen on the BROAD benchmark (bench/broad.py), the paper's
+    # experiments (bench/bench_fusion.py) and its arm experiment (bench/bench_arm.py); see docs/fusion.md
     acc_noise_mps2_rthz: float = 0.01
-    acc_reject_gain: float = 1.0
+    acc_reject_gain: float = 3.0
     mag_noise_ut_rthz: float = 2.0
     bias_rw_rps_rts: float = 1e-4
 
@@ -460,8 +463,11 @@ class Zhu2004Robust(Zhu2004):
     """The default: the paper's [g; H] Kalman filter with gyro-bias states (as :class:`Zhu2004Bias`) and
     three robustness measures for real recordings:
 
-    - gravity is measured by the accelerometer low-passed in the gyro-stabilised frame (``acc_lpf_s``):
-      gravity is constant there while linear acceleration averages out, so motion barely tilts it;
+    - the accelerations of a lever arm about a centre of rotation (``lever``, m, fitted online over
+      ``lever_tau_s``) are removed from the accelerometer;
+    - gravity is measured by the accelerometer low-passed in the gyro-stabilised frame (a second-order
+      Butterworth, ``acc_lpf_s``): gravity is constant there while linear acceleration averages out, so
+      motion barely tilts it;
     - the magnetometer corrects heading only: its innovation is projected on the horizontal plane and its
       gain on gravity is zero (on the bias, only about the vertical), so a magnet never tilts a segment;
     - at rest (gyro and accelerometer within ``rest_gyr_rps``/``rest_acc_mps2`` of their 0.5 s means for
