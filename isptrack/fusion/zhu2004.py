@@ -253,7 +253,7 @@ class Zhu2004:
             # the lever acceleration is linear in M: its mean over the samples uses the mean of M
             wo = w * on[:, :, None]
             M = (np.swapaxes(wo, 1, 2) @ wo) * (1.0 / nz)[:, None, None]
-            M[:, self._i3, self._i3] -= np.trace(M, axis1=1, axis2=2)[:, None]
+            M[:, self._i3, self._i3] -= ((wo * wo).sum((1, 2)) / nz)[:, None]
             M += rot.skew((last - self.last_gyr) / T[:, None])
         self.last_gyr = last
         z = zs / nz[:, None]
