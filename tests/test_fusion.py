@@ -45,13 +45,20 @@ def test_gyro_integration_is_exact_on_ideal_data_and_kalman_filters_correct_bias
     assert np.sqrt(np.mean(tot_k[t > 5] ** 2)) < 3.0
 
 
-def test_online_and_batch_agree_and_dt_ahead_propagates():
-    t, gyr, acc, mag, qt = record("wave", SensorParams(), dur=5)
-    qb = fusion.estimate(gyr, acc, mag, 100.0, "zhu2004")
-    f = fusion.make_filter("zhu2004", 2)
+def _two_lanes_one_masked(method, motion, dur):
+    """The batch estimate of a recording, and a 2-lane filter fed it online with lane 1 masked every other
+    sample."""
+    t, gyr, acc, mag, qt = record(motion, SensorParams(), dur=dur)
+    qb = fusion.estimate(gyr, acc, mag, 100.0, method)
+    f = fusion.make_filter(method, 2)
     for k in range(len(t)):
         f.update(np.repeat(gyr[k:k + 1], 2, 0), np.repeat(acc[k:k + 1], 2, 0), np.repeat(mag[k:k + 1], 2, 0),
                  np.full(2, 0.01), mask=np.array([True, k % 2 == 0]))
+    return f, qb
+
+
+def test_online_and_batch_agree_and_dt_ahead_propagates():
+    f, qb = _two_lanes_one_masked("zhu2004", "wave", 5)
     np.testing.assert_allclose(f.quat()[0], qb[-1], atol=1e-12)
     assert not np.allclose(f.quat()[1], qb[-1], atol=1e-6)      # masked segment kept its own state
     q0 = f.quat()[0]
@@ -149,12 +156,7 @@ def test_robust_learns_the_lever_arm_and_keeps_inclination_on_a_swinging_arm():
 
 
 def test_robust_masked_segments_keep_their_own_state():
-    t, gyr, acc, mag, qt = record("random", SensorParams(), dur=8)
-    qb = fusion.estimate(gyr, acc, mag, 100.0, "zhu2004_robust")
-    f = fusion.make_filter("zhu2004_robust", 2)
-    for k in range(len(t)):
-        f.update(np.repeat(gyr[k:k + 1], 2, 0), np.repeat(acc[k:k + 1], 2, 0), np.repeat(mag[k:k + 1], 2, 0),
-                 np.full(2, 0.01), mask=np.array([True, k % 2 == 0]))
+    f, qb = _two_lanes_one_masked("zhu2004_robust", "random", 8)
     np.testing.assert_allclose(f.quat()[0], qb[-1], atol=1e-9)
     assert not np.allclose(f.quat()[1], qb[-1], atol=1e-6)
 

@@ -109,7 +109,6 @@ class Zhu2004:
         self._F = np.zeros((n, ns, ns))
         if ns == 9:
             self._F[:, 6:, 6:] = np.eye(3)
-        self._d6 = np.arange(6)
         self._d3 = np.arange(6, 9)
         self._i3 = np.arange(3)
         self._noflags = np.zeros(n, dtype=np.uint8)
@@ -174,12 +173,13 @@ class Zhu2004:
             return new
         return np.where(run.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
 
-    def _lever_matrix(self, w, w_dot):
-        """M (B, 3, 3) with M r = w x (w x r) + w_dot x r: the acceleration of a sensor at r from a centre of
-        rotation, from the rate w (B, 3) rad/s and its derivative w_dot (B, 3) rad/s^2."""
-        M = w[:, :, None] * w[:, None, :] + rot.skew(w_dot)
-        M[:, self._i3, self._i3] -= (w * w).sum(-1)[:, None]
-        return M
+    def _lever_matrix(self, w, w_dot, n):
+        """M (B, 3, 3) with M r = mean of w x (w x r) + w_dot x r: the acceleration of a sensor at r from a
+        centre of rotation, averaged over the rates w (B, K, 3) rad/s (zero past each segment's n (B,)
+        samples) with the mean derivative w_dot (B, 3) rad/s^2."""
+        M = (np.swapaxes(w, 1, 2) @ w) * (1.0 / n)[:, None, None]       # mean w w^T
+        M[:, self._i3, self._i3] -= ((w * w).sum((1, 2)) / n)[:, None]   # minus mean |w|^2 I
+        return M + rot.skew(w_dot)
 
     def _start(self, gyr, acc, mag, mask):
         m = self._all if mask is None else np.asarray(mask, dtype=bool)
@@ -204,7 +204,9 @@ class Zhu2004:
         dt = np.asarray(dt, dtype=float)
         if dt.shape != (self.n,):
             dt = np.full(self.n, dt)
-        M = self._lever_matrix(w, (gyr - self.last_gyr) / dt[:, None]) if self.p.lever_tau_s > 0 else None
+        M = None
+        if self.p.lever_tau_s > 0:
+            M = self._lever_matrix(w[:, None], (gyr - self.last_gyr) / dt[:, None], self._ones)
         if m is self._all:
             self.last_gyr[:] = gyr
         else:
@@ -251,10 +253,7 @@ class Zhu2004:
         M = None
         if self.p.lever_tau_s > 0:
             # the lever acceleration is linear in M: its mean over the samples uses the mean of M
-            wo = w * on[:, :, None]
-            M = (np.swapaxes(wo, 1, 2) @ wo) * (1.0 / nz)[:, None, None]
-            M[:, self._i3, self._i3] -= ((wo * wo).sum((1, 2)) / nz)[:, None]
-            M += rot.skew((last - self.last_gyr) / T[:, None])
+            M = self._lever_matrix(w * on[:, :, None], (last - self.last_gyr) / T[:, None], nz)
         self.last_gyr = last
         z = zs / nz[:, None]
         gm = (gyr * on[:, :, None]).sum(1) / nz[:, None]
@@ -396,16 +395,10 @@ class Zhu2004:
             x_new = x_new + (Kb @ nb[:, :, None])[:, :, 0]
             P_new = P_new - Kb @ P_new[:, 6:, :]
         P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
-        if full:
-            self.x, self.P = x_new, P_new
-            self.r_acc, self.r_mag, self.lam, self.flags = a_std, m_std, lam, flags
-        else:
-            self.x[run] = x_new[run]
-            self.P[run] = P_new[run]
-            self.r_acc = np.where(run, a_std, self.r_acc)
-            self.r_mag = np.where(run, m_std, self.r_mag)
-            self.lam = np.where(run, lam, self.lam)
-            self.flags = np.where(run, flags, self.flags)
+        keep = self._keep
+        self.x, self.P = keep(full, run, x_new, self.x), keep(full, run, P_new, self.P)
+        self.r_acc, self.r_mag = keep(full, run, a_std, self.r_acc), keep(full, run, m_std, self.r_mag)
+        self.lam, self.flags = keep(full, run, lam, self.lam), keep(full, run, flags, self.flags)
 
     def matrix(self, dt_ahead=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""
