@@ -5,8 +5,16 @@ hands it each segment's samples (host times, gyro, acc, mag) and calls :meth:`Tr
 instant the tick describes. Every filter consumes its samples up to that instant in device-time order
 (batched over segments in "rounds": the k-th pending sample of every segment that has one), is
 propagated to exactly that instant with its last gyro sample, and the body's joint angles and positions
-are computed for all segments at once. A segment with no sample for ``timeout_ns`` is invalid in that
-frame and holds its last pose. The same inputs give the same frames, bit for bit (replay).
+are computed for all segments at once.
+
+Multi-rate (``correct_hz`` below the loop rate): every tick still takes every sample up to its instant
+and carries each segment's orientation through their gyro readings (``transition``, a few rotations), but
+the Kalman correction runs every ``hold = round(loop_hz / correct_hz)`` ticks, over all the samples held
+since the last one (one ``update_many`` step). The filter's state is then exactly that of a loop at the
+correction rate, while each frame still reflects the newest gyro sample, at a fraction of the cost.
+
+A segment with no sample for ``timeout_ns`` is invalid in that frame and holds its last pose. The same
+inputs give the same frames, bit for bit (replay).
 """
 
 from __future__ import annotations
@@ -62,7 +70,7 @@ class Tracker:
                  timeout_s: float = 0.25, params: Zhu2004Params | None = None,
                  body: BodyModel | None = None, calibration: MountCalibration | None = None,
                  still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
-                 batched: bool = True):
+                 batched: bool = True, correct_hz: float | None = None):
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz)
@@ -77,6 +85,16 @@ class Tracker:
         self.last_R = np.repeat(np.eye(3)[None], self.S, axis=0)   # last valid segment orientation
         self.window = _Window(max(2, int(round(still_s * loop_hz))), self.S)
         self._pending: list[list[np.ndarray]] = [[] for _ in range(self.S)]
+        self._seg = np.arange(self.S)
+        self._zeros = np.zeros(self.S, dtype=np.int64)
+        self.gyr = np.zeros((self.S, 3))        # each segment's newest gyro sample taken, rad/s
+        # multi-rate fusion: the Kalman correction every ``hold`` ticks, the gyro prediction every tick
+        self.hold = 1
+        if correct_hz and hasattr(self.filter, "transition") and batched:
+            self.hold = max(1, int(round(loop_hz / correct_hz)))
+        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._pre: np.ndarray | None = None     # transition of the held samples (S, 3, 3)
+        self._pre_gyr = self.gyr                # the gyro sample before the next to be held
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, 10) = [t_host_ns, gyr xyz, acc xyz, mag xyz]."""
@@ -103,40 +121,76 @@ class Tracker:
                 out[i, :len(rows)] = rows
         return out, counts
 
+    def _intervals(self, rows: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Each taken sample's interval since the segment's previous one (S, K), s; advances ``last_ns``."""
+        t = rows[:, :, 0]
+        prev = np.concatenate([self.last_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
+        dt = np.clip(np.where(prev >= 0, (t - prev) * 1e-9, 0.0), 1e-6, 1.0)
+        last = t[self._seg, np.maximum(counts - 1, 0)].astype(np.int64)
+        have = counts > 0
+        self.last_ns = np.where(have, last, self.last_ns)
+        self.gyr = np.where(have[:, None], rows[self._seg, np.maximum(counts - 1, 0), 1:4], self.gyr)
+        return dt
+
+    def _update(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray) -> None:
+        """The filter's Kalman steps over taken samples: one per segment (update_many), or one per sample."""
+        f = self.filter
+        K = rows.shape[1]
+        if K > 1 and self.batched and hasattr(f, "update_many"):
+            # several samples per segment: one Kalman step each (gyro integrated exactly)
+            f.update_many(rows[:, :, 1:4], rows[:, :, 4:7], rows[:, :, 7:10], dt, counts)
+            return
+        for r in range(K):
+            x = rows[:, r]
+            f.update(x[:, 1:4], x[:, 4:7], x[:, 7:10], dt[:, r], counts > r)
+
+    def _merge_held(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The samples held since the last correction as one padded (S, K, 10) array, intervals, counts."""
+        held = [h for h in self._held if h[0].shape[1]]
+        self._held = []
+        if len(held) <= 1:
+            return held[0] if held else (np.zeros((self.S, 0, 10)), np.zeros((self.S, 0)), self._zeros)
+        counts = sum(h[2] for h in held)
+        K = int(counts.max())
+        rows, dts = np.zeros((self.S, K, 10)), np.ones((self.S, K))
+        off = np.zeros(self.S, dtype=np.int64)
+        for r, dt, c in held:
+            si, ki = np.nonzero(np.arange(r.shape[1])[None, :] < c[:, None])
+            rows[si, off[si] + ki] = r[si, ki]
+            dts[si, off[si] + ki] = dt[si, ki]
+            off += c
+        return rows, dts, counts
+
     def tick(self, t_ns: int) -> TickResult:
         """Advance every segment to host instant ``t_ns`` and compute the body there."""
         t_ns = int(t_ns)
         rows, counts = self._take(t_ns)
         f = self.filter
-        K = rows.shape[1]
-        if K > 1 and self.batched and hasattr(f, "update_many"):
-            # several samples per segment this tick: one Kalman step each (gyro integrated exactly)
-            t = rows[:, :, 0]
-            prev = np.concatenate([self.last_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
-            dt = np.clip(np.where(prev >= 0, (t - prev) * 1e-9, 0.0), 1e-6, 1.0)
-            f.update_many(rows[:, :, 1:4], rows[:, :, 4:7], rows[:, :, 7:10], dt, counts)
-            have = counts > 0
-            last = t[np.arange(self.S), np.maximum(counts - 1, 0)].astype(np.int64)
-            self.last_ns = np.where(have, last, self.last_ns)
-            K = 0
-        for r in range(K):
-            m = counts > r
-            x = rows[:, r]
-            t = x[:, 0]
-            prev = self.last_ns.astype(np.float64)
-            dt = np.where(prev >= 0, (t - prev) * 1e-9, 0.0)
-            dt = np.clip(dt, 1e-6, 1.0)
-            f.update(x[:, 1:4], x[:, 4:7], x[:, 7:10], dt, m)
-            self.last_ns = np.where(m, t.astype(np.int64), self.last_ns)
+        dt = self._intervals(rows, counts)
+        if self.hold > 1:
+            # multi-rate: the gyro carries every segment through every sample up to the instant each tick;
+            # the Kalman correction runs every ``hold`` ticks over the samples held since the last one
+            self._held.append((rows, dt, counts))
+            if (self.tick_no + 1) % self.hold == 0:
+                self._update(*self._merge_held())
+                self._pre = None
+            elif rows.shape[1]:
+                C = f.transition(rows[:, :, 1:4], dt, counts, self._pre_gyr)
+                self._pre = C if self._pre is None else C @ self._pre
+                self._pre_gyr = self.gyr
+        else:
+            self._update(rows, dt, counts)
+        if self._pre is None:
+            self._pre_gyr = self.gyr
         have = self.last_ns >= 0
         age = np.where(have, t_ns - self.last_ns, np.iinfo(np.int64).max)
         valid = have & (age <= self.timeout_ns) & f.initialised
         ahead = np.where(valid, age * 1e-9, 0.0)
-        R_ws = f.matrix(ahead)
+        R_ws = f.matrix(ahead, self._pre, self.gyr)
         R_seg = self.calibration.apply(R_ws)
         R_seg = np.where(valid[:, None, None], R_seg, self.last_R)
         self.last_R = R_seg
-        self.window.push(np.where(valid[:, None, None], R_ws, np.nan), f.last_gyr)
+        self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
         pose = self.body.pose(R_seg)
         res = TickResult(self.tick_no, t_ns, pose, valid, f.flags.copy(), counts, self.last_ns.copy())
         self.tick_no += 1

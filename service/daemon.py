@@ -138,7 +138,7 @@ class Daemon:
         cal = self._load_calibration() if replay is None else None
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
-                               loop_hz=cfg.loop.rate_hz)
+                               loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz)
         self.calstore = sensorcal.Store(state_dir() / "sensors")
         self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore)
         self.procedure: sensorcal.Procedure | None = None

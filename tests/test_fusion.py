@@ -184,3 +184,39 @@ def test_robust_batched_steps_of_varying_size_agree_with_sample_steps():
     assert tot[0] < 0.3
     _, inc = errors(many.quat(), qt[-1:])
     assert inc[0] < 1.0
+
+
+@pytest.mark.parametrize("method", ["zhu2004_robust", "gyro"])
+def test_multi_rate_tracker_corrects_at_its_rate_and_follows_the_gyro_every_tick(method):
+    # the daemon at 1 kHz: every tick takes its sample and turns the orientation with the gyro, the Kalman
+    # correction runs every 10th tick over the ten samples held; the filter is then exactly that of a 100 Hz
+    # loop, while every frame is as good as the 1 kHz filter's
+    from isptrack.tracker import Tracker
+    rate = 1000.0
+    t, gyr, acc, mag, qt = _swung_on_an_arm(np.array([0.0, 0.1, 0.0]), rate=rate, dur=8.0)
+    rows = np.column_stack([np.round(t * 1e9 + 1e6), gyr, acc, mag])
+    seg = ["lower_trunk"]
+    multi = Tracker(seg, method, loop_hz=rate, correct_hz=100.0)
+    every = Tracker(seg, method, loop_hz=rate)
+    slow = Tracker(seg, method, loop_hz=100.0)
+    assert (multi.hold, every.hold, slow.hold) == (10, 1, 1)
+    q_multi, q_every, q_slow = [], [], []
+    for k, r in enumerate(rows):
+        for tr in (multi, every):
+            tr.push(0, r[None])
+        q_multi.append(multi.tick(int(r[0])).pose.quat[0])
+        q_every.append(every.tick(int(r[0])).pose.quat[0])
+        slow.push(0, r[None])
+        if k % 10 == 9:
+            q_slow.append(slow.tick(int(r[0])).pose.quat[0])
+            np.testing.assert_array_equal(multi.filter.matrix(), slow.filter.matrix())
+    q_multi, q_every, q_slow = np.array(q_multi), np.array(q_every), np.array(q_slow)
+    late = t > 3.0
+    tot_multi, _ = errors(q_multi, qt)
+    tot_every, _ = errors(q_every, qt)
+    assert np.mean(tot_multi[late]) < 1.5 * np.mean(tot_every[late]) + 0.05
+    between, _ = errors(q_multi, q_every)
+    assert np.max(between[late]) < 0.5
+    # the frames between corrections are not the correction's pose held: it swings up to 380 deg/s
+    held, _ = errors(np.repeat(q_slow, 10, axis=0)[:len(t) - 9], q_multi[9:])
+    assert np.max(held[late[9:]]) > 2.0

@@ -4,9 +4,12 @@ Every filter has the same online interface, over arrays of shape (B, 3) for B se
 
 - ``update(gyr, acc, mag, dt, mask=None)``: consume one sample per segment (rad/s, m/s^2, uT; dt in s
   since that segment's previous sample); segments where ``mask`` is False are left untouched;
-- ``matrix(dt_ahead=None)``: orientation R_world_sensor (B, 3, 3), east-north-up world, optionally
+- ``matrix(dt_ahead=None, pre=None, gyr=None)``: orientation R_world_sensor (B, 3, 3), east-north-up world, optionally
   propagated ``dt_ahead`` seconds further with the last gyro sample without changing state;
   ``quat(dt_ahead=None)`` the same as [w, x, y, z] (B, 4); ``last_gyr`` (B, 3) the last gyro sample;
+- ``transition(gyr, dt, counts)`` (not ``accmag``): the gyro prediction over (B, K) samples alone, as a
+  (B, 3, 3) transition that ``matrix(dt_ahead, pre=C, gyr=newest)`` applies, the state untouched (the
+  tracker's multi-rate mode);
 - ``flags``: (B,) uint8 bit set of :data:`FLAG_ACC` / :data:`FLAG_MAG` (measurement down-weighted this
   sample) and :data:`FLAG_FADING` (fading memory active).
 

@@ -25,11 +25,11 @@ class AccMag:
         self.last_gyr[m] = np.asarray(gyr, dtype=float)[m]
         self.initialised |= m
 
-    def matrix(self, dt_ahead=None):
+    def matrix(self, dt_ahead=None, pre=None, gyr=None):
         """R_world_sensor (B, 3, 3) of the last sample (no memory, so nothing to propagate)."""
         return self.R
 
-    def quat(self, dt_ahead=None):
+    def quat(self, dt_ahead=None, pre=None, gyr=None):
         return rot.quat_from_matrix(self.R)
 
 
@@ -58,11 +58,26 @@ class GyroIntegration:
         self.R = np.where(old[:, None, None], Rn, self.R)
         self.last_gyr = np.where(m[:, None], gyr, self.last_gyr)
 
-    def matrix(self, dt_ahead=None):
-        """R_world_sensor (B, 3, 3), optionally propagated ``dt_ahead`` s with the last gyro sample."""
-        if dt_ahead is None:
-            return self.R
-        return self.R @ rot.rotvec_to_matrix(self.last_gyr * np.asarray(dt_ahead, dtype=float)[..., None])
+    def transition(self, gyr, dt, counts, last_gyr=None):
+        """The transition (B, 3, 3) of sensor-frame vectors over up to K samples per segment (as
+        :meth:`isptrack.fusion.Zhu2004.transition`), the state untouched."""
+        on = np.arange(gyr.shape[1])[None, :] < np.asarray(counts)[:, None]
+        Phis = rot.rotvec_to_matrix(np.asarray(gyr, dtype=float) * (-np.where(on, dt, 0.0))[:, :, None])
+        C = Phis[:, 0]
+        for k in range(1, Phis.shape[1]):
+            C = Phis[:, k] @ C
+        return C
 
-    def quat(self, dt_ahead=None):
-        return rot.quat_from_matrix(self.matrix(dt_ahead))
+    def matrix(self, dt_ahead=None, pre=None, gyr=None):
+        """R_world_sensor (B, 3, 3), optionally propagated ``dt_ahead`` s with the last gyro sample (or
+        ``gyr``), after the transition ``pre`` of samples not consumed yet."""
+        if dt_ahead is None and pre is None:
+            return self.R
+        w = self.last_gyr if gyr is None else gyr
+        Phi = rot.rotvec_to_matrix(-w * np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)[..., None])
+        if pre is not None:
+            Phi = Phi @ pre
+        return self.R @ np.swapaxes(Phi, 1, 2)       # sensor-frame vectors turn by Phi, so R by Phi^T
+
+    def quat(self, dt_ahead=None, pre=None, gyr=None):
+        return rot.quat_from_matrix(self.matrix(dt_ahead, pre, gyr))

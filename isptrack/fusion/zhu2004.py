@@ -230,14 +230,7 @@ class Zhu2004:
         _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
         B = self.n
         on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
-        c = self.p.gyr_prev_weight
-        if c == 0:
-            w = gyr - self.bias[:, None]
-        else:
-            prev = np.concatenate([self.last_gyr[:, None], gyr[:, :-1]], axis=1)
-            w = (1.0 - c) * gyr + c * prev - self.bias[:, None]
-        # every interval's rotation in one call; padded samples get dt = 0, the identity
-        Phis = rot.rotvec_to_matrix(w * (-np.where(on, dt, 0.0))[:, :, None])  # (B, K, 3, 3)
+        w, Phis = self._rates(gyr, dt, on)
         z_all = np.concatenate([acc, mag], axis=2).reshape(B, K, 2, 3) * on[:, :, None, None]
         C = Phis[:, 0]
         zs = z_all[:, 0]
@@ -258,6 +251,31 @@ class Zhu2004:
         z = zs / nz[:, None]
         gm = (gyr * on[:, :, None]).sum(1) / nz[:, None]
         self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M)
+
+    def _rates(self, gyr, dt, on, last_gyr=None):
+        """Rates over each sample interval (B, K, 3), bias removed, and each interval's transition
+        exp(-[w dt]x) (B, K, 3, 3); padded samples (``on`` False) get the identity."""
+        c = self.p.gyr_prev_weight
+        if c == 0:
+            w = gyr - self.bias[:, None]
+        else:
+            last = self.last_gyr if last_gyr is None else last_gyr
+            prev = np.concatenate([last[:, None], gyr[:, :-1]], axis=1)
+            w = (1.0 - c) * gyr + c * prev - self.bias[:, None]
+        # every interval's rotation in one call; padded samples get dt = 0, the identity
+        return w, rot.rotvec_to_matrix(w * (-np.where(on, dt, 0.0))[:, :, None])
+
+    def transition(self, gyr, dt, counts, last_gyr=None):
+        """The gyro prediction alone, the state untouched: the transition C (B, 3, 3) that carries
+        sensor-frame vectors over up to K samples per segment (gyr (B, K, 3) rad/s, dt (B, K) s, counts
+        (B,)), so that ``matrix(dt_ahead, pre=C, gyr=newest)`` is the orientation after them. ``last_gyr``
+        (B, 3): the sample before the first (for ``gyr_prev_weight``; default the filter's last)."""
+        on = np.arange(gyr.shape[1])[None, :] < np.asarray(counts)[:, None]
+        _, Phis = self._rates(np.asarray(gyr, dtype=float), dt, on, last_gyr)
+        C = Phis[:, 0]
+        for k in range(1, Phis.shape[1]):
+            C = Phis[:, k] @ C
+        return C
 
     def _step(self, Phi, dt, acc, mag, run, navg, gyr, M=None):
         """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
@@ -400,17 +418,21 @@ class Zhu2004:
         self.r_acc, self.r_mag = keep(full, run, a_std, self.r_acc), keep(full, run, m_std, self.r_mag)
         self.lam, self.flags = keep(full, run, lam, self.lam), keep(full, run, flags, self.flags)
 
-    def matrix(self, dt_ahead=None) -> np.ndarray:
-        """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro."""
-        if dt_ahead is None:
+    def matrix(self, dt_ahead=None, pre=None, gyr=None) -> np.ndarray:
+        """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro (or
+        ``gyr`` (B, 3), rad/s), after the transition ``pre`` (B, 3, 3) from :meth:`transition` of samples
+        the filter has not consumed yet. The state is not changed."""
+        if dt_ahead is None and pre is None:
             return rot.triad(self.x[:, :3], self.x[:, 3:6])
-        w = self.last_gyr - self.bias
-        Phi = rot.rotvec_to_matrix(-w * np.asarray(dt_ahead, dtype=float)[..., None])
+        w = (self.last_gyr if gyr is None else gyr) - self.bias
+        Phi = rot.rotvec_to_matrix(-w * np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)[..., None])
+        if pre is not None:
+            Phi = Phi @ pre
         X = self.x[:, :6].reshape(self.n, 2, 3) @ np.swapaxes(Phi, 1, 2)   # rows: Phi g, Phi h
         return rot.triad(X[:, 0], X[:, 1])
 
-    def quat(self, dt_ahead=None) -> np.ndarray:
-        return rot.quat_from_matrix(self.matrix(dt_ahead))
+    def quat(self, dt_ahead=None, pre=None, gyr=None) -> np.ndarray:
+        return rot.quat_from_matrix(self.matrix(dt_ahead, pre, gyr))
 
 
 @dataclass(frozen=True)
