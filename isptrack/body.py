@@ -171,27 +171,34 @@ class BodyModel:
             p = self.parent_idx[i]
             depth[i] = 0 if p < 0 else depth[p] + 1
         self.levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+        # forward kinematics in one product: prox = root + A v, v_j = R_parent(j) offset_j, with A[i, j] = 1
+        # where j is i or one of its ancestors below the top
+        self._chain = np.zeros((len(segs), len(segs)))
+        for i in range(len(segs)):
+            j = i
+            while self.parent_idx[j] >= 0:
+                self._chain[i, j] = 1.0
+                j = self.parent_idx[j]
+        self._par0 = np.maximum(self.parent_idx, 0)
+        self._offset_col = np.where((self.parent_idx >= 0)[:, None], self.offset, 0.0)[:, :, None]
+        self._distal_col = self.distal[:, :, None]
         jidx = {c: j for j, c in enumerate(self.joint_child)}
         self.level_joints = [np.array([jidx[i] for i in lev]) for lev in self.levels]
         self._anchor_state: tuple[int, np.ndarray] | None = None
 
-    def joint_angles(self, R_world_seg: np.ndarray):
-        """Joint rotations R_parent_child = R_wp^T R_wc as (axis (J,3) in the parent frame, theta (J,))."""
-        Rp = R_world_seg[self.joint_parent]
-        Rc = R_world_seg[self.joint_child]
-        R_pc = np.swapaxes(Rp, -1, -2) @ Rc
-        q = rot.quat_from_matrix(R_pc)
-        axis, theta = rot.axis_angle_from_quat(q)
-        return q, axis, theta
+    def joint_angles(self, R_world_seg: np.ndarray, q_world_seg: np.ndarray | None = None):
+        """Joint rotations R_parent_child = R_wp^T R_wc as (quaternion (J,4), axis (J,3) in the parent
+        frame, theta (J,)); ``q_world_seg`` (S, 4), the segments' quaternions, if already known."""
+        q = rot.quat_from_matrix(R_world_seg) if q_world_seg is None else q_world_seg
+        q_pc = rot.quat_mul(rot.quat_conj(q[self.joint_parent]), q[self.joint_child])
+        axis, theta = rot.axis_angle_from_quat(q_pc)
+        return q_pc, axis, theta
 
     def positions(self, R_world_seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Forward kinematics (eqs. 11-12): world positions (S, 3) of proximal and distal ends."""
-        prox = np.empty((len(self.segments), 3))
-        prox[self.index[self.top]] = self.root_pos
-        for lev in self.levels:
-            par = self.parent_idx[lev]
-            prox[lev] = prox[par] + (R_world_seg[par] @ self.offset[lev][:, :, None])[:, :, 0]
-        dist = prox + (R_world_seg @ self.distal[:, :, None])[:, :, 0]
+        v = (R_world_seg[self._par0] @ self._offset_col)[:, :, 0]        # each segment's offset, in world
+        prox = self.root_pos + self._chain @ v
+        dist = prox + (R_world_seg @ self._distal_col)[:, :, 0]
         if self.pin is not None or self.anchor == "stance_foot":
             shift = self._anchor_shift(prox, dist)
             prox += shift
@@ -244,15 +251,16 @@ class BodyModel:
     def pose(self, R_world_seg: np.ndarray) -> Pose:
         """Joint angles, limits and positions of every segment from their orientations (S, 3, 3).
         ``limit`` flags the joints past their limits as measured; with ``clamp`` the pose is clamped."""
-        q_pc, axis, theta = self.joint_angles(R_world_seg)
+        q = rot.quat_from_matrix(R_world_seg)
+        q_pc, axis, theta = self.joint_angles(R_world_seg, q)
         swing, twist = rot.swing_twist_z(q_pc)
         limit = (swing > self.limit_swing) | (twist < self.limit_twist[:, 0]) | (twist > self.limit_twist[:, 1])
         if self.clamp and limit.any():
             R_world_seg = self.clamp_to_limits(R_world_seg)
-            q_pc, axis, theta = self.joint_angles(R_world_seg)
+            q = rot.quat_from_matrix(R_world_seg)
+            q_pc, axis, theta = self.joint_angles(R_world_seg, q)
         prox, dist = self.positions(R_world_seg)
-        return Pose(R_world_seg, rot.quat_from_matrix(R_world_seg), prox, dist, theta, axis, swing, twist,
-                    limit)
+        return Pose(R_world_seg, q, prox, dist, theta, axis, swing, twist, limit)
 
 
 def _npose_positions(geom: Geometry, distal: bool = False) -> dict[str, np.ndarray]:

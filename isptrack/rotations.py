@@ -106,16 +106,21 @@ def matrix_from_quat(q: np.ndarray) -> np.ndarray:
     return R
 
 
+# the Hamilton product as a sign pattern over the 16 products a_i b_j: (a * b)_k = sum_ij a_i b_j _QMUL[4i+j, k]
+_QMUL = np.zeros((16, 4))
+for _i, _j, _k, _s in ((0, 0, 0, 1), (1, 1, 0, -1), (2, 2, 0, -1), (3, 3, 0, -1),
+                       (0, 1, 1, 1), (1, 0, 1, 1), (2, 3, 1, 1), (3, 2, 1, -1),
+                       (0, 2, 2, 1), (1, 3, 2, -1), (2, 0, 2, 1), (3, 1, 2, 1),
+                       (0, 3, 3, 1), (1, 2, 3, 1), (2, 1, 3, -1), (3, 0, 3, 1)):
+    _QMUL[4 * _i + _j, _k] = _s
+
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of quaternions [w, x, y, z]; matrix_from_quat(a*b) == Ra @ Rb."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    outer = a[..., :, None] * b[..., None, :]                # (..., 4, 4): a_i b_j
+    return outer.reshape(outer.shape[:-2] + (16,)) @ _QMUL
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -177,10 +182,9 @@ def matrix_from_euler(pitch, roll, heading) -> np.ndarray:
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis (cheaper than np.cross for small batches)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    """a x b over the last axis, as [a]x b (cheaper than np.cross for small batches)."""
+    a, b = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+    return (skew(a) @ b[..., None])[..., 0]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -84,7 +84,11 @@ class Tracker:
         self.last_ns = np.full(self.S, -1, dtype=np.int64)
         self.last_R = np.repeat(np.eye(3)[None], self.S, axis=0)   # last valid segment orientation
         self.window = _Window(max(2, int(round(still_s * loop_hz))), self.S)
-        self._pending: list[list[np.ndarray]] = [[] for _ in range(self.S)]
+        # queued samples: segment i's are _pend[i, _p0[i]:_p1[i]]
+        self._pend = np.zeros((self.S, 256, 10))
+        self._p0 = np.zeros(self.S, dtype=np.int64)
+        self._p1 = np.zeros(self.S, dtype=np.int64)
+        self._ar = np.arange(256)
         self._seg = np.arange(self.S)
         self._zeros = np.zeros(self.S, dtype=np.int64)
         self.gyr = np.zeros((self.S, 3))        # each segment's newest gyro sample taken, rad/s
@@ -98,31 +102,71 @@ class Tracker:
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, 10) = [t_host_ns, gyr xyz, acc xyz, mag xyz]."""
-        if len(rows):
-            self._pending[i].append(rows)
+        n = len(rows)
+        if n:
+            self._room(n)
+            e = int(self._p1[i])
+            self._pend[i, e:e + n] = rows
+            self._p1[i] = e + n
+
+    def push_many(self, rows: np.ndarray, counts: np.ndarray) -> None:
+        """Queue samples of every segment at once: rows (S, K, 10) as :meth:`push`'s, of which the first
+        counts[i] (S,) of segment i are samples (the rest is padding)."""
+        K = rows.shape[1]
+        if K == 0:
+            return
+        self._room(K)
+        if (counts == K).all():
+            self._pend[self._seg[:, None], self._p1[:, None] + self._ar[:K]] = rows
+        else:
+            si, ki = np.nonzero(self._ar[:K] < counts[:, None])
+            self._pend[si, self._p1[si] + ki] = rows[si, ki]
+        self._p1 += counts
+
+    def pending(self) -> int:
+        """Samples queued and not yet taken by a tick, over all segments."""
+        return int((self._p1 - self._p0).sum())
+
+    def _room(self, n: int) -> None:
+        """Make room for n more rows in every segment's queue: move the queues to the front, or grow."""
+        cap = self._pend.shape[1]
+        if int(self._p1.max()) + n <= cap:
+            return
+        L = int((self._p1 - self._p0).max())
+        if L + n > cap:                       # grow: the loop fell behind or the delay is long
+            cap = max(2 * cap, L + n)
+            self._ar = np.arange(cap)
+        idx = np.minimum(self._p0[:, None] + self._ar[:L], self._pend.shape[1] - 1)
+        moved = self._pend[self._seg[:, None], idx]
+        if cap != self._pend.shape[1]:
+            self._pend = np.zeros((self.S, cap, 10))
+        self._pend[:, :L] = moved
+        self._p1 -= self._p0
+        self._p0[:] = 0
 
     def _take(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Pending samples up to t_ns as a padded (S, K, 10) array and counts (S,)."""
-        per = []
-        counts = np.zeros(self.S, dtype=np.int64)
-        for i, chunks in enumerate(self._pending):
-            if not chunks:
-                per.append(None)
-                continue
-            rows = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
-            k = int(np.searchsorted(rows[:, 0], t_ns, side="right"))
-            per.append(rows[:k])
-            counts[i] = k
-            self._pending[i] = [rows[k:]] if k < len(rows) else []
-        K = int(counts.max()) if self.S else 0
-        out = np.zeros((self.S, K, 10))
-        for i, rows in enumerate(per):
-            if rows is not None and len(rows):
-                out[i, :len(rows)] = rows
-        return out, counts
+        """Queued samples up to t_ns (each segment's in order, up to its first later one) as a padded
+        (S, K, 10) array (zeros past each count) and counts (S,)."""
+        n = self._p1 - self._p0
+        K = int(n.max()) if self.S else 0
+        if K == 0:
+            return np.zeros((self.S, 0, 10)), self._zeros
+        ar = self._ar[:K]
+        idx = np.minimum(self._p0[:, None] + ar, self._pend.shape[1] - 1)
+        win = self._pend[self._seg[:, None], idx]                       # (S, K, 10), a copy
+        ok = (ar < n[:, None]) & (win[:, :, 0] <= t_ns)
+        counts = np.where(ok.all(1), K, np.argmin(ok, axis=1))          # up to the first sample not due
+        Kc = int(counts.max())
+        rows = win[:, :Kc]
+        if Kc and not (counts == Kc).all():
+            rows[ar[:Kc] >= counts[:, None]] = 0.0
+        self._p0 += counts
+        return rows, counts
 
     def _intervals(self, rows: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """Each taken sample's interval since the segment's previous one (S, K), s; advances ``last_ns``."""
+        if rows.shape[1] == 0:
+            return np.zeros((self.S, 0))
         t = rows[:, :, 0]
         prev = np.concatenate([self.last_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
         dt = np.clip(np.where(prev >= 0, (t - prev) * 1e-9, 0.0), 1e-6, 1.0)

@@ -140,7 +140,8 @@ class Daemon:
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz)
         self.calstore = sensorcal.Store(state_dir() / "sensors")
-        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore)
+        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore,
+                                 segments=segs)
         self.procedure: sensorcal.Procedure | None = None
         self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):
@@ -397,7 +398,7 @@ class Daemon:
             out.append({
                 "segment": d.segment, "port": p.url, "device": d.device, "serial": d.serial,
                 "open": p.is_open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
-                "lost": c.lost_samples + c.dropped_no_info + self.ports.buffers[d.segment].dropped,
+                "lost": c.lost_samples + c.dropped_no_info + int(self.ports.store.dropped[d.index]),
                 "corrupt": c.crc_errors + c.malformed + c.bad_length,
                 "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
                 "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
@@ -471,9 +472,9 @@ class Daemon:
         next_wd = 0.0
         auto_cal = cfg.calibration.on_start and not self.tracker.calibrated
         auto_every = max(1, int(round(cfg.loop.rate_hz / 2)))      # try twice a second (in ticks: replayable)
-        buffers = [(self.seg_index[s], b) for s, b in self.ports.buffers.items()]
         ls = self.loop_stats
         rp = self.replay
+        store = self.ports.store                        # its segments in the tracker's order
         # monotonic -> wall clock, fixed at start (the frame's wall time is that of its sample instant)
         if rp is None:
             t0 = time.monotonic_ns()
@@ -490,16 +491,14 @@ class Daemon:
                     if wait > 0 and self.stop_event.wait(wait):
                         break
                 rp.feed(deadline)
-                if rp.done and all(len(b) == 0 for _, b in buffers) and \
-                        all(not c for c in self.tracker._pending):
+                if rp.done and len(store) == 0 and self.tracker.pending() == 0:
                     break
             else:
                 wait = (deadline - time.monotonic_ns()) / 1e9
                 if wait > 0 and self.stop_event.wait(wait):
                     break
             start = time.monotonic_ns()
-            for i, b in buffers:
-                self.tracker.push(i, b.drain())
+            self.tracker.push_many(*store.drain())
             t_inst = deadline - delay
             res = self.tracker.tick(t_inst)
             try:

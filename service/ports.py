@@ -1,8 +1,8 @@
 """The port multiplexer: one I/O thread reads every configured serial port with ``selectors``.
 
 Each read is stamped with ``time.monotonic_ns()``, decoded (isptrack.protocol), mapped to host time
-(isptrack.align) and appended to the segment's bounded :class:`SampleBuffer`, which the fusion loop
-drains. A port that fails to open, disappears or errors is closed and reopened with capped backoff;
+(isptrack.align) and appended to the segment's bounded FIFO in one :class:`SampleStore`, which the fusion
+loop drains. A port that fails to open, disappears or errors is closed and reopened with capped backoff;
 the other ports carry on, and nothing raises out of the thread.
 """
 
@@ -33,48 +33,60 @@ BACKOFF_MIN_S = 0.05
 BACKOFF_MAX_S = 0.5
 
 
-class SampleBuffer:
-    """Bounded FIFO of samples of one segment: rows [t_host_ns, gyr3, acc3, mag3] (float64).
+class SampleStore:
+    """Bounded FIFOs of samples, one per segment, in one (S, capacity, 10) array: rows [t_host_ns, gyr3,
+    acc3, mag3] (float64).
 
-    The I/O thread appends, the loop drains; when full, the oldest rows are dropped and counted.
+    The I/O thread pushes one segment's rows at a time; the loop drains every segment at once (one lock,
+    one copy) as a padded (S, K, 10) array and counts (S,). When a segment's FIFO is full its oldest rows
+    are dropped and counted in ``dropped`` (S,).
     """
 
-    def __init__(self, capacity: int = 8192):
+    def __init__(self, segments: list[str], capacity: int = 8192):
+        self.segments = list(segments)
+        self.index = {s: i for i, s in enumerate(self.segments)}
         self.cap = capacity
-        self._a = np.zeros((capacity, 10))
-        self._n = 0
+        S = len(self.segments)
+        self._a = np.zeros((S, capacity, 10))
+        self._n = np.zeros(S, dtype=np.int64)
         self._lock = threading.Lock()
-        self.dropped = 0
-        self.total = 0
+        self.dropped = np.zeros(S, dtype=np.int64)
+        self.total = np.zeros(S, dtype=np.int64)
 
-    def push(self, rows: np.ndarray) -> None:
+    def push(self, i: int, rows: np.ndarray) -> None:
+        """Append rows (n, 10) to segment ``i``'s FIFO."""
         n = len(rows)
         if n == 0:
             return
+        a = self._a[i]
         with self._lock:
-            self.total += n
+            have = int(self._n[i])
+            self.total[i] += n
             if n >= self.cap:
-                self.dropped += self._n + n - self.cap
-                self._a[:] = rows[-self.cap:]
-                self._n = self.cap
+                self.dropped[i] += have + n - self.cap
+                a[:] = rows[-self.cap:]
+                self._n[i] = self.cap
                 return
-            over = self._n + n - self.cap
+            over = have + n - self.cap
             if over > 0:
-                self._a[:self._n - over] = self._a[over:self._n]
-                self._n -= over
-                self.dropped += over
-            self._a[self._n:self._n + n] = rows
-            self._n += n
+                a[:have - over] = a[over:have]
+                have -= over
+                self.dropped[i] += over
+            a[have:have + n] = rows
+            self._n[i] = have + n
 
-    def drain(self) -> np.ndarray:
-        """Everything buffered, oldest first (a copy); the buffer is left empty."""
+    def drain(self) -> tuple[np.ndarray, np.ndarray]:
+        """Everything buffered, oldest first: rows (S, K, 10) (a copy; past each segment's count, stale)
+        and counts (S,). The FIFOs are left empty."""
         with self._lock:
-            out = self._a[:self._n].copy()
-            self._n = 0
-        return out
+            counts = self._n.copy()
+            out = self._a[:, :int(counts.max()) if len(counts) else 0].copy()
+            self._n[:] = 0
+        return out, counts
 
     def __len__(self) -> int:
-        return self._n
+        """Rows buffered over all segments."""
+        return int(self._n.sum())
 
 
 @dataclass
@@ -90,6 +102,7 @@ class DeviceStats:
     cal: object = None            # isptrack.calib.SensorCalibration applied to this device's samples
     cal_key: str = ""
     capture: list | None = None   # raw rows recorded for a calibration procedure
+    index: int = -1               # the segment's row in PortManager.store
     _rate_n: int = 0
     _rate_t: int = 0
 
@@ -131,15 +144,18 @@ class Port:
 
 
 class PortManager:
-    """Owns the ports and the I/O thread. ``buffers[segment]`` are what the loop drains."""
+    """Owns the ports and the I/O thread. ``store`` is what the loop drains, its segments in the order
+    ``segments`` gives (default: the order of ``isps``)."""
 
     def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192, io_period_s: float = 0.002,
-                 calstore=None):
+                 calstore=None, segments: list[str] | None = None):
         by_port: dict[str, list[IspConfig]] = {}
         for i in isps:
             by_port.setdefault(i.port, []).append(i)
         self.ports = [Port(url, g[0].baud, g[0].protocol, g) for url, g in by_port.items()]
-        self.buffers = {i.segment: SampleBuffer(buffer_capacity) for i in isps}
+        self.store = SampleStore(segments or [i.segment for i in isps], buffer_capacity)
+        for _, d in self.device_stats():
+            d.index = self.store.index[d.segment]
         self.io_period_s = io_period_s   # shortest I/O cycle: bytes of fast ISPs are read in batches
         self.calstore = calstore          # service.sensorcal.Store: per-serial sensor calibrations
         self.recorder = None              # service.recorder.Recorder: raw samples to a file
@@ -327,7 +343,7 @@ class PortManager:
             d.capture.append(rows.copy())
         if d.cal is not None:
             rows = d.cal.apply_rows(rows)
-        self.buffers[d.segment].push(rows)
+        self.store.push(d.index, rows)
         d.samples += len(host)
         d.last_rx_ns = t_rx
         d.last_sample_ns = float(host[-1])

@@ -5,11 +5,12 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from isptrack.body import SEGMENTS
 from isptrack.config import IspConfig
-from service.ports import PortManager
+from service.ports import PortManager, SampleStore
 from tests.conftest import ROOT
 
 
@@ -31,9 +32,9 @@ def wait_open(pm, timeout=10.0):
 
 
 def drain_counts(pm, counts):
-    for s, b in pm.buffers.items():
-        rows = b.drain()
-        counts[s] = counts.get(s, 0) + len(rows)
+    _, n = pm.store.drain()
+    for s, k in zip(pm.store.segments, n):
+        counts[s] = counts.get(s, 0) + int(k)
 
 
 def run(tmp_path, seconds, extra=()):
@@ -76,7 +77,7 @@ def test_fifteen_ports_at_1khz_for_10s_lose_nothing(tmp_path):
         c = p.decoder.counters
         assert (c.crc_errors, c.lost_samples, c.dropped_no_info, c.bytes_discarded) == (0, 0, 0, 0), p.url
     assert counts == {s: n for s in SEGMENTS}
-    assert all(b.dropped == 0 for b in pm.buffers.values())
+    assert not pm.store.dropped.any()
 
 
 def test_unplug_and_replug_recovers_one_port_only(tmp_path):
@@ -106,6 +107,25 @@ def test_a_port_that_cannot_open_is_retried_without_harm(url):
         time.sleep(1.5)
         bad = [p for p in pm.ports if p.url == url][0]
         assert not bad.is_open and bad.last_error
-        assert len(pm.buffers["hand_r"].drain()) > 100
+        rows, n = pm.store.drain()
+        assert n[pm.store.index["hand_r"]] > 100
     finally:
         pm.stop()
+
+
+def test_the_sample_store_drains_every_segment_at_once_and_drops_the_oldest_when_full():
+    st = SampleStore(["head", "hand_r"], capacity=8)
+    rows = lambda a, b: np.column_stack([np.arange(a, b, dtype=float), np.zeros((b - a, 9))])  # noqa: E731
+    st.push(1, rows(0, 5))
+    st.push(1, rows(5, 11))            # 11 rows into 8: the three oldest go
+    st.push(0, rows(100, 102))
+    assert len(st) == 10
+    out, n = st.drain()
+    assert list(n) == [2, 8] and out.shape == (2, 8, 10)
+    assert list(out[1, :, 0]) == list(range(3, 11)) and list(out[0, :2, 0]) == [100, 101]
+    assert list(st.dropped) == [0, 3] and list(st.total) == [2, 11]
+    out, n = st.drain()
+    assert len(st) == 0 and list(n) == [0, 0] and out.shape == (2, 0, 10)
+    st.push(0, rows(0, 20))             # more than the capacity in one push
+    out, n = st.drain()
+    assert list(out[0, :, 0]) == list(range(12, 20)) and st.dropped[0] == 12
