@@ -123,7 +123,8 @@ def main():
             # the second row is the first 240 Hz row with the I/O cycle of the previous default (4 ms): a
             # baseline in the same run for the default 8 ms
             for loop_hz, delay, per_key, io in ((100, 10, True, None), (240, 10, True, None), (240, 10, True, 4),
-                                                (240, 2, False, None), (240, 2, True, None), (1000, 2, False, None)):
+                                                (240, 2, False, None), (240, 2, True, None), (1000, 10, True, None),
+                                                (1000, 2, False, None)):
                 s0 = cpu_s(sim.pid)
                 t0 = time.monotonic()
                 r = case(tmp, loop_hz, delay, per_key, io)

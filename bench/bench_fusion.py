@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from isptrack import fusion
+from isptrack import fusion, kernels
 from isptrack import rotations as rot
 from isptrack.sim.motion import make_motion
 from isptrack.sim.sensors import DeviceParams, EmulatedIsp, SensorParams
@@ -91,13 +91,16 @@ def tick_cost():
     m = np.tile([0.0, 21.0, -45.0], (15, 1))
     dt = np.full(15, 0.01)
     for method in fusion.METHODS:
-        f = fusion.make_filter(method, 15)
-        f.update(g, a, m, dt)
-        n = 2000
-        t0 = time.perf_counter()
-        for _ in range(n):
+        for compiled in ((True, False) if kernels.ENABLED else (False,)):
+            kernels.ENABLED = compiled
+            f = fusion.make_filter(method, 15)
             f.update(g, a, m, dt)
-        out[method] = (time.perf_counter() - t0) / n * 1e6
+            n = 2000
+            t0 = time.perf_counter()
+            for _ in range(n):
+                f.update(g, a, m, dt)
+            out[(method, "compiled" if compiled else "numpy")] = (time.perf_counter() - t0) / n * 1e6
+    kernels.ENABLED = kernels.numba is not None and not kernels.REASON
     # baseline in the same run: one numpy matmul of (15, 6, 6), the cheapest batched step there is
     A = rng.normal(size=(15, 6, 6))
     t0 = time.perf_counter()
@@ -116,9 +119,10 @@ def main():
     print("paper (20 Hz): pitch/roll 0.2 deg, heading 1.5 deg; dynamic error ~1 deg, lag 0.9 s")
     cost = tick_cost()
     base = cost.pop("_matmul")
-    print("cost of one tick, 15 segments, one sample each (target < 100 us for the paper's filter):")
-    for k, v in cost.items():
-        print(f"  {k:<15} {v:7.1f} us  ({v / base:5.1f}x one (15,6,6) matmul = {base:.2f} us)")
+    print("cost of one tick, 15 segments, one sample each (target < 100 us for the paper's filter); the "
+          "compiled kernels (isptrack.kernels) beside their numpy reference:")
+    for (method, kind), v in cost.items():
+        print(f"  {method:<15} {kind:<8} {v:7.1f} us  ({v / base:5.1f}x one (15,6,6) matmul = {base:.2f} us)")
 
 
 if __name__ == "__main__":

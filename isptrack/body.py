@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isptrack import kernels
 from isptrack import rotations as rot
 
 SEGMENTS: tuple[str, ...] = (
@@ -182,6 +183,10 @@ class BodyModel:
         self._par0 = np.maximum(self.parent_idx, 0)
         self._offset_col = np.where((self.parent_idx >= 0)[:, None], self.offset, 0.0)[:, :, None]
         self._distal_col = self.distal[:, :, None]
+        # for the compiled pose: segments parents first, and the twist limits as contiguous arrays
+        self._order = np.argsort(depth, kind="stable").astype(np.int64)
+        self._lim_lo = np.ascontiguousarray(self.limit_twist[:, 0])
+        self._lim_hi = np.ascontiguousarray(self.limit_twist[:, 1])
         jidx = {c: j for j, c in enumerate(self.joint_child)}
         self.level_joints = [np.array([jidx[i] for i in lev]) for lev in self.levels]
         self._anchor_state: tuple[int, np.ndarray] | None = None
@@ -251,6 +256,8 @@ class BodyModel:
     def pose(self, R_world_seg: np.ndarray) -> Pose:
         """Joint angles, limits and positions of every segment from their orientations (S, 3, 3).
         ``limit`` flags the joints past their limits as measured; with ``clamp`` the pose is clamped."""
+        if kernels.ENABLED and not self.clamp:
+            return self._pose_compiled(R_world_seg)
         q = rot.quat_from_matrix(R_world_seg)
         q_pc, axis, theta = self.joint_angles(R_world_seg, q)
         swing, twist = rot.swing_twist_z(q_pc)
@@ -261,6 +268,24 @@ class BodyModel:
             q_pc, axis, theta = self.joint_angles(R_world_seg, q)
         prox, dist = self.positions(R_world_seg)
         return Pose(R_world_seg, q, prox, dist, theta, axis, swing, twist, limit)
+
+
+    def _pose_compiled(self, R_world_seg: np.ndarray) -> Pose:
+        """:meth:`pose` in one compiled call (isptrack.kernels; the numpy code above is its reference)."""
+        S, J = len(self.segments), len(self.joints)
+        R = np.ascontiguousarray(R_world_seg, dtype=float)
+        q, q_pc, axis = np.empty((S, 4)), np.empty((J, 4)), np.empty((J, 3))
+        theta, swing, twist = np.empty(J), np.empty(J), np.empty(J)
+        limit = np.empty(J, dtype=np.bool_)
+        prox, dist = np.empty((S, 3)), np.empty((S, 3))
+        kernels.pose(R, self.joint_parent, self.joint_child, self._order, self.parent_idx, self.offset,
+                     self.distal, self.root_pos, self.limit_swing, self._lim_lo, self._lim_hi,
+                     q, q_pc, axis, theta, swing, twist, limit, prox, dist)
+        if self.pin is not None or self.anchor == "stance_foot":
+            shift = self._anchor_shift(prox, dist)
+            prox += shift
+            dist += shift
+        return Pose(R, q, prox, dist, theta, axis, swing, twist, limit)
 
 
 def _npose_positions(geom: Geometry, distal: bool = False) -> dict[str, np.ndarray]:

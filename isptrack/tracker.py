@@ -71,6 +71,9 @@ class Tracker:
                  body: BodyModel | None = None, calibration: MountCalibration | None = None,
                  still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
                  batched: bool = True, correct_hz: float | None = None):
+        self._args = dict(method=method, rate_hz=rate_hz, timeout_s=timeout_s, params=params, body=body,
+                          still_s=still_s, loop_hz=loop_hz, reference=reference, batched=batched,
+                          correct_hz=correct_hz)
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz)
@@ -239,6 +242,21 @@ class Tracker:
         res = TickResult(self.tick_no, t_ns, pose, valid, f.flags.copy(), counts, self.last_ns.copy())
         self.tick_no += 1
         return res
+
+    def warm_up(self) -> None:
+        """Run a twin of this tracker (same segments, method and rates; this one untouched) over a few ticks
+        of still synthetic samples, one and several per tick, so that the compiled kernels
+        (isptrack.kernels) are compiled, or loaded from their cache, before the first real tick."""
+        twin = Tracker(self.segments, **self._args)
+        rows = np.zeros((self.S, 3, 10))
+        rows[:, :, 6], rows[:, :, 8], rows[:, :, 9] = 9.80665, 21.0, -45.0
+        t = 1_000_000
+        for k in range(2 * twin.hold + 2):
+            n = 1 + k % 3
+            rows[:, :n, 0] = t + np.arange(1, n + 1) * 1_000_000
+            twin.push_many(rows[:, :n], np.full(self.S, n))
+            t += n * 1_000_000
+            twin.tick(t)
 
     def calibrate(self, heading_rad: float | None = None, pose: str = "npose") -> MountCalibration:
         """N-pose calibration from the last ``still_s`` of ticks; raises CalibrationError with a reason."""

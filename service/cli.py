@@ -376,6 +376,9 @@ def cmd_health(args) -> int:
         print(f"{h['subject']}: {h['state']}  (isptrack {h['version']}, up {h['uptime_s']:.0f} s)")
         print(f"loop {lp['measured_hz']:.1f}/{lp['rate_hz']:.0f} Hz  jitter p50 {lp['jitter_us_p50']:.0f} us "
               f"p99 {lp['jitter_us_p99']:.0f} us  overruns {lp['overruns']}")
+        k = lp.get("kernels") or {}
+        print("kernels: " + (f"compiled (numba {k.get('numba')})" if k.get("compiled") else
+                             f"numpy ({k.get('reason') or 'unknown'})"))
         print(f"calibration: {h['calibration'].get('state')}")
         print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7}  ignoring")
         for x in h["isp"]:

@@ -24,7 +24,7 @@ import numpy as np
 import zenoh
 
 import isptrack
-from isptrack import calib, recording
+from isptrack import calib, kernels, recording
 from isptrack import config as cfgmod
 from isptrack import messages as msg
 from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibration
@@ -417,7 +417,7 @@ class Daemon:
             state = "degraded"
         return {"v": 1, "subject": self.subject, "state": state, "version": isptrack.__version__,
                 "uptime_s": time.monotonic() - self.t_start, "isp": isp,
-                "loop": self.loop_stats.summary(self.cfg.loop.rate_hz),
+                "loop": {**self.loop_stats.summary(self.cfg.loop.rate_hz), "kernels": kernels.status()},
                 "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
                 "calibration": self.last_calibration, "sensor_calibration": self.last_sensor_calibration,
                 "recording": (self.ports.recorder.status() if self.ports.recorder is not None
@@ -541,6 +541,7 @@ class Daemon:
                 k_new = (end - t0) // period + 1
                 ls.skipped += int(k_new - k)
                 k = int(k_new)
+            self.ports.next_tick_ns = t0 + k * period     # the I/O thread starts no read just before it
 
     def _handle_calibration(self, res, auto: bool) -> None:
         while True:
@@ -554,6 +555,11 @@ class Daemon:
             self._calibrate()      # refused quietly while the subject is not still; retried later
 
     def run(self) -> int:
+        t = time.monotonic()
+        self.tracker.warm_up()          # the compiled kernels, before READY and the watchdog
+        k = kernels.status()
+        log.info("fusion kernels: %s (%.1f s)", "compiled (numba %s)" % k["numba"] if k["compiled"] else
+                 f"numpy ({k['reason']})", time.monotonic() - t)
         with zenoh.open(self._zenoh_config()) as s:
             self.session = s
             self._declare(s)

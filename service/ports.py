@@ -160,6 +160,8 @@ class PortManager:
         self.calstore = calstore          # service.sensorcal.Store: per-serial sensor calibrations
         self.recorder = None              # service.recorder.Recorder: raw samples to a file
         self.raw_tap: deque | None = None  # raw sample records for publishing (the loop pops them)
+        self.next_tick_ns = 0              # the loop's next deadline (monotonic ns), set by the loop ...
+        self.tick_guard_ns = 200_000       # ... which no read starts this close before
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -225,7 +227,19 @@ class PortManager:
                 except OSError:
                     pass
                 continue
+            if self._yield_to_loop():
+                t_rx = time.monotonic_ns()    # bytes read from now on may have come meanwhile: a later stamp
             self._read(p, t_rx)
+
+    def _yield_to_loop(self) -> bool:
+        """Just before the loop's next deadline (``next_tick_ns``), wait until it has begun its tick: a read
+        holds the interpreter lock for tens of microseconds, and the tick should not wait for it. True if
+        it waited."""
+        d = self.next_tick_ns - time.monotonic_ns()
+        if 0 < d <= self.tick_guard_ns:
+            time.sleep(d / 1e9 + 50e-6)
+            return True
+        return False
 
     def _open(self, p: Port) -> None:
         try:

@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from isptrack import kernels
 from isptrack import rotations as rot
 
 FLAG_ACC = 1      # accelerometer down-weighted (linear acceleration)
@@ -115,6 +116,7 @@ class Zhu2004:
         self._ones = np.ones(n)
         self._eye6 = np.eye(6)
         self._eye_b = np.repeat(np.eye(ns)[None], n, axis=0)
+        self._eye3_b = np.repeat(np.eye(3)[None], n, axis=0)
         self._acc_w2 = params.acc_noise_mps2_rthz**2
         self._acc_m2 = params.acc_motion_std_mps2**2
         self._mag_w2 = params.mag_noise_ut_rthz**2
@@ -130,6 +132,7 @@ class Zhu2004:
         self.rest_gyr = np.zeros((n, 3))    # 0.5 s means for rest detection
         self.rest_acc = np.zeros((n, 3))
         self.rest_time = np.zeros(n)        # how long the segment has been at rest, s
+        self._kprm = None                   # the parameters as isptrack.kernels takes them (built on first use)
 
     @property
     def bias(self) -> np.ndarray:
@@ -228,6 +231,15 @@ class Zhu2004:
             return self.update(gyr[:, 0], acc[:, 0], mag[:, 0], dt[:, 0], counts > 0)
         have = counts > 0
         _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
+        if kernels.ENABLED:
+            B = self.n
+            C, T, z, gm = np.empty((B, 3, 3)), np.empty(B), np.empty((B, 6)), np.empty((B, 3))
+            last, nz, M = np.empty((B, 3)), np.empty(B), np.empty((B, 3, 3))
+            kernels.zhu_gather(gyr, acc, mag, np.asarray(dt, dtype=float), counts.astype(np.int64), self.bias,
+                               self.last_gyr, float(self.p.gyr_prev_weight), C, T, z, gm, last, nz, M)
+            self.last_gyr = last
+            self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M if self.p.lever_tau_s > 0 else None)
+            return
         B = self.n
         on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
         w, Phis = self._rates(gyr, dt, on)
@@ -270,8 +282,14 @@ class Zhu2004:
         sensor-frame vectors over up to K samples per segment (gyr (B, K, 3) rad/s, dt (B, K) s, counts
         (B,)), so that ``matrix(dt_ahead, pre=C, gyr=newest)`` is the orientation after them. ``last_gyr``
         (B, 3): the sample before the first (for ``gyr_prev_weight``; default the filter's last)."""
+        gyr = np.asarray(gyr, dtype=float)
+        if kernels.ENABLED and self.p.gyr_prev_weight == 0:
+            C = np.empty((self.n, 3, 3))
+            kernels.chain_transitions(gyr - self.bias[:, None], np.asarray(dt, dtype=float),
+                                      np.asarray(counts, dtype=np.int64), C)
+            return C
         on = np.arange(gyr.shape[1])[None, :] < np.asarray(counts)[:, None]
-        _, Phis = self._rates(np.asarray(gyr, dtype=float), dt, on, last_gyr)
+        _, Phis = self._rates(gyr, dt, on, last_gyr)
         C = Phis[:, 0]
         for k in range(1, Phis.shape[1]):
             C = Phis[:, k] @ C
@@ -280,6 +298,8 @@ class Zhu2004:
     def _step(self, Phi, dt, acc, mag, run, navg, gyr, M=None):
         """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
         ``navg`` samples) measurement; ``M`` (B,3,3) maps the lever arm to its acceleration."""
+        if kernels.ENABLED:
+            return self._step_compiled(Phi, dt, acc, mag, run, navg, gyr, M)
         p = self.p
         B, ns = self.n, self.ns
         full = bool(run.all())
@@ -418,6 +438,38 @@ class Zhu2004:
         self.r_acc, self.r_mag = keep(full, run, a_std, self.r_acc), keep(full, run, m_std, self.r_mag)
         self.lam, self.flags = keep(full, run, lam, self.lam), keep(full, run, flags, self.flags)
 
+    def _kernel_params(self) -> np.ndarray:
+        p = self.p
+        k = kernels
+        v = np.zeros(k.N_PARAMS)
+        v[k.P_GYR2], v[k.P_BIAS2] = p.gyr_noise_rps_rthz**2, p.bias_rw_rps_rts**2
+        v[k.P_ACCW2], v[k.P_ACCM2], v[k.P_MAGW2] = self._acc_w2, self._acc_m2, self._mag_w2
+        v[k.P_LEVER_TAU] = p.lever_tau_s
+        v[k.P_LPF], (v[k.P_K2], v[k.P_K1]) = float(p.acc_lpf_s > 0), self._lpf_k
+        v[k.P_REST], v[k.P_REST_G2], v[k.P_REST_A2] = float(p.rest_bias), p.rest_gyr_rps**2, p.rest_acc_mps2**2
+        v[k.P_REST_S], v[k.P_REST_STD2] = p.rest_s, p.rest_bias_std_rps**2
+        v[k.P_HEADING], v[k.P_ADAPTIVE] = float(p.mag_heading_only), float(p.adaptive)
+        v[k.P_ACC_GAIN], v[k.P_MAG_GAIN], v[k.P_DIP_GAIN] = p.acc_reject_gain, p.mag_reject_gain, p.mag_dip_reject_gain
+        v[k.P_FIELD_S], v[k.P_FLAG_RATIO], v[k.P_ACC_FLAG2] = p.field_learn_s, p.flag_ratio, p.acc_flag_mps2**2
+        v[k.P_FADING], v[k.P_FADING_MAX] = float(p.fading), p.fading_max
+        return v
+
+    def _step_compiled(self, Phi, dt, acc, mag, run, navg, gyr, M):
+        """:meth:`_step` in one compiled call (isptrack.kernels), the state updated in place."""
+        if self._kprm is None:
+            self._kprm = self._kernel_params()
+        for name in ("x", "P", "lam", "flags", "r_acc", "r_mag", "lever"):   # own the arrays written in place
+            a = getattr(self, name)
+            if not a.flags.writeable or not a.flags.c_contiguous or a is self._ones or a is self._noflags:
+                setattr(self, name, np.array(a, order="C"))
+        f = np.ascontiguousarray
+        kernels.zhu_step(f(Phi, dtype=float), f(np.broadcast_to(dt, (self.n,)), dtype=float), f(acc, dtype=float),
+                         f(mag, dtype=float), f(run, dtype=np.bool_), f(np.broadcast_to(navg, (self.n,)), dtype=float),
+                         f(gyr, dtype=float), self._eye3_b if M is None else f(M, dtype=float), M is not None,
+                         self._kprm, self._ridge, self.x, self.P, self.acc_lpf, self.acc_lpf_rate, self.lever,
+                         self._lever_A, self._lever_b, self.rest_gyr, self.rest_acc, self.rest_time, self.field_norm,
+                         self.field_dip, self.r_acc, self.r_mag, self.lam, self.flags)
+
     def matrix(self, dt_ahead=None, pre=None, gyr=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro (or
         ``gyr`` (B, 3), rad/s), after the transition ``pre`` (B, 3, 3) from :meth:`transition` of samples
@@ -425,6 +477,11 @@ class Zhu2004:
         if dt_ahead is None and pre is None:
             return rot.triad(self.x[:, :3], self.x[:, 3:6])
         w = (self.last_gyr if gyr is None else gyr) - self.bias
+        if kernels.ENABLED:
+            out = np.empty((self.n, 3, 3))
+            ahead = np.broadcast_to(np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float), (self.n,))
+            kernels.zhu_orientation(self.x, w, ahead, self._eye3_b if pre is None else pre, pre is not None, out)
+            return out
         Phi = rot.rotvec_to_matrix(-w * np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)[..., None])
         if pre is not None:
             Phi = Phi @ pre

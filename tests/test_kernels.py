@@ -1,0 +1,133 @@
+"""The compiled kernels (isptrack.kernels) against the numpy code they replace, kept as the reference."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from isptrack import fusion, kernels
+from isptrack import rotations as rot
+from isptrack.body import BodyModel
+from isptrack.sim.sensors import SensorParams
+from tests.conftest import ROOT
+from tests.test_fusion import record
+
+pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason=f"compiled kernels not in use: {kernels.REASON}")
+
+
+def both(fn):
+    """fn() with the compiled kernels, then with the numpy reference."""
+    try:
+        a = fn()
+        kernels.ENABLED = False
+        b = fn()
+    finally:
+        kernels.ENABLED = True
+    return a, b
+
+
+def _rotations(rng, n):
+    R = rot.rotvec_to_matrix(rng.normal(0, 1.5, (n, 3)))
+    R[0] = np.eye(3)                                            # identity
+    R[1] = rot.rot_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi)   # half turns: Shepperd's branches
+    R[2] = rot.rot_axis_angle(np.array([1.0, 0.0, 0.0]), np.pi)
+    R[3] = rot.rot_axis_angle(np.array([0.0, 0.0, 1.0]), np.pi - 1e-9)
+    return R
+
+
+@pytest.mark.parametrize("segments,root,anchor", [(None, "lower_trunk", "fixed"), (None, "foot_l", "fixed"),
+                                                  (None, "lower_trunk", "stance_foot"),
+                                                  (["upper_trunk", "upper_arm_r", "lower_arm_r", "hand_r"],
+                                                   "lower_trunk", "fixed")])
+def test_compiled_pose_equals_the_reference(segments, root, anchor):
+    rng = np.random.default_rng(4)
+    kw = {} if segments is None else {"segments": segments}
+    for trial in range(20):
+        models = [BodyModel(root=root, anchor=anchor, **kw) for _ in range(2)]
+        R = _rotations(rng, len(models[0].segments))
+        if trial % 2:
+            R[:, :, :] = R[0]                                   # every joint at zero
+        a = models[0].pose(R)
+        kernels.ENABLED = False
+        try:
+            b = models[1].pose(R)
+        finally:
+            kernels.ENABLED = True
+        for name in ("quat", "p_prox", "p_dist", "joint_angle", "joint_axis", "joint_swing", "joint_twist"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12, err_msg=name)
+        np.testing.assert_array_equal(a.joint_limit, b.joint_limit)
+
+
+def test_compiled_orientation_and_transitions_equal_the_reference():
+    rng = np.random.default_rng(5)
+    f = fusion.make_filter("zhu2004_robust", 8)
+    f.x[:, :6] = rng.normal(0, 10, (8, 6))
+    f.x[0, :3] = 0.0                                            # no gravity yet: level
+    f.x[1, 3:6] = f.x[1, :3] * 2.0                              # field along gravity: any heading
+    f.x[:, 6:] = rng.normal(0, 0.01, (8, 3))                    # a bias
+    f.last_gyr[:] = rng.normal(0, 2, (8, 3))
+    pre = rot.rotvec_to_matrix(rng.normal(0, 0.2, (8, 3)))
+    ahead = rng.uniform(0, 0.02, 8)
+    gyr = rng.normal(0, 3, (8, 6, 3))
+    new = rng.normal(0, 3, (8, 3))
+    for args in ((ahead, pre, new), (ahead, None, None), (0.005, pre, None)):
+        a, b = both(lambda: f.matrix(*args))                    # noqa: B023
+        np.testing.assert_allclose(a, b, atol=1e-12)
+        assert np.allclose(a @ np.swapaxes(a, 1, 2), np.eye(3), atol=1e-12)
+    counts = np.array([0, 1, 2, 3, 4, 5, 6, 6])
+    dt = rng.uniform(0.001, 0.01, (8, 6))
+    a, b = both(lambda: f.transition(gyr, dt, counts))
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_array_equal(a[0], np.eye(3))
+
+
+@pytest.mark.parametrize("method", ["zhu2004", "zhu2004_fading", "zhu2004_bias", "zhu2004_robust"])
+def test_compiled_kalman_step_follows_the_reference_over_a_walk(method):
+    # 20 s of walking, three lanes (one of them masked now and then), steps of one to five samples: the
+    # compiled step and gathering and the numpy reference stay within 1e-9 in state and covariance
+    t, gyr, acc, mag, _ = record("walk", SensorParams(), rate=100, dur=20)
+
+    def run():
+        f = fusion.make_filter(method, 3)
+        rng = np.random.default_rng(0)
+        k = 0
+        flags = []
+        while k < len(t) - 8:
+            n = int(rng.integers(1, 6))
+            G, A, M = (np.stack([v[k:k + n]] * 3) for v in (gyr, acc, mag))
+            counts = np.array([n, max(n - 1, 0), n])
+            if n == 1:
+                f.update(G[:, 0], A[:, 0], M[:, 0], np.full(3, 0.01), counts > 0)
+            else:
+                f.update_many(G, A, M, np.full((3, n), 0.01), counts)
+            flags.append(f.flags.copy())
+            k += n
+        return f, np.array(flags)
+    (fa, fl_a), (fb, fl_b) = both(run)
+    np.testing.assert_allclose(fa.x, fb.x, atol=1e-9)
+    np.testing.assert_allclose(fa.P, fb.P, atol=1e-9)
+    for name in ("acc_lpf", "lever", "rest_time", "field_norm", "r_acc", "r_mag", "lam"):
+        np.testing.assert_allclose(getattr(fa, name), getattr(fb, name), atol=1e-9, err_msg=name)
+    np.testing.assert_array_equal(fl_a, fl_b)
+
+
+def test_without_executable_memory_the_numpy_reference_runs():
+    # systemd's MemoryDenyWriteExecute, as the kernel's PR_SET_MDWE: numba cannot run, the daemon must
+    code = (
+        "import ctypes, numpy as np\n"
+        "libc = ctypes.CDLL(None, use_errno=True)\n"
+        "if libc.prctl(65, 1, 0, 0, 0) != 0: raise SystemExit('no PR_SET_MDWE: ' + str(ctypes.get_errno()))\n"
+        "from isptrack import kernels\n"
+        "from isptrack.tracker import Tracker\n"
+        "tr = Tracker(['upper_trunk', 'head'], loop_hz=1000, correct_hz=100)\n"
+        "rows = np.zeros((3, 10)); rows[:, 0] = [1e7, 1.5e7, 2e7]; rows[:, 6] = 9.8; rows[:, 8:] = [21, -45]\n"
+        "tr.push(0, rows); tr.push(1, rows)\n"
+        "valid = [tr.tick(int(2.5e7) + k * 1000000).valid.all() for k in range(10)][-1]\n"
+        "print(kernels.status()['compiled'], kernels.status()['reason'], valid)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    if "no PR_SET_MDWE" in r.stderr:
+        pytest.skip(r.stderr.strip())
+    assert r.returncode == 0, r.stderr
+    compiled, reason, valid = r.stdout.split(" ", 1)[0], r.stdout, r.stdout.split()[-1]
+    assert compiled == "False" and "executable memory" in reason and valid == "True"
