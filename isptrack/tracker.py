@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from isptrack import fusion
+from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.fusion.zhu2004 import Zhu2004Params
 
@@ -87,10 +87,13 @@ class Tracker:
         self.last_ns = np.full(self.S, -1, dtype=np.int64)
         self.last_R = np.repeat(np.eye(3)[None], self.S, axis=0)   # last valid segment orientation
         self.window = _Window(max(2, int(round(still_s * loop_hz))), self.S)
-        # queued samples: segment i's are _pend[i, _p0[i]:_p1[i]]
+        # queued samples of segment i: _pend[i, _p0[i]:_p1[i]]; those before _pp[i] were taken by ticks
+        # between corrections (multi-rate) and wait for the next one; _last_f: the filter's newest sample
         self._pend = np.zeros((self.S, 256, 10))
         self._p0 = np.zeros(self.S, dtype=np.int64)
+        self._pp = np.zeros(self.S, dtype=np.int64)
         self._p1 = np.zeros(self.S, dtype=np.int64)
+        self._last_f = np.full(self.S, -1, dtype=np.int64)
         self._ar = np.arange(256)
         self._seg = np.arange(self.S)
         self._zeros = np.zeros(self.S, dtype=np.int64)
@@ -99,9 +102,7 @@ class Tracker:
         self.hold = 1
         if correct_hz and hasattr(self.filter, "transition") and batched:
             self.hold = max(1, int(round(loop_hz / correct_hz)))
-        self._held: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._pre: np.ndarray | None = None     # transition of the held samples (S, 3, 3)
-        self._pre_gyr = self.gyr                # the gyro sample before the next to be held
+        self._pre: np.ndarray | None = None     # transition of the samples taken since the correction
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, 10) = [t_host_ns, gyr xyz, acc xyz, mag xyz]."""
@@ -119,16 +120,16 @@ class Tracker:
         if K == 0:
             return
         self._room(K)
-        if (counts == K).all():
-            self._pend[self._seg[:, None], self._p1[:, None] + self._ar[:K]] = rows
-        else:
-            si, ki = np.nonzero(self._ar[:K] < counts[:, None])
-            self._pend[si, self._p1[si] + ki] = rows[si, ki]
+        if kernels.ENABLED:
+            kernels.queue_push(self._pend, self._p1, rows, np.asarray(counts, dtype=np.int64))
+            return
+        si, ki = np.nonzero(self._ar[:K] < counts[:, None])
+        self._pend[si, self._p1[si] + ki] = rows[si, ki]
         self._p1 += counts
 
     def pending(self) -> int:
         """Samples queued and not yet taken by a tick, over all segments."""
-        return int((self._p1 - self._p0).sum())
+        return int((self._p1 - self._pp).sum())
 
     def _room(self, n: int) -> None:
         """Make room for n more rows in every segment's queue: move the queues to the front, or grow."""
@@ -145,39 +146,41 @@ class Tracker:
             self._pend = np.zeros((self.S, cap, 10))
         self._pend[:, :L] = moved
         self._p1 -= self._p0
+        self._pp -= self._p0
         self._p0[:] = 0
 
-    def _take(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Queued samples up to t_ns (each segment's in order, up to its first later one) as a padded
-        (S, K, 10) array (zeros past each count) and counts (S,)."""
-        n = self._p1 - self._p0
-        K = int(n.max()) if self.S else 0
-        if K == 0:
-            return np.zeros((self.S, 0, 10)), self._zeros
-        ar = self._ar[:K]
-        idx = np.minimum(self._p0[:, None] + ar, self._pend.shape[1] - 1)
+    def _take(self, start: np.ndarray, t_ns: int, prev_ns: np.ndarray):
+        """Each segment's queued rows from ``start`` (S,) up to the first later than t_ns: a padded (S, K,
+        10) array (zeros past each count), their intervals (S, K) s since the sample before (prev_ns (S,),
+        the first's; -1: none) and counts (S,). Sets ``last_ns`` and ``gyr`` from the newest taken."""
+        n = self._p1 - start
+        Kmax = int(n.max()) if self.S else 0
+        rows, dt = np.zeros((self.S, Kmax, 10)), np.full((self.S, Kmax), 1e-6)   # padding: 1e-6 s, as clipped
+        if Kmax == 0:
+            return rows, dt, self._zeros
+        if kernels.ENABLED:
+            counts = np.empty(self.S, dtype=np.int64)
+            K = kernels.queue_take(self._pend, start, self._p1, float(t_ns), prev_ns, rows, dt, counts,
+                                   self.last_ns, self.gyr)
+            return rows[:, :K], dt[:, :K], counts
+        ar = self._ar[:Kmax]
+        idx = np.minimum(start[:, None] + ar, self._pend.shape[1] - 1)
         win = self._pend[self._seg[:, None], idx]                       # (S, K, 10), a copy
         ok = (ar < n[:, None]) & (win[:, :, 0] <= t_ns)
-        counts = np.where(ok.all(1), K, np.argmin(ok, axis=1))          # up to the first sample not due
-        Kc = int(counts.max())
-        rows = win[:, :Kc]
-        if Kc and not (counts == Kc).all():
-            rows[ar[:Kc] >= counts[:, None]] = 0.0
-        self._p0 += counts
-        return rows, counts
-
-    def _intervals(self, rows: np.ndarray, counts: np.ndarray) -> np.ndarray:
-        """Each taken sample's interval since the segment's previous one (S, K), s; advances ``last_ns``."""
-        if rows.shape[1] == 0:
-            return np.zeros((self.S, 0))
+        counts = np.where(ok.all(1), Kmax, np.argmin(ok, axis=1))       # up to the first sample not due
+        K = int(counts.max())
+        rows = win[:, :K]
+        rows[ar[:K] >= counts[:, None]] = 0.0
+        if K == 0:
+            return rows, dt[:, :0], counts
         t = rows[:, :, 0]
-        prev = np.concatenate([self.last_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
+        prev = np.concatenate([prev_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
         dt = np.clip(np.where(prev >= 0, (t - prev) * 1e-9, 0.0), 1e-6, 1.0)
-        last = t[self._seg, np.maximum(counts - 1, 0)].astype(np.int64)
         have = counts > 0
-        self.last_ns = np.where(have, last, self.last_ns)
-        self.gyr = np.where(have[:, None], rows[self._seg, np.maximum(counts - 1, 0), 1:4], self.gyr)
-        return dt
+        newest = rows[self._seg, np.maximum(counts - 1, 0)]
+        self.last_ns = np.where(have, newest[:, 0].astype(np.int64), self.last_ns)
+        self.gyr = np.where(have[:, None], newest[:, 1:4], self.gyr)
+        return rows, dt, counts
 
     def _update(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray) -> None:
         """The filter's Kalman steps over taken samples: one per segment (update_many), or one per sample."""
@@ -191,44 +194,29 @@ class Tracker:
             x = rows[:, r]
             f.update(x[:, 1:4], x[:, 4:7], x[:, 7:10], dt[:, r], counts > r)
 
-    def _merge_held(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The samples held since the last correction as one padded (S, K, 10) array, intervals, counts."""
-        held = [h for h in self._held if h[0].shape[1]]
-        self._held = []
-        if len(held) <= 1:
-            return held[0] if held else (np.zeros((self.S, 0, 10)), np.zeros((self.S, 0)), self._zeros)
-        counts = sum(h[2] for h in held)
-        K = int(counts.max())
-        rows, dts = np.zeros((self.S, K, 10)), np.ones((self.S, K))
-        off = np.zeros(self.S, dtype=np.int64)
-        for r, dt, c in held:
-            si, ki = np.nonzero(np.arange(r.shape[1])[None, :] < c[:, None])
-            rows[si, off[si] + ki] = r[si, ki]
-            dts[si, off[si] + ki] = dt[si, ki]
-            off += c
-        return rows, dts, counts
-
     def tick(self, t_ns: int) -> TickResult:
         """Advance every segment to host instant ``t_ns`` and compute the body there."""
         t_ns = int(t_ns)
-        rows, counts = self._take(t_ns)
         f = self.filter
-        dt = self._intervals(rows, counts)
-        if self.hold > 1:
-            # multi-rate: the gyro carries every segment through every sample up to the instant each tick;
-            # the Kalman correction runs every ``hold`` ticks over the samples held since the last one
-            self._held.append((rows, dt, counts))
-            if (self.tick_no + 1) % self.hold == 0:
-                self._update(*self._merge_held())
-                self._pre = None
-            elif rows.shape[1]:
-                C = f.transition(rows[:, :, 1:4], dt, counts, self._pre_gyr)
+        if self.hold > 1 and (self.tick_no + 1) % self.hold:
+            # multi-rate, between corrections: the new samples only turn the orientation (their gyro); they
+            # stay queued (from _p0) for the next correction
+            gyr_before = self.gyr.copy()
+            rows, dt, counts = self._take(self._pp, t_ns, self.last_ns)
+            self._pp += counts
+            if rows.shape[1]:
+                C = f.transition(rows[:, :, 1:4], dt, counts, gyr_before)
                 self._pre = C if self._pre is None else C @ self._pre
-                self._pre_gyr = self.gyr
+            consumed = counts
         else:
+            # a correction: the Kalman step over every sample since the last one, up to the instant
+            rows, dt, counts = self._take(self._p0, t_ns, self._last_f)
+            consumed = self._p0 + counts - self._pp
+            self._p0 += counts
+            self._pp[:] = self._p0
+            self._last_f = self.last_ns.copy()
             self._update(rows, dt, counts)
-        if self._pre is None:
-            self._pre_gyr = self.gyr
+            self._pre = None
         have = self.last_ns >= 0
         age = np.where(have, t_ns - self.last_ns, np.iinfo(np.int64).max)
         valid = have & (age <= self.timeout_ns) & f.initialised
@@ -239,7 +227,7 @@ class Tracker:
         self.last_R = R_seg
         self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
         pose = self.body.pose(R_seg)
-        res = TickResult(self.tick_no, t_ns, pose, valid, f.flags.copy(), counts, self.last_ns.copy())
+        res = TickResult(self.tick_no, t_ns, pose, valid, f.flags.copy(), consumed, self.last_ns.copy())
         self.tick_no += 1
         return res
 

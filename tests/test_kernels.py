@@ -131,3 +131,50 @@ def test_without_executable_memory_the_numpy_reference_runs():
     assert r.returncode == 0, r.stderr
     compiled, reason, valid = r.stdout.split(" ", 1)[0], r.stdout, r.stdout.split()[-1]
     assert compiled == "False" and "executable memory" in reason and valid == "True"
+
+
+@pytest.mark.parametrize("correct_hz", [None, 100.0])
+def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
+    # 15 segments, samples arriving up to 20 ms ahead of the tick's instant in uneven batches (and one
+    # burst that makes the queue grow), one segment silent for a while: frame by frame the same
+    from isptrack.body import SEGMENTS
+    from isptrack.tracker import Tracker
+    rng = np.random.default_rng(6)
+    trackers = {}
+    for compiled in (True, False):
+        kernels.ENABLED = compiled
+        trackers[compiled] = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz)
+    kernels.ENABLED = True
+    next_t = np.full(15, 1_000_000.0)
+    try:
+        for k in range(700):
+            t_tick = (k + 1) * 1_000_000
+            n = rng.integers(0, 4, 15)
+            n[3] = 0 if 200 <= k < 500 else n[3]                 # segment 3 falls silent, then comes back
+            if k == 300:
+                n[5] = 400                                        # a burst: the queue must grow
+            K = int(n.max())
+            rows = np.zeros((15, K, 10))
+            for i in range(15):
+                next_t[i] = max(next_t[i], t_tick - 10e6)        # a silent ISP resumes in the present
+                ts = next_t[i] + np.arange(n[i]) * 1e6 / 1.5
+                next_t[i] = ts[-1] + 1e6 / 1.5 if n[i] else next_t[i]
+                rows[i, :n[i], 0] = ts
+                rows[i, :n[i], 1:4] = rng.normal(0, 1.0, (n[i], 3))
+                rows[i, :n[i], 4:7] = [0.0, 0.0, 9.81] + rng.normal(0, 0.3, (n[i], 3))
+                rows[i, :n[i], 7:10] = [0.0, 21.0, -45.0] + rng.normal(0, 0.5, (n[i], 3))
+            res = {}
+            for compiled in (True, False):
+                kernels.ENABLED = compiled
+                trackers[compiled].push_many(rows, n)
+                res[compiled] = trackers[compiled].tick(t_tick - 20_000_000)
+            kernels.ENABLED = True
+            a, b = res[True], res[False]
+            np.testing.assert_array_equal(a.valid, b.valid)
+            np.testing.assert_array_equal(a.consumed, b.consumed)
+            np.testing.assert_array_equal(a.last_ns, b.last_ns)
+            np.testing.assert_allclose(a.pose.quat, b.pose.quat, atol=1e-9)
+            np.testing.assert_allclose(a.pose.p_dist, b.pose.p_dist, atol=1e-9)
+    finally:
+        kernels.ENABLED = True
+    assert a.valid.all() and trackers[True].pending() == trackers[False].pending() > 0

@@ -479,7 +479,9 @@ class Zhu2004:
         w = (self.last_gyr if gyr is None else gyr) - self.bias
         if kernels.ENABLED:
             out = np.empty((self.n, 3, 3))
-            ahead = np.broadcast_to(np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float), (self.n,))
+            ahead = np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)
+            if ahead.shape != (self.n,):
+                ahead = np.full(self.n, float(ahead))
             kernels.zhu_orientation(self.x, w, ahead, self._eye3_b if pre is None else pre, pre is not None, out)
             return out
         Phi = rot.rotvec_to_matrix(-w * np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)[..., None])
