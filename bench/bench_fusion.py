@@ -90,17 +90,19 @@ def tick_cost():
     a = np.tile([0.0, 0.0, 9.81], (15, 1)) + rng.normal(0, 0.2, (15, 3))
     m = np.tile([0.0, 21.0, -45.0], (15, 1))
     dt = np.full(15, 0.01)
+    avail = kernels.ENABLED
     for method in fusion.METHODS:
-        for compiled in ((True, False) if kernels.ENABLED else (False,)):
+        for compiled in ((True, False) if avail else (False,)):
             kernels.ENABLED = compiled
             f = fusion.make_filter(method, 15)
-            f.update(g, a, m, dt)
+            for _ in range(3):             # initialise, then compile (or load) the kernels
+                f.update(g, a, m, dt)
             n = 2000
             t0 = time.perf_counter()
             for _ in range(n):
                 f.update(g, a, m, dt)
             out[(method, "compiled" if compiled else "numpy")] = (time.perf_counter() - t0) / n * 1e6
-    kernels.ENABLED = kernels.numba is not None and not kernels.REASON
+    kernels.ENABLED = avail
     # baseline in the same run: one numpy matmul of (15, 6, 6), the cheapest batched step there is
     A = rng.normal(size=(15, 6, 6))
     t0 = time.perf_counter()

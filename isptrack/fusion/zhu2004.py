@@ -202,11 +202,13 @@ class Zhu2004:
         m, run = self._start(gyr, acc, mag, mask)
         if not run.any():
             return
-        c = self.p.gyr_prev_weight                            # rate over the interval
-        w = gyr - self.bias if c == 0 else (1.0 - c) * gyr + c * self.last_gyr - self.bias
         dt = np.asarray(dt, dtype=float)
         if dt.shape != (self.n,):
             dt = np.full(self.n, dt)
+        if kernels.ENABLED:
+            return self._update_compiled(gyr[:, None], acc[:, None], mag[:, None], dt[:, None], m, run)
+        c = self.p.gyr_prev_weight                            # rate over the interval
+        w = gyr - self.bias if c == 0 else (1.0 - c) * gyr + c * self.last_gyr - self.bias
         M = None
         if self.p.lever_tau_s > 0:
             M = self._lever_matrix(w[:, None], (gyr - self.last_gyr) / dt[:, None], self._ones)
@@ -232,14 +234,7 @@ class Zhu2004:
         have = counts > 0
         _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
         if kernels.ENABLED:
-            B = self.n
-            C, T, z, gm = np.empty((B, 3, 3)), np.empty(B), np.empty((B, 6)), np.empty((B, 3))
-            last, nz, M = np.empty((B, 3)), np.empty(B), np.empty((B, 3, 3))
-            kernels.zhu_gather(gyr, acc, mag, np.asarray(dt, dtype=float), counts.astype(np.int64), self.bias,
-                               self.last_gyr, float(self.p.gyr_prev_weight), C, T, z, gm, last, nz, M)
-            self.last_gyr = last
-            self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M if self.p.lever_tau_s > 0 else None)
-            return
+            return self._update_compiled(gyr, acc, mag, dt, counts, run)
         B = self.n
         on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
         w, Phis = self._rates(gyr, dt, on)
@@ -453,6 +448,16 @@ class Zhu2004:
         v[k.P_FIELD_S], v[k.P_FLAG_RATIO], v[k.P_ACC_FLAG2] = p.field_learn_s, p.flag_ratio, p.acc_flag_mps2**2
         v[k.P_FADING], v[k.P_FADING_MAX] = float(p.fading), p.fading_max
         return v
+
+    def _update_compiled(self, gyr, acc, mag, dt, counts, run):
+        """:meth:`update_many` (and :meth:`update`, K = 1) in two compiled calls: gathering, then the step."""
+        B = self.n
+        C, T, z, gm = np.empty((B, 3, 3)), np.empty(B), np.empty((B, 6)), np.empty((B, 3))
+        last, nz, M = np.empty((B, 3)), np.empty(B), np.empty((B, 3, 3))
+        kernels.zhu_gather(gyr, acc, mag, np.asarray(dt, dtype=float), np.asarray(counts, dtype=np.int64),
+                           self.bias, self.last_gyr, float(self.p.gyr_prev_weight), C, T, z, gm, last, nz, M)
+        self.last_gyr = last
+        self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M if self.p.lever_tau_s > 0 else None)
 
     def _step_compiled(self, Phi, dt, acc, mag, run, navg, gyr, M):
         """:meth:`_step` in one compiled call (isptrack.kernels), the state updated in place."""
