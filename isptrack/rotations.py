@@ -47,6 +47,14 @@ def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
     return R
 
 
+def chain(Rs: np.ndarray) -> np.ndarray:
+    """The product R_K ... R_2 R_1 of a sequence of matrices (B, K, 3, 3) -> (B, 3, 3): the first applied first."""
+    C = Rs[:, 0]
+    for k in range(1, Rs.shape[1]):
+        C = Rs[:, k] @ C
+    return C
+
+
 def _quat_shepperd(R: np.ndarray) -> np.ndarray:
     """Shepperd's method: the numerically best of four branches, chosen per matrix."""
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]

@@ -62,11 +62,7 @@ class GyroIntegration:
         """The transition (B, 3, 3) of sensor-frame vectors over up to K samples per segment (as
         :meth:`isptrack.fusion.Zhu2004.transition`), the state untouched."""
         on = np.arange(gyr.shape[1])[None, :] < np.asarray(counts)[:, None]
-        Phis = rot.rotvec_to_matrix(np.asarray(gyr, dtype=float) * (-np.where(on, dt, 0.0))[:, :, None])
-        C = Phis[:, 0]
-        for k in range(1, Phis.shape[1]):
-            C = Phis[:, k] @ C
-        return C
+        return rot.chain(rot.rotvec_to_matrix(np.asarray(gyr, dtype=float) * (-np.where(on, dt, 0.0))[:, :, None]))
 
     def matrix(self, dt_ahead=None, pre=None, gyr=None):
         """R_world_sensor (B, 3, 3), optionally propagated ``dt_ahead`` s with the last gyro sample (or

@@ -284,11 +284,7 @@ class Zhu2004:
                                       np.asarray(counts, dtype=np.int64), C)
             return C
         on = np.arange(gyr.shape[1])[None, :] < np.asarray(counts)[:, None]
-        _, Phis = self._rates(gyr, dt, on, last_gyr)
-        C = Phis[:, 0]
-        for k in range(1, Phis.shape[1]):
-            C = Phis[:, k] @ C
-        return C
+        return rot.chain(self._rates(gyr, dt, on, last_gyr)[1])
 
     def _step(self, Phi, dt, acc, mag, run, navg, gyr, M=None):
         """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
