@@ -45,6 +45,9 @@ class LoopConfig(_Model):
                                 description="shortest cycle of the I/O thread: reads come in batches, ms "
                                             "(at most 0.8 delay_ms is used)")
 
+    io_process: bool = Field(True, description="read the ports in a process of their own (false: a thread of "
+                                               "the daemon, which shares the interpreter lock with the loop)")
+
     @property
     def io_period_s(self) -> float:
         """The I/O cycle used, s: ``io_period_ms``, but at most 0.8 ``delay_ms`` so that a batch of samples

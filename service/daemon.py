@@ -32,6 +32,7 @@ from isptrack.fusion import FLAG_ACC, FLAG_MAG
 from isptrack.fusion.zhu2004 import BiasParams, RobustParams, Zhu2004Params
 from isptrack.tracker import Tracker
 from service import sensorcal, systemd
+from service.ioproc import IoProcess
 from service.ports import PortManager
 from service.recorder import Recorder
 from service.zsession import make_config
@@ -140,8 +141,11 @@ class Daemon:
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz)
         self.calstore = sensorcal.Store(state_dir() / "sensors")
-        self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore,
-                                 segments=segs)
+        if cfg.loop.io_process and replay is None:
+            self.ports = IoProcess(cfg.isp, segs, cfg.loop.io_period_s, calstore=self.calstore)
+        else:
+            self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore,
+                                     segments=segs)
         self.procedure: sensorcal.Procedure | None = None
         self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):
@@ -398,7 +402,8 @@ class Daemon:
             out.append({
                 "segment": d.segment, "port": p.url, "device": d.device, "serial": d.serial,
                 "open": p.is_open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
-                "lost": c.lost_samples + c.dropped_no_info + int(self.ports.store.dropped[d.index]),
+                "lost": c.lost_samples + c.dropped_no_info + int(self.ports.store.dropped[d.index]) +
+                        getattr(d, "dropped", 0),
                 "corrupt": c.crc_errors + c.malformed + c.bad_length,
                 "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
                 "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
@@ -419,6 +424,8 @@ class Daemon:
                 "uptime_s": time.monotonic() - self.t_start, "isp": isp,
                 "loop": {**self.loop_stats.summary(self.cfg.loop.rate_hz), "kernels": kernels.status()},
                 "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
+                "io": ({"process": self.ports.pid, "restarts": self.ports.restarts}
+                       if isinstance(self.ports, IoProcess) else {"process": None}),
                 "calibration": self.last_calibration, "sensor_calibration": self.last_sensor_calibration,
                 "recording": (self.ports.recorder.status() if self.ports.recorder is not None
                               else {"recording": False}),

@@ -257,8 +257,28 @@ def test_per_joint_and_per_segment_keys_reach_their_subscribers(run):
         assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
 
 
+def test_io_process_killed_is_started_again_and_streams(run):
+    run.wait_sim(UNPLUG[1] + UNPLUG[2] + 2.0)               # past the unplug test's window
+    h = run.health()
+    pid, restarts = h["io"]["process"], h["io"]["restarts"]
+    assert pid and pid != run.daemon.pid
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 20
+    while True:
+        time.sleep(0.5)
+        h = run.health()
+        if h["io"]["restarts"] == restarts + 1 and h["io"]["process"] != pid and all(x["valid"] for x in h["isp"]):
+            break
+        assert time.monotonic() < deadline and run.daemon.poll() is None, (h["io"], run.log())
+    n0 = len(run.frames)
+    time.sleep(1.0)
+    recent = decoded(run)[n0:]
+    assert recent and all(all(f["valid"]) for f in recent[-10:])
+
+
 def test_zz_sigterm_stops_cleanly_and_liveliness_goes(run):
     run.wait_sim(UNPLUG[1] + UNPLUG[2] + 3.0)
+    io_pid = run.health()["io"]["process"]
     t = time.monotonic()
     run.daemon.send_signal(signal.SIGTERM)
     rc = run.daemon.wait(10)
@@ -270,3 +290,6 @@ def test_zz_sigterm_stops_cleanly_and_liveliness_goes(run):
         time.sleep(0.05)
     assert any("DELETE" in k for k, _ in run.alive)
     assert "stopped" in run.log()
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):                 # the I/O process went with it
+        os.kill(io_pid, 0)
