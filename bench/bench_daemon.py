@@ -1,9 +1,10 @@
 """The daemon under load: 15 simulated ISPs at 1 kHz on pseudo-terminals (a separate `isptrack sim`
 process), isptrackd at loop rates of 100, 240 and 1000 Hz, one client-mode subscriber in this process.
 
-Prints per case: the daemon's CPU (loop + I/O threads + zenoh, % of one core, from /proc over 8 s), its
-RSS, loop jitter p50/p99 and overruns from its health report, and end-to-end latency from the instant a
-frame describes (the newest samples in it) to its receipt here, p50/p99. Targets: 15 ISPs at 1 kHz with
+Prints per case: the daemon's CPU (its loop and zenoh, and its I/O process or thread, % of one core, from
+/proc over 8 s), their RSS together, loop jitter p50/p99 and overruns from its health report, and
+end-to-end latency from the instant a frame describes (the newest samples in it) to its receipt here,
+p50/p99. Targets: 15 ISPs at 1 kHz with
 the loop at 240 Hz under half a core; latency p99 under 10 ms at 240 Hz; RSS under 150 MB. A baseline in
 the same run: the CPU of the simulator process that writes the bytes.
 """
@@ -51,12 +52,13 @@ def free_port():
 
 
 def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float | None = None,
-         seconds: float = 8.0):
+         io_process: bool = True, seconds: float = 8.0):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}"]
     if io_ms is not None:
         lines.append(f"io_period_ms = {io_ms}")
+    lines.append(f"io_process = {str(io_process).lower()}")
     lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
              f"segments = {str(per_key).lower()}", "[calibration]", "on_start = false"]
@@ -89,11 +91,13 @@ def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float
         time.sleep(3.0)           # settle: ports open, INFO seen, clocks fitted
         with lock:
             lat.clear()
-        c0, t0 = cpu_s(d.pid), time.monotonic()
-        time.sleep(seconds)
-        c1, t1 = cpu_s(d.pid), time.monotonic()
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
-        rss = rss_mb(d.pid)
+        pids = [d.pid] + ([h["io"]["process"]] if h.get("io", {}).get("process") else [])   # and the I/O process
+        c0, t0 = sum(cpu_s(p) for p in pids), time.monotonic()
+        time.sleep(seconds)
+        c1, t1 = sum(cpu_s(p) for p in pids), time.monotonic()
+        h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
+        rss = sum(rss_mb(p) for p in pids)
         sub.undeclare()
     finally:
         if sess is not None:
@@ -118,22 +122,23 @@ def main():
         while not all((tmp / "ports" / s).exists() for s in SEGMENTS):
             time.sleep(0.05)
         try:
-            print(f"{'loop':>6} {'delay':>6} {'io':>5} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | {'jit p50':>8} "
-                  f"{'jit p99':>8} {'overrun':>8} | {'lat p50':>8} {'lat p99':>8} | min ISP rate")
-            # the second row is the first 240 Hz row with the I/O cycle of the previous default (4 ms): a
-            # baseline in the same run for the default 8 ms
-            for loop_hz, delay, per_key, io in ((100, 10, True, None), (240, 10, True, None), (240, 10, True, 4),
-                                                (240, 2, False, None), (240, 2, True, None), (1000, 10, True, None),
-                                                (1000, 2, False, None)):
+            print(f"{'loop':>6} {'delay':>6} {'io':>5} {'reader':>7} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | "
+                  f"{'jit p50':>8} {'jit p99':>8} {'overrun':>10} | {'lat p50':>8} {'lat p99':>8} | min ISP rate")
+            # the "thread" rows read the ports in a thread of the daemon (loop.io_process = false): a baseline
+            # in the same run for the I/O process
+            for loop_hz, delay, per_key, io, proc in ((100, 10, True, None, True), (240, 10, True, None, True),
+                                                      (240, 10, True, None, False), (240, 2, False, None, True),
+                                                      (240, 2, True, None, True), (1000, 10, True, None, True),
+                                                      (1000, 10, True, None, False), (1000, 2, False, None, True)):
                 s0 = cpu_s(sim.pid)
                 t0 = time.monotonic()
-                r = case(tmp, loop_hz, delay, per_key, io)
+                r = case(tmp, loop_hz, delay, per_key, io, proc)
                 sim_cpu = 100 * (cpu_s(sim.pid) - s0) / (time.monotonic() - t0)
                 io_kw = {} if io is None else {"io_period_ms": io}
                 io_s = config.LoopConfig(delay_ms=delay, **io_kw).io_period_s
-                print(f"{loop_hz:6.0f} {delay:5.0f}ms {io_s * 1e3:3.1f}ms {str(per_key):>7} | "
-                      f"{r['cpu']:6.1f} {r['rss']:7.1f} | "
-                      f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:4d}/{r['ticks']:<5d}| "
+                print(f"{loop_hz:6.0f} {delay:5.0f}ms {io_s * 1e3:3.1f}ms {'process' if proc else 'thread':>7} "
+                      f"{str(per_key):>7} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
+                      f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:5d}/{r['ticks']:<5d}| "
                       f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['rate']:.0f} Hz   (simulator {sim_cpu:.0f} %)",
                       flush=True)
         finally:

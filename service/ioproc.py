@@ -147,9 +147,8 @@ def child_main() -> int:
     setup = json.loads(line)
     frames_fd = sys.stdout.fileno()
     sys.stdout = sys.stderr                               # a stray print must not corrupt the frames
-    logging.basicConfig(level=setup.get("log_level", "INFO"), stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
-    from service import sensorcal
+    from service import sensorcal, systemd
+    systemd.setup_logging(setup.get("log_level", "INFO"))
     out = _Outbox(frames_fd)
     calstore = sensorcal.Store(setup["calstore"]) if setup.get("calstore") else None
     isps = [IspConfig(**i) for i in setup["isps"]]
