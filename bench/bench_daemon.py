@@ -58,7 +58,7 @@ def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}"]
     if io_ms is not None:
         lines.append(f"io_period_ms = {io_ms}")
-    lines.append(f"io_process = {str(io_process).lower()}")
+    lines.append(f'io_reader = "{"process" if io_process else "thread"}"')
     lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
              f"segments = {str(per_key).lower()}", "[calibration]", "on_start = false"]
@@ -124,8 +124,8 @@ def main():
         try:
             print(f"{'loop':>6} {'delay':>6} {'io':>5} {'reader':>7} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | "
                   f"{'jit p50':>8} {'jit p99':>8} {'overrun':>10} | {'lat p50':>8} {'lat p99':>8} | min ISP rate")
-            # the "thread" rows read the ports in a thread of the daemon (loop.io_process = false): a baseline
-            # in the same run for the I/O process
+            # the "thread" rows read the ports in a thread of the daemon (loop.io_reader = "thread"): a
+            # baseline in the same run for the I/O process (the default above 250 Hz)
             for loop_hz, delay, per_key, io, proc in ((100, 10, True, None, True), (240, 10, True, None, True),
                                                       (240, 10, True, None, False), (240, 2, False, None, True),
                                                       (240, 2, True, None, True), (1000, 10, True, None, True),

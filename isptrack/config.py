@@ -45,8 +45,15 @@ class LoopConfig(_Model):
                                 description="shortest cycle of the I/O thread: reads come in batches, ms "
                                             "(at most 0.8 delay_ms is used)")
 
-    io_process: bool = Field(True, description="read the ports in a process of their own (false: a thread of "
-                                               "the daemon, which shares the interpreter lock with the loop)")
+    io_reader: Literal["auto", "process", "thread"] = Field(
+        "auto", description="read the ports in a process of their own or in a thread of the daemon (which "
+                            "shares the interpreter lock with the loop); auto: a process above 250 Hz")
+
+    @property
+    def io_in_process(self) -> bool:
+        """Whether the ports are read in a process of their own: ``io_reader``, or with ``auto`` above a
+        250 Hz loop, where a thread's hold on the interpreter lock makes ticks late (docs/daemon.md)."""
+        return self.io_reader == "process" or (self.io_reader == "auto" and self.rate_hz > 250.0)
 
     @property
     def io_period_s(self) -> float:

@@ -141,7 +141,7 @@ class Daemon:
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz)
         self.calstore = sensorcal.Store(state_dir() / "sensors")
-        if cfg.loop.io_process and replay is None:
+        if cfg.loop.io_in_process and replay is None:
             self.ports = IoProcess(cfg.isp, segs, cfg.loop.io_period_s, calstore=self.calstore)
         else:
             self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore,

@@ -363,8 +363,9 @@ class IoProcess:
 
     def _spawn(self) -> None:
         with self._lock:
+            # the reader needs no compiled kernels: without numba (LLVM) it takes ~60 MB instead of ~110
             self._proc = subprocess.Popen([sys.executable, "-m", "service.ioproc"], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE, bufsize=0)
+                                          stdout=subprocess.PIPE, bufsize=0, env=dict(os.environ, ISPTRACK_JIT="0"))
             self.pid = self._proc.pid
             self._proc.stdin.write((json.dumps(self._setup) + "\n").encode())
             self._proc.stdin.flush()

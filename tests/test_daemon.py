@@ -42,7 +42,9 @@ def client(endpoint):
 
 
 def write_config(path, portdir, endpoint, **loop):
+    # the ports read in a process of their own, as above 250 Hz (the other modules' daemons use a thread)
     lines = ['subject = "s1"', "[loop]", f"rate_hz = {loop.get('rate_hz', LOOP_HZ)}", "delay_ms = 20",
+             'io_reader = "process"',
              "[zenoh]", 'mode = "router"', f'listen = ["{endpoint}"]',
              "[calibration]", "on_start = true", "still_s = 1.0"]
     for s in SEGMENTS:
