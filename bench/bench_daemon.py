@@ -52,13 +52,13 @@ def free_port():
 
 
 def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float | None = None,
-         io_process: bool = True, seconds: float = 8.0):
+         reader: str = "auto", seconds: float = 8.0):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}"]
     if io_ms is not None:
         lines.append(f"io_period_ms = {io_ms}")
-    lines.append(f'io_reader = "{"process" if io_process else "thread"}"')
+    lines.append(f'io_reader = "{reader}"')
     lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
              f"segments = {str(per_key).lower()}", "[calibration]", "on_start = false"]
@@ -124,19 +124,21 @@ def main():
         try:
             print(f"{'loop':>6} {'delay':>6} {'io':>5} {'reader':>7} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | "
                   f"{'jit p50':>8} {'jit p99':>8} {'overrun':>10} | {'lat p50':>8} {'lat p99':>8} | min ISP rate")
-            # the "thread" rows read the ports in a thread of the daemon (loop.io_reader = "thread"): a
-            # baseline in the same run for the I/O process (the default above 250 Hz)
-            for loop_hz, delay, per_key, io, proc in ((100, 10, True, None, True), (240, 10, True, None, True),
-                                                      (240, 10, True, None, False), (240, 2, False, None, True),
-                                                      (240, 2, True, None, True), (1000, 10, True, None, True),
-                                                      (1000, 10, True, None, False), (1000, 2, False, None, True)):
+            # reader "auto" is the default (a thread up to 250 Hz, a process above); the other rows are
+            # baselines in the same run for it
+            for loop_hz, delay, per_key, io, proc in ((100, 10, True, None, "auto"), (240, 10, True, None, "auto"),
+                                                      (240, 10, True, None, "process"), (240, 2, False, None, "auto"),
+                                                      (240, 2, True, None, "auto"), (1000, 10, True, None, "auto"),
+                                                      (1000, 10, True, None, "thread"),
+                                                      (1000, 2, False, None, "auto")):
                 s0 = cpu_s(sim.pid)
                 t0 = time.monotonic()
                 r = case(tmp, loop_hz, delay, per_key, io, proc)
                 sim_cpu = 100 * (cpu_s(sim.pid) - s0) / (time.monotonic() - t0)
                 io_kw = {} if io is None else {"io_period_ms": io}
                 io_s = config.LoopConfig(delay_ms=delay, **io_kw).io_period_s
-                print(f"{loop_hz:6.0f} {delay:5.0f}ms {io_s * 1e3:3.1f}ms {'process' if proc else 'thread':>7} "
+                where = config.LoopConfig(rate_hz=loop_hz, io_reader=proc).io_in_process
+                print(f"{loop_hz:6.0f} {delay:5.0f}ms {io_s * 1e3:3.1f}ms {'process' if where else 'thread':>7} "
                       f"{str(per_key):>7} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
                       f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:5d}/{r['ticks']:<5d}| "
                       f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['rate']:.0f} Hz   (simulator {sim_cpu:.0f} %)",
