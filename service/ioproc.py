@@ -172,17 +172,20 @@ def child_main() -> int:
         pending += data
         *lines, pending = pending.split(b"\n")
         for line in lines:
-            c = json.loads(line)
-            if c["cmd"] == "stop":
-                return False
-            if c["cmd"] == "raw":
-                pm.recorder = raw if c["on"] else None
-            elif c["cmd"] == "capture":
-                devs[c["segment"]].capture = [] if c["on"] else None
-            elif c["cmd"] == "cal":
-                d = devs[c["segment"]]
-                d.cal = calib.SensorCalibration.from_dict(c["cal"]) if c["cal"] else None
-                d.cal_key = c.get("key") or d.cal_key
+            try:
+                c = json.loads(line)
+                if c["cmd"] == "stop":
+                    return False
+                if c["cmd"] == "raw":
+                    pm.recorder = raw if c["on"] else None
+                elif c["cmd"] == "capture":
+                    devs[c["segment"]].capture = [] if c["on"] else None
+                elif c["cmd"] == "cal":
+                    d = devs[c["segment"]]
+                    d.cal = calib.SensorCalibration.from_dict(c["cal"]) if c["cal"] else None
+                    d.cal_key = c.get("key") or d.cal_key
+            except (ValueError, KeyError, TypeError) as e:   # a bad command is logged, not fatal
+                log.error("I/O process: bad command %r: %s", line[:200], e)
         return True
 
     def cycle() -> None:
