@@ -75,9 +75,11 @@ def test_calibration_round_trip_and_application():
     np.testing.assert_allclose(out[0, 7:10], [0, 19.6, -44.1])
 
 
-def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
+@pytest.mark.parametrize("reader", ["thread", "process"])
+def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path, reader):
     """The daemon runs magnetometer and gyro procedures started by `isptrack calibrate`, stores the
-    results per serial number, applies them, and loads them again after a restart."""
+    results per serial number, applies them, and loads them again after a restart; with the ports read in
+    a thread of the daemon or in its I/O process (captures and results cross the pipe)."""
     import json
     import os
     import socket
@@ -92,7 +94,8 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
         port = s.getsockname()[1]
     urls = {"upper_trunk": "sim://upper_trunk?motion=tumble&rate=100&hold=0.5",
             "head": "sim://head?motion=npose&rate=100&hold=0.5"}
-    lines = ['subject = "s1"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]", "on_start = false"]
+    lines = ['subject = "s1"', "[loop]", f'io_reader = "{reader}"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]',
+             "[calibration]", "on_start = false"]
     for seg, url in urls.items():
         lines += ["[[isp]]", f'segment = "{seg}"', f'port = "{url}"']
     cfg = tmp_path / "config.toml"

@@ -28,8 +28,9 @@ def free_port():
         return s.getsockname()[1]
 
 
-def write_cfg(tmp, port, record=True):
-    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]',
+def write_cfg(tmp, port, record=True, reader="auto"):
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", f'io_reader = "{reader}"', "[zenoh]",
+             f'listen = ["tcp/127.0.0.1:{port}"]',
              "[record]", f"enabled = {str(record).lower()}"]
     for s in SEGS:
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=walk&rate=100&hold=1.5"']
@@ -240,11 +241,13 @@ def _recording(port, action, *extra):
     return r.returncode, (json.loads(r.stdout) if r.returncode == 0 else r.stderr)
 
 
-def test_raw_samples_on_zenoh_and_recording_started_over_zenoh(tmp_path):
+@pytest.mark.parametrize("reader", ["thread", "process"])
+def test_raw_samples_on_zenoh_and_recording_started_over_zenoh(tmp_path, reader):
     """publish.raw: a recorder on another process captures the raw samples (and frames) into a file that
-    replays; the daemon's own recording is started and stopped by queries."""
+    replays; the daemon's own recording is started and stopped by queries. With the ports read in a thread
+    of the daemon or in its I/O process (the raw records cross the pipe)."""
     port = free_port()
-    cfg = write_cfg(tmp_path, port, record=False)
+    cfg = write_cfg(tmp_path, port, record=False, reader=reader)
     cfg.write_text(cfg.read_text().replace("[record]", "[publish]\nraw = true\n[record]"))
     env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
     d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=subprocess.DEVNULL)
