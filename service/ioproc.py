@@ -38,7 +38,8 @@ import numpy as np
 
 from isptrack import calib
 from isptrack.config import IspConfig
-from service.ports import PortManager, SampleStore
+from isptrack.protocol import Counters
+from service.ports import PortManager, SampleStore, by_port
 
 log = logging.getLogger("isptrack.ioproc")
 
@@ -239,7 +240,6 @@ class _PortMirror:
 
 
 def _zero_counters() -> dict:
-    from isptrack.protocol import Counters
     return Counters().as_dict()
 
 
@@ -299,12 +299,9 @@ class IoProcess:
         self._setup = {"isps": [i.model_dump() for i in isps], "segments": list(segments),
                        "io_period_s": io_period_s, "calstore": str(calstore.dir) if calstore is not None else None,
                        "log_level": logging.getLevelName(logging.getLogger().getEffectiveLevel())}
-        by_port: dict[str, list[IspConfig]] = {}
-        for i in isps:
-            by_port.setdefault(i.port, []).append(i)
         self.ports = []
         self._devs: dict[str, _DeviceMirror] = {}
-        for url, g in by_port.items():
+        for url, g in by_port(isps).items():
             devices = {}
             for i in g:
                 d = _DeviceMirror(self, i.segment, i.device, self.store.index[i.segment])

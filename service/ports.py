@@ -143,16 +143,21 @@ class Port:
                 "unknown_device": self.unknown_device, "decoder": c.as_dict()}
 
 
+def by_port(isps: list[IspConfig]) -> dict[str, list[IspConfig]]:
+    """The ISPs grouped by serial line, in configuration order."""
+    out: dict[str, list[IspConfig]] = {}
+    for i in isps:
+        out.setdefault(i.port, []).append(i)
+    return out
+
+
 class PortManager:
     """Owns the ports and the I/O thread. ``store`` is what the loop drains, its segments in the order
     ``segments`` gives (default: the order of ``isps``)."""
 
     def __init__(self, isps: list[IspConfig], buffer_capacity: int = 8192, io_period_s: float = 0.002,
                  calstore=None, segments: list[str] | None = None):
-        by_port: dict[str, list[IspConfig]] = {}
-        for i in isps:
-            by_port.setdefault(i.port, []).append(i)
-        self.ports = [Port(url, g[0].baud, g[0].protocol, g) for url, g in by_port.items()]
+        self.ports = [Port(url, g[0].baud, g[0].protocol, g) for url, g in by_port(isps).items()]
         self.store = SampleStore(segments or [i.segment for i in isps], buffer_capacity)
         for _, d in self.device_stats():
             d.index = self.store.index[d.segment]
