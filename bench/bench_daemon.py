@@ -58,7 +58,8 @@ def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}"]
     if io_ms is not None:
         lines.append(f"io_period_ms = {io_ms}")
-    lines.append(f'io_reader = "{reader}"')
+    if reader != "auto":                  # the default: left out, so that older releases read the file too
+        lines.append(f'io_reader = "{reader}"')
     lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
              f"segments = {str(per_key).lower()}", "[calibration]", "on_start = false"]
