@@ -273,7 +273,7 @@ class BodyModel:
     def _pose_compiled(self, R_world_seg: np.ndarray) -> Pose:
         """:meth:`pose` in one compiled call (isptrack.kernels; the numpy code above is its reference)."""
         S, J = len(self.segments), len(self.joints)
-        R = np.ascontiguousarray(R_world_seg, dtype=float)
+        R = kernels.arg(R_world_seg)
         q, q_pc, axis = np.empty((S, 4)), np.empty((J, 4)), np.empty((J, 3))
         theta, swing, twist = np.empty(J), np.empty(J), np.empty(J)
         limit = np.empty(J, dtype=np.bool_)

@@ -55,6 +55,13 @@ def status() -> dict:
     return {"compiled": ENABLED, "numba": getattr(numba, "__version__", None), "reason": REASON or None}
 
 
+def arg(a, dtype=np.float64) -> np.ndarray:
+    """An array argument for a kernel: C-contiguous, writeable, of ``dtype``. numba compiles one version
+    per layout, so a strided or read-only view would cost a compilation at its first use (seconds, in the
+    middle of the loop); this copies such views, which are small."""
+    return np.require(a, dtype, ["C", "W"])
+
+
 def _jit(f):
     if numba is None:
         return f

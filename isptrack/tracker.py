@@ -121,7 +121,7 @@ class Tracker:
             return
         self._room(K)
         if kernels.ENABLED:
-            kernels.queue_push(self._pend, self._p1, rows, np.asarray(counts, dtype=np.int64))
+            kernels.queue_push(self._pend, self._p1, kernels.arg(rows), kernels.arg(counts, np.int64))
             return
         si, ki = np.nonzero(self._ar[:K] < counts[:, None])
         self._pend[si, self._p1[si] + ki] = rows[si, ki]
@@ -160,8 +160,8 @@ class Tracker:
             return rows, dt, self._zeros
         if kernels.ENABLED:
             counts = np.empty(self.S, dtype=np.int64)
-            K = kernels.queue_take(self._pend, start, self._p1, float(t_ns), prev_ns, rows, dt, counts,
-                                   self.last_ns, self.gyr)
+            K = kernels.queue_take(self._pend, kernels.arg(start, np.int64), self._p1, float(t_ns),
+                                   kernels.arg(prev_ns, np.int64), rows, dt, counts, self.last_ns, self.gyr)
             return rows[:, :K], dt[:, :K], counts
         ar = self._ar[:Kmax]
         idx = np.minimum(start[:, None] + ar, self._pend.shape[1] - 1)

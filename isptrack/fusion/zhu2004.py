@@ -280,8 +280,8 @@ class Zhu2004:
         gyr = np.asarray(gyr, dtype=float)
         if kernels.ENABLED and self.p.gyr_prev_weight == 0:
             C = np.empty((self.n, 3, 3))
-            kernels.chain_transitions(gyr - self.bias[:, None], np.asarray(dt, dtype=float),
-                                      np.asarray(counts, dtype=np.int64), C)
+            a = kernels.arg
+            kernels.chain_transitions(a(gyr - self.bias[:, None]), a(dt), a(counts, np.int64), C)
             return C
         on = np.arange(gyr.shape[1])[None, :] < np.asarray(counts)[:, None]
         return rot.chain(self._rates(gyr, dt, on, last_gyr)[1])
@@ -450,8 +450,9 @@ class Zhu2004:
         B = self.n
         C, T, z, gm = np.empty((B, 3, 3)), np.empty(B), np.empty((B, 6)), np.empty((B, 3))
         last, nz, M = np.empty((B, 3)), np.empty(B), np.empty((B, 3, 3))
-        kernels.zhu_gather(gyr, acc, mag, np.asarray(dt, dtype=float), np.asarray(counts, dtype=np.int64),
-                           self.bias, self.last_gyr, float(self.p.gyr_prev_weight), C, T, z, gm, last, nz, M)
+        a = kernels.arg
+        kernels.zhu_gather(a(gyr), a(acc), a(mag), a(dt), a(counts, np.int64), a(self.bias), a(self.last_gyr),
+                           float(self.p.gyr_prev_weight), C, T, z, gm, last, nz, M)
         self.last_gyr = last
         self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M if self.p.lever_tau_s > 0 else None)
 
@@ -463,10 +464,9 @@ class Zhu2004:
             a = getattr(self, name)
             if not a.flags.writeable or not a.flags.c_contiguous or a is self._ones or a is self._noflags:
                 setattr(self, name, np.array(a, order="C"))
-        f = np.ascontiguousarray
-        kernels.zhu_step(f(Phi, dtype=float), f(np.broadcast_to(dt, (self.n,)), dtype=float), f(acc, dtype=float),
-                         f(mag, dtype=float), f(run, dtype=np.bool_), f(np.broadcast_to(navg, (self.n,)), dtype=float),
-                         f(gyr, dtype=float), self._eye3_b if M is None else f(M, dtype=float), M is not None,
+        a, n = kernels.arg, self.n
+        kernels.zhu_step(a(Phi), a(np.broadcast_to(dt, (n,))), a(acc), a(mag), a(run, np.bool_),
+                         a(np.broadcast_to(navg, (n,))), a(gyr), self._eye3_b if M is None else a(M), M is not None,
                          self._kprm, self._ridge, self.x, self.P, self.acc_lpf, self.acc_lpf_rate, self.lever,
                          self._lever_A, self._lever_b, self.rest_gyr, self.rest_acc, self.rest_time, self.field_norm,
                          self.field_dip, self.r_acc, self.r_mag, self.lam, self.flags)
@@ -480,10 +480,10 @@ class Zhu2004:
         w = (self.last_gyr if gyr is None else gyr) - self.bias
         if kernels.ENABLED:
             out = np.empty((self.n, 3, 3))
-            ahead = np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)
-            if ahead.shape != (self.n,):
-                ahead = np.full(self.n, float(ahead))
-            kernels.zhu_orientation(self.x, w, ahead, self._eye3_b if pre is None else pre, pre is not None, out)
+            a = kernels.arg
+            ahead = a(np.broadcast_to(np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float), (self.n,)))
+            kernels.zhu_orientation(self.x, a(w), ahead, self._eye3_b if pre is None else a(pre), pre is not None,
+                                    out)
             return out
         Phi = rot.rotvec_to_matrix(-w * np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float)[..., None])
         if pre is not None:
