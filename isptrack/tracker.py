@@ -28,6 +28,9 @@ from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, c
 from isptrack.fusion.zhu2004 import Zhu2004Params
 
 
+MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
+
+
 @dataclass
 class TickResult:
     tick: int
@@ -187,8 +190,13 @@ class Tracker:
         f = self.filter
         K = rows.shape[1]
         if K > 1 and self.batched and hasattr(f, "update_many"):
-            # several samples per segment: one Kalman step each (gyro integrated exactly)
-            f.update_many(rows[:, :, 1:4], rows[:, :, 4:7], rows[:, :, 7:10], dt, counts)
+            # several samples per segment: one Kalman step each (gyro integrated exactly), of at most
+            # MAX_STEP samples, so that a backlog (the loop stalled) is not one step of seconds
+            for a in range(0, K, MAX_STEP):
+                b = min(K, a + MAX_STEP)
+                c = np.clip(counts - a, 0, b - a)
+                if c.any():
+                    f.update_many(rows[:, a:b, 1:4], rows[:, a:b, 4:7], rows[:, a:b, 7:10], dt[:, a:b], c)
             return
         for r in range(K):
             x = rows[:, r]

@@ -220,3 +220,24 @@ def test_multi_rate_tracker_corrects_at_its_rate_and_follows_the_gyro_every_tick
     # the frames between corrections are not the correction's pose held: it swings up to 380 deg/s
     held, _ = errors(np.repeat(q_slow, 10, axis=0)[:len(t) - 9], q_multi[9:])
     assert np.max(held[late[9:]]) > 2.0
+
+
+def test_a_stalled_loop_catches_up_without_losing_inclination():
+    # the loop stops ticking for 5 s (a stalled machine) while samples keep coming, then takes them all at
+    # once: in steps of at most MAX_STEP samples, the filter comes out as if it had ticked all along
+    from isptrack.tracker import Tracker
+    t, gyr, acc, mag, qt = record("walk", SensorParams(), rate=100, dur=14)
+    rows = np.column_stack([np.round(t * 1e9) + 1e6, gyr, acc, mag])
+    out = {}
+    for stall in (False, True):
+        tr = Tracker(["upper_trunk"], "zhu2004_robust", loop_hz=100)
+        inc = []
+        for k, r in enumerate(rows):
+            tr.push(0, r[None])
+            if stall and 400 <= k < 900:
+                continue
+            q = tr.tick(int(r[0])).pose.quat[:1]
+            if k >= 900:
+                inc.append(errors(q, qt[k:k + 1])[1][0])
+        out[stall] = np.array(inc)
+    assert out[True].max() < out[False].max() + 0.3 and out[True].mean() < 1.2 * out[False].mean() + 0.1
