@@ -27,7 +27,6 @@ from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.fusion.zhu2004 import Zhu2004Params
 
-
 MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
 
 
