@@ -277,6 +277,23 @@ def _chol_solve(L, n, b):
 
 
 @_jit
+def _sandwich(A, P, n, T, out):
+    """out = A P A^T over the leading n x n blocks; T is scratch (n, n)."""
+    for r in range(n):
+        for c in range(n):
+            s = 0.0
+            for k in range(n):
+                s += A[r, k] * P[k, c]
+            T[r, c] = s
+    for r in range(n):
+        for c in range(n):
+            s = 0.0
+            for k in range(n):
+                s += T[r, k] * A[c, k]
+            out[r, c] = s
+
+
+@_jit
 def zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, nz, M):
     """Zhu2004.update_many's gathering of up to K samples per segment (B, K, 3 arrays; dt (B, K)): the
     product of their transitions C (B, 3, 3), the interval T (B,), the measurements rotated into the last
@@ -401,18 +418,7 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                     for c in range(3):
                         F[3 * h + r, 6 + c] = -d * (ph[r, 0] * sk[0, c] + ph[r, 1] * sk[1, c] + ph[r, 2] * sk[2, c])
         Pi = Pc[i]
-        for r in range(ns):
-            for c in range(ns):
-                s = 0.0
-                for k in range(ns):
-                    s += F[r, k] * Pi[k, c]
-                FP[r, c] = s
-        for r in range(ns):
-            for c in range(ns):
-                s = 0.0
-                for k in range(ns):
-                    s += FP[r, k] * F[c, k]
-                FPF[r, c] = s
+        _sandwich(F, Pi, ns, FP, FPF)
         # Q = s^2 dt V V^T, V = [[g]x; [H]x]: blocks (a.b) I - b a^T of the predicted vectors
         Pp[:, :] = 0.0
         for k in range(2):
@@ -557,20 +563,11 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
             for r in range(ns):
                 for c in range(ns):
                     IKH[r, c] = (1.0 if r == c else 0.0) - (Kg[r, c] if c < 6 else 0.0)
+            _sandwich(IKH, Pp, ns, Tn, Pn)
             for r in range(ns):
                 for c in range(ns):
-                    s = 0.0
-                    for k in range(ns):
-                        s += IKH[r, k] * Pp[k, c]
-                    Tn[r, c] = s
-            for r in range(ns):
-                for c in range(ns):
-                    s = 0.0
-                    for k in range(ns):
-                        s += Tn[r, k] * IKH[c, k]
                     for k in range(6):
-                        s += Kg[r, k] * r2[k] * Kg[c, k]
-                    Pn[r, c] = s
+                        Pn[r, c] += Kg[r, k] * r2[k] * Kg[c, k]
         else:
             for r in range(ns):
                 for c in range(ns):

@@ -61,11 +61,9 @@ class _Outbox:
         except OSError:
             pass
         self.buf = bytearray()
-        self.dropped_frames = 0
 
     def put(self, kind: bytes, payload: bytes) -> bool:
-        if len(self.buf) > OUTBOX_MAX:
-            self.dropped_frames += 1
+        if len(self.buf) > OUTBOX_MAX:      # the caller counts what it loses (samples: per segment)
             return False
         self.buf += _HDR.pack(len(payload) + 1, kind[0]) + payload
         return True
@@ -117,7 +115,7 @@ class _RawBatch:
         self.records.append(r)
 
 
-def _state(pm: PortManager, store: _CycleStore, outbox: _Outbox) -> dict:
+def _state(pm: PortManager, store: _CycleStore) -> dict:
     ports = [{"url": p.url, "open": p.is_open, "reconnects": p.reconnects, "errors": p.errors,
               "opens": p.opens, "last_error": p.last_error, "bytes": p.bytes, "unknown_device": p.unknown_device,
               "first_rx_after_open_ns": p.first_rx_after_open_ns, "counters": p.decoder.counters.as_dict(),
@@ -129,7 +127,7 @@ def _state(pm: PortManager, store: _CycleStore, outbox: _Outbox) -> dict:
                            "dropped": int(store.dropped[d.index])}
                           for d in p.devices.values()]}
              for p in pm.ports]
-    return {"kind": "state", "ports": ports, "dropped_frames": outbox.dropped_frames}
+    return {"kind": "state", "ports": ports}
 
 
 def child_main() -> int:
@@ -204,7 +202,7 @@ def child_main() -> int:
                 d.capture = []
         now = time.monotonic()
         if now >= next_state:
-            out.put(b"P", pickle.dumps(_state(pm, store, out), protocol=5))
+            out.put(b"P", pickle.dumps(_state(pm, store), protocol=5))
             next_state = now + STATE_EVERY_S
         out.flush()
 
