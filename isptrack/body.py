@@ -72,6 +72,23 @@ def anthropometric_lengths(height_m: float) -> dict[str, float]:
     }
 
 
+# The tape measurements a person takes (Xsens MVN's body dimensions), m; every one optional.
+DIMENSIONS: dict[str, str] = {
+    "foot_length": "heel to toe tip",
+    "shoulder_height": "floor to the acromion, standing",
+    "shoulder_width": "acromion to acromion",
+    "elbow_span": "elbow to elbow, arms straight out to the sides (T-pose)",
+    "wrist_span": "wrist to wrist in the T-pose",
+    "arm_span": "fingertip to fingertip in the T-pose",
+    "hip_height": "floor to the greater trochanter (the hip joint), standing",
+    "hip_width": "pelvis width, iliac spine to iliac spine",
+    "knee_height": "floor to the lateral knee joint line",
+    "ankle_height": "floor to the lateral malleolus",
+    "sole": "shoe sole thickness: every height above is barefoot, the sole lifts them all",
+    "neck": "neck joint (C7) above the shoulder line",
+}
+
+
 @dataclass
 class Geometry:
     """Per-segment geometry in N-pose segment frames, m.
@@ -87,16 +104,77 @@ class Geometry:
     def from_height(cls, height_m: float = 1.75, lengths: dict[str, float] | None = None,
                     shoulder_half_width_m: float | None = None, hip_half_width_m: float | None = None,
                     ) -> "Geometry":
+        """The anthropometric model of a body ``height_m`` tall (docs/body.md); ``lengths`` override
+        segments' lengths."""
+        return cls.from_dimensions(height_m, lengths=lengths, shoulder_half_width_m=shoulder_half_width_m,
+                                   hip_half_width_m=hip_half_width_m)
+
+    @classmethod
+    def from_dimensions(cls, height_m: float = 1.75, dimensions: dict[str, float] | None = None,
+                        lengths: dict[str, float] | None = None,
+                        offsets: dict[str, tuple[float, float, float]] | None = None,
+                        shoulder_half_width_m: float | None = None, hip_half_width_m: float | None = None,
+                        ) -> "Geometry":
+        """The geometry of a body from its height and any of the tape measurements of :data:`DIMENSIONS`
+        (m); what is not measured comes from the anthropometric ratios of body height. Then ``lengths``
+        (per segment, m) and ``offsets`` (a segment's proximal joint in its parent's frame, [x, y, z] m)
+        override what was derived. Raises ValueError for an unknown name or measurements that contradict
+        each other (a knee above the hip)."""
         H = float(height_m)
+        d = dict(dimensions or {})
+        unknown = set(d) - set(DIMENSIONS)
+        if unknown:
+            raise ValueError(f"unknown body dimensions {sorted(unknown)} (known: {', '.join(DIMENSIONS)})")
         L = anthropometric_lengths(H)
+        sole = d.get("sole", 0.0)
+        ankle_h = d.get("ankle_height", 0.039 * H) + sole
+        hip_h = d.get("hip_height", 0.530 * H) + sole
+        knee_h = d.get("knee_height", ankle_h - sole + L["shank_r"]) + sole
+        if "knee_height" in d or "hip_height" in d or "ankle_height" in d:
+            if not ankle_h < knee_h < hip_h:
+                raise ValueError(f"ankle ({ankle_h:.3f}), knee ({knee_h:.3f}) and hip ({hip_h:.3f}) heights "
+                                 "must increase")
+            if "knee_height" not in d:     # split the leg as the ratios do
+                leg = hip_h - ankle_h
+                knee_h = ankle_h + leg * L["shank_r"] / (L["shank_r"] + L["thigh_r"])
+            for sd in "rl":
+                L[f"thigh_{sd}"] = hip_h - knee_h
+                L[f"shank_{sd}"] = knee_h - ankle_h
+        neck = d.get("neck", 0.0)
+        if "shoulder_height" in d:
+            trunk = d["shoulder_height"] + sole - hip_h
+            if trunk <= 0.05:
+                raise ValueError("shoulder_height must be well above hip_height")
+            f = L["lower_trunk"] / (L["lower_trunk"] + L["upper_trunk"])
+            L["lower_trunk"], L["upper_trunk"] = f * trunk, (1 - f) * trunk
+        elif "hip_height" in d:            # keep the shoulders where the ratios put them
+            trunk = 0.818 * H + sole - hip_h
+            f = L["lower_trunk"] / (L["lower_trunk"] + L["upper_trunk"])
+            L["lower_trunk"], L["upper_trunk"] = f * trunk, (1 - f) * trunk
+        shoulder_h = hip_h + L["lower_trunk"] + L["upper_trunk"]
+        L["head"] = H + sole - shoulder_h - neck
+        sw = d.get("shoulder_width", 0.259 * H) / 2
+        for key, inner, seg in (("elbow_span", 2 * sw, "upper_arm"), ("wrist_span", None, "lower_arm"),
+                                ("arm_span", None, "hand")):
+            if key in d:
+                if inner is None:
+                    inner = {"lower_arm": d.get("elbow_span", 2 * (sw + L["upper_arm_r"])),
+                             "hand": d.get("wrist_span", 2 * (sw + L["upper_arm_r"] + L["lower_arm_r"]))}[seg]
+                half = (d[key] - inner) / 2
+                if half <= 0.02:
+                    raise ValueError(f"{key} ({d[key]:.3f} m) must exceed the span inside it ({inner:.3f} m)")
+                L[f"{seg}_r"] = L[f"{seg}_l"] = half
+        if "foot_length" in d:
+            L["foot_r"] = L["foot_l"] = d["foot_length"]
         L.update(lengths or {})
-        sw = 0.259 * H / 2 if shoulder_half_width_m is None else shoulder_half_width_m  # biacromial 0.259 H
-        hw = 0.191 * H / 4 if hip_half_width_m is None else hip_half_width_m  # pelvis width 0.191 H
+        if shoulder_half_width_m is not None:
+            sw = shoulder_half_width_m
+        hw = d.get("hip_width", 0.191 * H) / 4 if hip_half_width_m is None else hip_half_width_m
         v = lambda x, y, z: np.array([x, y, z], dtype=float)  # noqa: E731
         off = {
-            "lower_trunk": v(0, 0, 0.530 * H),
+            "lower_trunk": v(0, 0, hip_h if "hip_height" in d else 0.530 * H + sole),
             "upper_trunk": v(0, 0, L["lower_trunk"]),
-            "head": v(0, 0, L["upper_trunk"]),
+            "head": v(0, 0, L["upper_trunk"] + neck),
             "upper_arm_r": v(sw, 0, L["upper_trunk"]), "upper_arm_l": v(-sw, 0, L["upper_trunk"]),
             "lower_arm_r": v(0, 0, -L["upper_arm_r"]), "lower_arm_l": v(0, 0, -L["upper_arm_l"]),
             "hand_r": v(0, 0, -L["lower_arm_r"]), "hand_l": v(0, 0, -L["lower_arm_l"]),
@@ -104,7 +182,6 @@ class Geometry:
             "shank_r": v(0, 0, -L["thigh_r"]), "shank_l": v(0, 0, -L["thigh_l"]),
             "foot_r": v(0, 0, -L["shank_r"]), "foot_l": v(0, 0, -L["shank_l"]),
         }
-        ankle_h = 0.039 * H
         dist = {
             "lower_trunk": v(0, 0, L["lower_trunk"]), "upper_trunk": v(0, 0, L["upper_trunk"]),
             "head": v(0, 0, L["head"]),
@@ -113,7 +190,20 @@ class Geometry:
         for s in ("upper_arm_r", "upper_arm_l", "lower_arm_r", "lower_arm_l", "hand_r", "hand_l",
                   "thigh_r", "thigh_l", "shank_r", "shank_l"):
             dist[s] = v(0, 0, -L[s])
+        for s, o in (offsets or {}).items():
+            if s not in off:
+                raise ValueError(f"unknown segment {s!r} in offsets")
+            off[s] = v(*o)
         return cls(off, dist)
+
+    def describe(self) -> list[dict]:
+        """The model as rows: segment, parent, joint, proximal offset in the parent's frame, distal end,
+        length, and the N-pose height of the proximal joint, m."""
+        home = _npose_positions(self)
+        return [{"segment": s, "parent": PARENT[s], "joint": JOINT_OF.get(s, "root"),
+                 "offset_m": self.offset[s].round(4).tolist(), "distal_m": self.distal[s].round(4).tolist(),
+                 "length_m": round(float(np.linalg.norm(self.distal[s])), 4),
+                 "height_m": round(float(home[s][2]), 4)} for s in SEGMENTS]
 
 
 @dataclass
@@ -306,25 +396,61 @@ class CalibrationError(ValueError):
 
 @dataclass
 class MountCalibration:
-    """Per-segment mounting rotations R_sensor_segment and the subject's heading at calibration."""
+    """Per-segment mounting rotations R_sensor_segment and the subject's heading at calibration.
+
+    ``R_sensor_seg`` and ``heading_rad`` are what is applied. A functional calibration (from motion,
+    isptrack.functional) refines the N-pose's: ``npose_R_sensor_seg`` and ``npose_heading_rad`` keep the
+    N-pose's own, ``functional`` the refinement's result (JSON-able) and ``confidence`` (S,) how far each
+    segment's turn about its long axis is confirmed by motion (0: N-pose only, 1: fully)."""
 
     segments: list[str]
     R_sensor_seg: np.ndarray       # (S, 3, 3)
     heading_rad: float
     residual_deg: dict[str, float] = field(default_factory=dict)
+    npose_R_sensor_seg: np.ndarray | None = None
+    npose_heading_rad: float | None = None
+    functional: dict | None = None
+    confidence: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.npose_R_sensor_seg is None:
+            self.npose_R_sensor_seg = self.R_sensor_seg.copy()
+            self.npose_heading_rad = self.heading_rad
+        if self.confidence is None:
+            self.confidence = np.zeros(len(self.segments))
 
     def apply(self, R_world_sensor: np.ndarray) -> np.ndarray:
         """Segment orientations from sensor orientations: R_world_seg = R_world_sensor R_sensor_seg."""
         return R_world_sensor @ self.R_sensor_seg
 
+    def refined(self, d: np.ndarray, heading_error: float, confidence: np.ndarray,
+                functional: dict | None = None) -> "MountCalibration":
+        """This N-pose calibration with each segment's turn ``d`` (S,) rad about its long axis undone and the
+        heading corrected by ``heading_error`` (rad): the result of a functional calibration."""
+        Rz = rot.rot_z(-np.asarray(d, dtype=float))
+        return MountCalibration(list(self.segments), self.npose_R_sensor_seg @ Rz,
+                                float(self.npose_heading_rad - heading_error), dict(self.residual_deg),
+                                self.npose_R_sensor_seg, self.npose_heading_rad, functional,
+                                np.asarray(confidence, dtype=float).copy())
+
     def to_dict(self) -> dict:
-        return {"segments": self.segments, "R_sensor_seg": self.R_sensor_seg.round(12).tolist(),
-                "heading_rad": self.heading_rad, "residual_deg": self.residual_deg}
+        d = {"segments": self.segments, "R_sensor_seg": self.R_sensor_seg.round(12).tolist(),
+             "heading_rad": self.heading_rad, "residual_deg": self.residual_deg}
+        if self.functional is not None:
+            d.update(npose_R_sensor_seg=self.npose_R_sensor_seg.round(12).tolist(),
+                     npose_heading_rad=self.npose_heading_rad, functional=self.functional,
+                     confidence=np.round(self.confidence, 4).tolist())
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "MountCalibration":
+        base = d.get("npose_R_sensor_seg")
+        conf = d.get("confidence")
         return cls(list(d["segments"]), np.asarray(d["R_sensor_seg"], dtype=float),
-                   float(d["heading_rad"]), dict(d.get("residual_deg", {})))
+                   float(d["heading_rad"]), dict(d.get("residual_deg", {})),
+                   None if base is None else np.asarray(base, dtype=float),
+                   None if base is None else float(d["npose_heading_rad"]), d.get("functional"),
+                   None if conf is None else np.asarray(conf, dtype=float))
 
     @classmethod
     def identity(cls, segments: list[str]) -> "MountCalibration":

@@ -25,9 +25,14 @@ import numpy as np
 
 from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
+from isptrack.functional import AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004Params
 
 MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
+FLAG_RECOVERING = 8    # the filter lost track (gyro saturated, or disagreed with acc/mag) and is recovering
+FLAG_MOUNT_UNCERTAIN = 16   # the pack's turn about its segment's long axis is not yet confirmed by motion
+FLAG_HEADING_HELD = 32      # the segment's heading is held by its joints (its magnetometer is disturbed)
+FUNCTIONAL_HZ = 50.0   # rate at which ticks feed the functional calibration's statistics
 
 
 @dataclass
@@ -72,10 +77,11 @@ class Tracker:
                  timeout_s: float = 0.25, params: Zhu2004Params | None = None,
                  body: BodyModel | None = None, calibration: MountCalibration | None = None,
                  still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
-                 batched: bool = True, correct_hz: float | None = None):
+                 batched: bool = True, correct_hz: float | None = None, functional: str = "online",
+                 functional_params: FunctionalParams | None = None):
         self._args = dict(method=method, rate_hz=rate_hz, timeout_s=timeout_s, params=params, body=body,
                           still_s=still_s, loop_hz=loop_hz, reference=reference, batched=batched,
-                          correct_hz=correct_hz)
+                          correct_hz=correct_hz, functional=functional, functional_params=functional_params)
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz)
@@ -105,6 +111,18 @@ class Tracker:
         if correct_hz and hasattr(self.filter, "transition") and batched:
             self.hold = max(1, int(round(loop_hz / correct_hz)))
         self._pre: np.ndarray | None = None     # transition of the samples taken since the correction
+        # functional calibration (isptrack.functional): hinge statistics in the N-pose calibration's frames,
+        # fed every ``_fn_every`` ticks, refitted every ``update_s``
+        if functional not in ("online", "off"):
+            raise ValueError(f"functional must be 'online' or 'off', not {functional!r}")
+        self.functional = functional
+        self.hinges = AxisStats(self.segments, functional_params or FunctionalParams())
+        self.functional_result: FunctionalResult | None = None
+        self._fn_every = max(1, int(round(loop_hz / FUNCTIONAL_HZ)))
+        self._fn_dt = self._fn_every / loop_hz
+        self._fn_fit_every = max(1, int(round(self.hinges.params.update_s * loop_hz)))
+        self._mount_flags = np.zeros(self.S, dtype=np.uint8)
+        self._set_mount_flags()
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, 10) = [t_host_ns, gyr xyz, acc xyz, mag xyz]."""
@@ -233,8 +251,13 @@ class Tracker:
         R_seg = np.where(valid[:, None, None], R_seg, self.last_R)
         self.last_R = R_seg
         self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
+        if self.functional == "online" and self.calibrated and self.tick_no % self._fn_every == 0:
+            self.hinges.add(R_ws @ self.calibration.npose_R_sensor_seg, self._fn_dt, valid)
+            if self.tick_no % self._fn_fit_every == 0:
+                self.refine()
         pose = self.body.pose(R_seg)
-        res = TickResult(self.tick_no, t_ns, pose, valid, f.flags.copy(), consumed, self.last_ns.copy())
+        flags = f.flags | self._mount_flags
+        res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
         self.tick_no += 1
         return res
 
@@ -262,7 +285,36 @@ class Tracker:
             raise CalibrationError(f"ISP missing or late: {', '.join(missing)}")
         cal = calibrate_npose(self.segments, self.window.R, self.window.w, reference=self.reference,
                               heading_rad=heading_rad, pose=pose)
+        self.set_calibration(cal)
+        return cal
+
+    def set_calibration(self, cal: MountCalibration) -> None:
+        """Use ``cal`` from now on; a new N-pose restarts the functional statistics."""
+        new_base = (not self.calibrated or
+                    not np.array_equal(cal.npose_R_sensor_seg, self.calibration.npose_R_sensor_seg))
         self.calibration = cal
         self.calibrated = True
-        return cal
+        if new_base:
+            self.hinges.reset()
+            self.functional_result = None
+        self._set_mount_flags()
+
+    def refine(self) -> FunctionalResult | None:
+        """Functional calibration from the hinge statistics gathered since the N-pose: when a hinge was
+        excited, each segment's turn about its long axis and the body's heading are corrected (the
+        calibration is replaced; the N-pose's own stays its base). Returns the result, or None before any
+        motion was seen."""
+        if not self.calibrated or self.hinges.weight <= 0:
+            return None
+        res = self.hinges.solve()
+        self.functional_result = res
+        if res.ok:
+            self.calibration = self.calibration.refined(res.d, res.heading_error, res.confidence, res.to_dict())
+            self._set_mount_flags()
+        return res
+
+    def _set_mount_flags(self) -> None:
+        unsure = self.functional == "online" and self.calibrated
+        conf = self.calibration.confidence
+        self._mount_flags = np.where(unsure & (conf < 0.5), FLAG_MOUNT_UNCERTAIN, 0).astype(np.uint8)
 

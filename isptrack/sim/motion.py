@@ -39,11 +39,14 @@ class Motion:
     name = "base"
 
     def __init__(self, geometry: Geometry | None = None, hold_s: float = 2.0, heading_deg: float = 0.0,
-                 seed: int = 0):
+                 seed: int = 0, npose_twist_deg: dict[str, float] | None = None):
         self.geometry = geometry or Geometry.from_height()
         self.hold_s = hold_s
         self.heading = np.radians(heading_deg)
         self.seed = seed
+        # an N-pose held imperfectly: these segments turned about their long axis during the hold (a foot
+        # turned out), the turn going away as the motion ramps in
+        self.npose_twist = {s: np.radians(v) for s, v in (npose_twist_deg or {}).items()}
 
     # body motions override these two
     def joint_rotvecs(self, t: np.ndarray) -> dict[str, np.ndarray]:
@@ -69,6 +72,8 @@ class Motion:
             i, p = _IDX[c], _IDX[PARENT[c]]
             rv = rvs.get(c)
             Rl = np.eye(3) if rv is None else rot.rotvec_to_matrix(rv * s)
+            if c in self.npose_twist:       # turned in the hold, relative to its parent; gone once moving
+                Rl = Rl @ rot.rot_z(self.npose_twist[c] * (1.0 - s[:, 0]))
             R[:, i] = R[:, p] @ Rl
             P[:, i] = P[:, p] + np.einsum("nij,j->ni", R[:, p], self.geometry.offset[c])
         return R, P
@@ -127,20 +132,26 @@ class Wave(Motion):
         w = 2 * np.pi * 1.2 * t
         return {
             "upper_arm_r": np.stack([0.3 + z, -2.4 + 0.1 * np.sin(0.5 * w), z], -1),
-            "lower_arm_r": np.stack([0.8 + 0.5 * np.sin(w), z, 0.3 + z], -1),
-            "hand_r": np.stack([0.3 * np.sin(w + 0.5), z, z], -1),
+            "lower_arm_r": np.stack([0.8 + 0.5 * np.sin(w), z, z], -1),      # the elbow is a hinge
+            "hand_r": np.stack([0.3 * np.sin(w + 0.5), z, 0.3 + z], -1),     # the forearm's turn at the wrist
             "head": np.stack([z, z, 0.3 + 0.1 * np.sin(0.2 * w)], -1),
         }
 
 
 class RandomMotion(Motion):
-    """Smooth random motion inside the joint limits: three sinusoids of 0.1-0.8 Hz per joint axis."""
+    """Smooth random motion inside the joint limits: three sinusoids of 0.1-0.8 Hz per joint axis.
+
+    With ``hinges`` the knees and elbows move as the hinges they are: flexion alone, about the segment's x
+    axis (knees bend backwards, elbows forwards), over most of their range; the other joints keep three
+    degrees of freedom. Motion ``daily`` is this with hinges on: ordinary movement, for calibration from
+    motion (isptrack.functional)."""
 
     name = "random"
 
-    def __init__(self, *a, amplitude: float = 0.3, **k):
+    def __init__(self, *a, amplitude: float = 0.3, hinges: bool = False, **k):
         super().__init__(*a, **k)
         rng = np.random.default_rng(self.seed)
+        self.hinges = hinges
         self.terms = {}
         for c in _CHILDREN:
             swing = np.radians(JOINT_LIMITS_DEG[JOINT_OF[c]][0])
@@ -157,10 +168,100 @@ class RandomMotion(Motion):
         return (amp[None] * np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None])).sum(-1)
 
     def joint_rotvecs(self, t):
-        return {c: self._eval(k, t) for c, k in self.terms.items()}
+        out = {c: self._eval(k, t) for c, k in self.terms.items()}
+        if self.hinges:
+            for c, (lo, hi) in HINGE_RANGE.items():
+                amp = self.terms[c][0][0]
+                u = out[c][:, 0] / amp.sum()                       # in [-1, 1]
+                flex = lo + (hi - lo) * 0.5 * (1.0 + u)
+                z = np.zeros_like(t)
+                out[c] = np.stack([flex, z, z], -1)
+        return out
 
     def root(self, t):
         return self._eval(self.root_terms, t), np.zeros((len(t), 3))
+
+
+# flexion ranges of the hinge joints in ``daily`` and ``functional`` motion, rad about the child's x axis
+HINGE_RANGE = {"shank_r": (-0.05, -1.4), "shank_l": (-0.05, -1.4),
+               "lower_arm_r": (0.1, 1.9), "lower_arm_l": (0.1, 1.9)}
+
+
+class Daily(RandomMotion):
+    """Ordinary movement: :class:`RandomMotion` with the knees and elbows as hinges (seeded)."""
+
+    name = "daily"
+
+    def __init__(self, *a, **k):
+        k.setdefault("hinges", True)
+        super().__init__(*a, **k)
+
+
+class Functional(Motion):
+    """The guided calibration procedure after the N-pose hold: 4 s of steps on the spot, a 3 s squat, 4 s
+    of elbow bends (both arms), then standing; each phase blends in and out smoothly. The knees, hips and
+    elbows flex about their segments' x axes, as ``procedure=functional`` asks the subject to."""
+
+    name = "functional"
+    PHASES = (("steps", 0.0, 4.0), ("squat", 4.5, 3.0), ("elbows", 8.0, 4.0))
+
+    def _window(self, t, start, dur):
+        t0 = self.hold_s + start
+        return ramp(t, t0, 0.5) * (1.0 - ramp(t, t0 + dur - 0.5, 0.5))
+
+    def joint_rotvecs(self, t):
+        z = np.zeros_like(t)
+        v = lambda x, y=z, zz=z: np.stack([x + z, y + z, zz + z], -1)  # noqa: E731
+        w_steps = self._window(t, 0.0, 4.0)
+        w_squat = self._window(t, 4.5, 3.0)
+        w_elb = self._window(t, 8.0, 4.0)
+        ph = 2 * np.pi * 0.8 * (t - self.hold_s)
+        sq = np.sin(np.pi * np.clip((t - self.hold_s - 4.5) / 3.0, 0, 1)) ** 2     # down and up once
+        out = {}
+        for side, off, sgn in (("r", 0.0, 1.0), ("l", np.pi, -1.0)):
+            lift = np.maximum(np.sin(ph + off), 0.0) ** 2           # one leg at a time
+            out[f"thigh_{side}"] = v(w_steps * 0.9 * lift + w_squat * 1.3 * sq, z, sgn * 0.05 * w_squat * sq)
+            out[f"shank_{side}"] = v(-(w_steps * 1.3 * lift + w_squat * 1.9 * sq))
+            out[f"foot_{side}"] = v(w_steps * 0.3 * lift + w_squat * 0.9 * sq)      # the foot stays flat
+            bend = 0.5 * (1 - np.cos(2 * np.pi * 0.6 * (t - self.hold_s - 8.0 + 0.3 * off)))
+            out[f"lower_arm_{side}"] = v(w_elb * 1.8 * bend + 0.15 * w_steps)
+            out[f"upper_arm_{side}"] = v(0.4 * w_squat * sq + 0.1 * w_elb * bend, -sgn * 0.05 * w_elb, z)
+        out["upper_trunk"] = v(-0.2 * w_squat * sq)                                # leaning forward
+        return out
+
+    def root(self, t):
+        z = np.zeros_like(t)
+        w_squat = self._window(t, 4.5, 3.0)
+        sq = np.sin(np.pi * np.clip((t - self.hold_s - 4.5) / 3.0, 0, 1)) ** 2
+        rv = np.stack([-0.3 * w_squat * sq, z, z], -1)                               # pelvis tilted forward
+        return rv, np.stack([z, z, -0.35 * w_squat * sq], -1)
+
+
+class Flick(Motion):
+    """Standing; the right hand flicked about its forward (y) axis ``flicks`` times, fast one way (a peak of
+    about ``peak_dps``) and slowly back, from ``start_s`` after the hold: a gyro past its range loses
+    angle on every fast stroke (PROTOCOL.md's counts saturate), the track of a lost hand."""
+
+    name = "flick"
+
+    def __init__(self, *a, start_s: float = 3.0, flicks: int = 2, period_s: float = 0.5,
+                 peak_dps: float = 1700.0, **k):
+        super().__init__(*a, **k)
+        self.start = start_s
+        self.flicks = flicks
+        self.period = period_s
+        self.rise = 0.15 * period_s
+        self.amp = np.radians(peak_dps) * self.rise / 1.875      # smootherstep's peak slope is 1.875
+
+    def joint_rotvecs(self, t):
+        u = t - self.hold_s - self.start
+        k = np.floor(u / self.period)
+        f = u - k * self.period
+        up = ramp(f, 0.0, self.rise)
+        down = ramp(f, self.rise, self.period - self.rise)
+        a = np.where((k >= 0) & (k < self.flicks), self.amp * (up - down), 0.0)
+        z = np.zeros_like(t)
+        return {"hand_r": np.stack([z, a, z], -1)}
 
 
 class ArmWall(Motion):
@@ -334,7 +435,8 @@ class Faces(Motion):
         return np.broadcast_to(R[:, None], (n, S, 3, 3)).copy(), np.broadcast_to([0.0, 0.0, 1.0], (n, S, 3)).copy()
 
 
-MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, ArmWall, Plane, Table, Tumble, Faces)}
+MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, Daily, Functional, Flick, ArmWall, Plane, Table,
+                                Tumble, Faces)}
 
 
 def make_motion(name: str, **kw) -> Motion:

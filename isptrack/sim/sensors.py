@@ -95,16 +95,23 @@ class DeviceParams:
     lsb: tuple[float, float, float] = wire.REFERENCE_LSB
 
 
-def random_mounts(seed: int, max_deg: float = 40.0) -> np.ndarray:
-    """Mounting rotations R_seg_sensor (S, 3, 3): random axes, angles of 10..max_deg degrees. The root
-    pack (lower trunk) is only tilted, never turned about the vertical, so N-pose calibration can take
-    the subject's heading from it."""
+def random_mounts(seed: int, max_deg: float = 40.0, root: str = "tilt") -> np.ndarray:
+    """Mounting rotations R_seg_sensor (S, 3, 3): random axes, angles of 10..max_deg degrees.
+
+    ``root="tilt"``: the root pack (lower trunk) is only tilted by 8 deg, never turned about the vertical,
+    so N-pose calibration alone takes the subject's heading from it. ``root="any"``: the root pack is
+    askew like every other (random axis, 10..max_deg), as packs strapped on by hand are; the heading then
+    has to come from motion (isptrack.functional)."""
     rng = np.random.default_rng(seed + 1000)
     ax = rng.normal(size=(S, 3))
-    ax[0, 2] = 0.0
+    if root == "tilt":
+        ax[0, 2] = 0.0
+    elif root != "any":
+        raise ValueError(f"root must be 'tilt' or 'any', not {root!r}")
     ax /= np.linalg.norm(ax, axis=-1, keepdims=True)
     ang = np.radians(rng.uniform(10.0, max_deg, S))
-    ang[0] = np.radians(8.0)
+    if root == "tilt":
+        ang[0] = np.radians(8.0)
     return rot.rot_axis_angle(ax, ang)
 
 
