@@ -78,10 +78,12 @@ class Tracker:
                  body: BodyModel | None = None, calibration: MountCalibration | None = None,
                  still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
                  batched: bool = True, correct_hz: float | None = None, functional: str = "online",
-                 functional_params: FunctionalParams | None = None):
+                 functional_params: FunctionalParams | None = None, gyr_range_rps=32.767,
+                 recover_deg: float = 10.0, recover_s: float = 0.5):
         self._args = dict(method=method, rate_hz=rate_hz, timeout_s=timeout_s, params=params, body=body,
                           still_s=still_s, loop_hz=loop_hz, reference=reference, batched=batched,
-                          correct_hz=correct_hz, functional=functional, functional_params=functional_params)
+                          correct_hz=correct_hz, functional=functional, functional_params=functional_params,
+                          gyr_range_rps=gyr_range_rps, recover_deg=recover_deg, recover_s=recover_s)
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz)
@@ -123,6 +125,18 @@ class Tracker:
         self._fn_fit_every = max(1, int(round(self.hinges.params.update_s * loop_hz)))
         self._mount_flags = np.zeros(self.S, dtype=np.uint8)
         self._set_mount_flags()
+        # recovery after a lost track: a gyro sample at its range (saturated), or the filter's gravity more
+        # than recover_deg from a quasi-static accelerometer for recover_s, restarts the segment's filter
+        # from its accelerometer and magnetometer at the next quasi-static sample (bias kept)
+        self.gyr_sat = 0.999 * np.broadcast_to(np.asarray(gyr_range_rps, dtype=float), (self.S,)).copy()
+        self.recover_cos = np.cos(np.radians(recover_deg))
+        self.recover_s = recover_s
+        self._lost = np.zeros(self.S, dtype=bool)          # saturated: waiting for a sample to restart on
+        self._disagree = np.zeros(self.S)                  # s of quasi-static disagreement so far
+        self._quiet = np.zeros(self.S)                     # s quasi-static without a break
+        self._recover_ticks = np.zeros(self.S, dtype=np.int64)   # ticks left flagged FLAG_RECOVERING
+        self.recoveries = np.zeros(self.S, dtype=np.int64)
+        self.saturated = np.zeros(self.S, dtype=np.int64)  # saturated samples seen, per segment
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, 10) = [t_host_ns, gyr xyz, acc xyz, mag xyz]."""
@@ -242,6 +256,8 @@ class Tracker:
             self._last_f = self.last_ns.copy()
             self._update(rows, dt, counts)
             self._pre = None
+            if rows.shape[1]:
+                self._watch(rows, dt, counts)
         have = self.last_ns >= 0
         age = np.where(have, t_ns - self.last_ns, np.iinfo(np.int64).max)
         valid = have & (age <= self.timeout_ns) & f.initialised
@@ -257,9 +273,51 @@ class Tracker:
                 self.refine()
         pose = self.body.pose(R_seg)
         flags = f.flags | self._mount_flags
+        if self._recover_ticks.any():
+            flags = flags | np.where(self._recover_ticks > 0, FLAG_RECOVERING, 0).astype(np.uint8)
+            self._recover_ticks = np.maximum(self._recover_ticks - 1, 0)
         res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
         self.tick_no += 1
         return res
+
+    def _watch(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray) -> None:
+        """After a Kalman step: detect a lost track (saturated gyro samples in ``rows``, or the filter's
+        gravity disagreeing with a quasi-static accelerometer) and restart those segments' filters."""
+        have = counts > 0
+        valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
+        sat_rows = (np.abs(rows[:, :, 1:4]) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
+        sat = sat_rows.any(1)
+        if sat.any():
+            self.saturated += sat_rows.sum(1)
+            self._lost |= sat
+        # quasi-static: every sample of the step near 1 g and slowly turning; the restart waits for 0.1 s of it
+        acc_r, gyr_r = rows[:, :, 4:7], rows[:, :, 1:4]
+        an_r = np.sqrt((acc_r * acc_r).sum(-1))
+        still = (np.abs(an_r - 9.80665) < 0.25) & ((gyr_r * gyr_r).sum(-1) < 0.6**2)
+        quasi = have & ~sat & (still | ~valid_rows).all(1)
+        span = dt.sum(1)
+        self._quiet = np.where(quasi, self._quiet + span, 0.0)
+        if not quasi.any():
+            return
+        f = self.filter
+        n = np.maximum(counts, 1)[:, None]
+        acc = (acc_r * valid_rows[:, :, None]).sum(1) / n        # the step's mean accelerometer and magnetometer
+        mag = (rows[:, :, 7:10] * valid_rows[:, :, None]).sum(1) / n
+        an = np.sqrt((acc * acc).sum(-1))
+        g_est = f.matrix()[:, 2, :]                               # the world's up in sensor axes
+        cos = (g_est * acc).sum(-1) / np.maximum(an, 1e-9)
+        bad = quasi & (cos < self.recover_cos)
+        self._disagree = np.where(bad, self._disagree + span, np.where(quasi, 0.0, self._disagree))
+        restart = (quasi & (self._quiet >= 0.1) & (self._lost | (self._disagree > self.recover_s))
+                   & f.initialised)
+        self._recover_ticks = np.where(self._lost & ~restart, np.maximum(self._recover_ticks, 1), self._recover_ticks)
+        if restart.any() and hasattr(f, "reset"):
+            f.reset(restart, acc, mag)
+            self.recoveries += restart
+            self._recover_ticks = np.where(restart, int(round(1.0 / max(span.max(), 1e-3) * self.hold)) + 1,
+                                           self._recover_ticks)
+        self._lost &= ~restart
+        self._disagree[restart] = 0.0
 
     def warm_up(self) -> None:
         """Run a twin of this tracker (same segments, method and rates; this one untouched) over a few ticks

@@ -169,6 +169,20 @@ class Zhu2004:
         self.field_dip[m] = np.degrees(np.arcsin(np.clip(-(acc[m] * mag[m]).sum(-1) / (g * h), -1, 1)))
         self.initialised |= m
 
+    def reset(self, mask, acc, mag) -> None:
+        """Start the segments of ``mask`` (B,) afresh from the accelerometer and magnetometer samples
+        ``acc``, ``mag`` (B, 3), keeping their gyro-bias estimates: the recovery after a lost track."""
+        m = np.asarray(mask, dtype=bool)
+        if not m.any():
+            return
+        acc = np.asarray(acc, dtype=float)
+        mag = np.asarray(mag, dtype=float)
+        xb = self.x[m, 6:].copy()
+        Pb = self.P[m, 6:, 6:].copy()
+        self._init(acc, mag, m)
+        self.x[m, 6:] = xb
+        self.P[m, 6:, 6:] = Pb
+
     @staticmethod
     def _keep(full, run, new, old):
         """``new`` where the segment ran this step, ``old`` elsewhere (rows of (B, ...) arrays)."""

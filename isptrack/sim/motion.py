@@ -132,8 +132,8 @@ class Wave(Motion):
         w = 2 * np.pi * 1.2 * t
         return {
             "upper_arm_r": np.stack([0.3 + z, -2.4 + 0.1 * np.sin(0.5 * w), z], -1),
-            "lower_arm_r": np.stack([0.8 + 0.5 * np.sin(w), z, z], -1),      # the elbow is a hinge
-            "hand_r": np.stack([0.3 * np.sin(w + 0.5), z, 0.3 + z], -1),     # the forearm's turn at the wrist
+            "lower_arm_r": np.stack([0.8 + 0.5 * np.sin(w), z, 0.3 + z], -1),
+            "hand_r": np.stack([0.3 * np.sin(w + 0.5), z, z], -1),
             "head": np.stack([z, z, 0.3 + 0.1 * np.sin(0.2 * w)], -1),
         }
 

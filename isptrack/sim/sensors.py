@@ -294,6 +294,8 @@ class EmulatedIsp:
                     R = R @ self.R_seg_sensor
                     w = np.einsum("ji,nj->ni", self.R_seg_sensor, w)
                 acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
+            # every part saturates at its range (32767 counts), ideal or not
+            acc, gyr, mag = (np.clip(x, -32767 * lsb, 32767 * lsb) for x, lsb in zip((acc, gyr, mag), d.lsb))
             self.last_rows = np.concatenate([np.round(t * 1e9)[:, None], gyr, acc, mag], axis=1)
             self.last_t = float(t[-1])
             keep = np.ones(len(k), dtype=bool)
