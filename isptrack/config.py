@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from isptrack.body import SEGMENTS
+from isptrack.body import DIMENSIONS, SEGMENTS
 
 EX_CONFIG = 78  # sysexits.h: configuration error
 
@@ -95,8 +95,39 @@ class BodyConfig(_Model):
     root: Literal["lower_trunk", "foot_l", "foot_r"] = "lower_trunk"
     lengths_m: dict[str, float] = Field(default_factory=dict,
                                         description="per-segment length overrides, m")
+    dimensions: dict[str, float] = Field(default_factory=dict,
+                                         description="tape measurements, m (docs/body.md): hip_height, ...")
+    offsets_m: dict[str, list[float]] = Field(default_factory=dict,
+                                              description="per-segment proximal joint in the parent's frame, m")
     clamp_limits: bool = False
     anchor: Literal["fixed", "stance_foot"] = Field("fixed", description="world translation of the body")
+
+    @field_validator("dimensions")
+    @classmethod
+    def _known_dimensions(cls, v: dict[str, float]) -> dict[str, float]:
+        for k, x in v.items():
+            if k not in DIMENSIONS:
+                raise ValueError(f"unknown body dimension {k!r} (known: {', '.join(DIMENSIONS)})")
+            if not 0.0 <= x < 3.0:
+                raise ValueError(f"dimension {k!r} must be in [0, 3) m, got {x}")
+        return v
+
+    @field_validator("offsets_m")
+    @classmethod
+    def _offsets(cls, v: dict[str, list[float]]) -> dict[str, list[float]]:
+        for k, x in v.items():
+            if k not in SEGMENTS:
+                raise ValueError(f"unknown segment {k!r} (known: {', '.join(SEGMENTS)})")
+            if len(x) != 3 or not all(abs(c) < 2.0 for c in x):
+                raise ValueError(f"offset of {k!r} must be [x, y, z] in m, each within 2 m")
+        return v
+
+    def geometry(self):
+        """The body's geometry: height, tape measurements, then length and offset overrides (ValueError if
+        the measurements contradict each other)."""
+        from isptrack.body import Geometry
+        return Geometry.from_dimensions(self.height_m, self.dimensions, self.lengths_m,
+                                        {k: tuple(x) for k, x in self.offsets_m.items()})
 
     @field_validator("lengths_m")
     @classmethod
@@ -114,6 +145,11 @@ class CalibrationConfig(_Model):
     queryable: bool = True
     on_start: bool = Field(True, description="calibrate automatically on the first still N-pose")
     still_s: float = Field(1.0, gt=0.1, le=30.0, description="stillness needed for N-pose calibration")
+    functional: Literal["online", "off"] = Field(
+        "online", description="refine each pack's turn about its segment's long axis and the body's heading "
+                              "from joint motion, all the time (docs/body.md)")
+    functional_timeout_s: float = Field(60.0, gt=5.0, le=600.0,
+                                        description="procedure=functional gives up after this, s")
 
 
 class RecordConfig(_Model):
@@ -200,6 +236,10 @@ def from_dict(data: dict, source: str = "") -> Config:
             problems.append((_path(err["loc"]), msg))
         raise ConfigError(problems, source) from None
     problems = _cross_checks(cfg)
+    try:
+        cfg.body.geometry()
+    except ValueError as e:
+        problems.append(("body.dimensions", str(e)))
     if problems:
         raise ConfigError(problems, source)
     return cfg

@@ -128,7 +128,7 @@ class Tracker:
         # recovery after a lost track: a gyro sample at its range (saturated), or the filter's gravity more
         # than recover_deg from a quasi-static accelerometer for recover_s, restarts the segment's filter
         # from its accelerometer and magnetometer at the next quasi-static sample (bias kept)
-        self.gyr_sat = 0.999 * np.broadcast_to(np.asarray(gyr_range_rps, dtype=float), (self.S,)).copy()
+        self.gyr_sat = 0.99 * np.broadcast_to(np.asarray(gyr_range_rps, dtype=float), (self.S,)).copy()
         self.recover_cos = np.cos(np.radians(recover_deg))
         self.recover_s = recover_s
         self._lost = np.zeros(self.S, dtype=bool)          # saturated: waiting for a sample to restart on

@@ -7,7 +7,9 @@
     isptrack export IN --format F   frames to BVH, CSV or OpenSim .sto
     isptrack echo KEYEXPR           every zenoh message under KEYEXPR as a JSON line
     isptrack health                 the daemon's health report; exit 0 only when running and healthy
-    isptrack calibrate              N-pose calibration of the packs' mounting on the body
+    isptrack calibrate              N-pose (or functional: N-pose then movement) calibration of the packs'
+                                    mounting on the body; per-ISP sensor calibrations
+    isptrack body                   the body model a configuration makes (offsets, lengths, heights)
     isptrack watch                  live terminal view of joint angles, rates and validity
 
 Zenoh tools take ``--mode/--connect/--listen/--config`` like zenoh's own examples.
@@ -411,7 +413,7 @@ def cmd_calibrate(args) -> int:
             done.set()
             return
         parts = [f"{seg} [{'#' * int(20 * x['progress']):<20}] {100 * x['progress']:3.0f} %  {x['hint']}"
-                 for seg, x in m["isp"].items()]
+                 for seg, x in (m.get("isp") or m.get("joints") or {}).items()]
         sys.stdout.write("\x1b[2K\r" + " | ".join(parts)[:200] if sys.stdout.isatty() else " | ".join(parts) + "\n")
         sys.stdout.flush()
     try:
@@ -433,7 +435,11 @@ def cmd_calibrate(args) -> int:
                 print(f"calibrated: subject heading {res['heading_deg']:.1f} deg, saved to {res['file']}")
                 sub.undeclare()
                 return 0
-            print(f"{args.procedure} calibration started for {', '.join(res['isp'])}")
+            if args.procedure == "functional":
+                print(f"N-pose done (heading {res['npose']['heading_deg']:.1f} deg); now "
+                      f"{', '.join(res['steps'])} (within {res['timeout_s']:g} s)")
+            else:
+                print(f"{args.procedure} calibration started for {', '.join(res['isp'])}")
             done.wait(args.max_wait)
             sub.undeclare()
     except zenoh.ZError as e:
@@ -443,6 +449,14 @@ def cmd_calibrate(args) -> int:
         print("\nisptrack calibrate: no result (the daemon stopped?)", file=sys.stderr)
         return 1
     print()
+    if args.procedure == "functional":
+        if not final.get("ok"):
+            print(f"functional calibration refused: {final.get('error')}", file=sys.stderr)
+            return 1
+        conf = ", ".join(f"{k} {v:.2f}" for k, v in final["confidence"].items())
+        print(f"calibrated from motion: heading {final['heading_deg']:.1f} deg (corrected by "
+              f"{final['heading_correction_deg']:.1f} deg), saved to {final['file']}\nconfidence: {conf}")
+        return 0
     for seg, x in final["isp"].items():
         if x["ok"]:
             figures = {k: v for k, v in x.items() if k not in ("ok", "date", "saved")}
@@ -450,6 +464,28 @@ def cmd_calibrate(args) -> int:
         else:
             print(f"{seg}: refused: {x['error']}")
     return 0 if final.get("ok") else 1
+
+
+def cmd_body(args) -> int:
+    """The body model of a configuration: every segment's joint, offset, distal end, length and N-pose
+    height (docs/body.md)."""
+    from isptrack import config as cfgmod
+    try:
+        cfg = cfgmod.load(args.config or cfgmod.default_path())
+    except cfgmod.ConfigError as e:
+        print(e, file=sys.stderr)
+        return cfgmod.EX_CONFIG
+    rows = cfg.body.geometry().describe()
+    if args.json:
+        print(json.dumps({"height_m": cfg.body.height_m, "dimensions": cfg.body.dimensions, "segments": rows}))
+        return 0
+    print(f"body height {cfg.body.height_m:.3f} m; measured: "
+          f"{', '.join(f'{k} {v:.3f}' for k, v in cfg.body.dimensions.items()) or 'nothing (ratios of height)'}")
+    print(f"{'segment':<12} {'joint':<11} {'offset in parent (x, y, z) m':<30} {'length m':>8} {'height m':>9}")
+    for r in rows:
+        off = "(" + ", ".join(f"{c:+.3f}" for c in r["offset_m"]) + ")"
+        print(f"{r['segment']:<12} {r['joint']:<11} {off:<30} {r['length_m']:8.3f} {r['height_m']:9.3f}")
+    return 0
 
 
 def cmd_watch(args) -> int:
@@ -611,7 +647,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("calibrate", help="calibration: N-pose (mounting on the body) or per-ISP sensors")
     p.add_argument("--subject", default="s1")
     p.add_argument("--procedure", default="npose",
-                   choices=["npose", "tpose", "gyro", "magnetometer", "accelerometer"])
+                   choices=["npose", "tpose", "functional", "gyro", "magnetometer", "accelerometer"])
     p.add_argument("--isp", default=None, help="segments whose ISPs to calibrate, comma-separated (default all)")
     p.add_argument("--max-wait", type=float, default=180.0, help="give up waiting for a result after this, s")
     p.add_argument("--heading", type=float, default=None, help="subject heading, deg from north (default: "
@@ -619,6 +655,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=8.0)
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_calibrate)
+
+    p = sub.add_parser("body", help="print the body model a configuration makes: segments, joints, offsets")
+    p.add_argument("--config", default=None, help="configuration file (default: the embedded one)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_body)
 
     p = sub.add_parser("bridge", help="frames to OSC over UDP: VMC for avatars (vmc) or plain OSC (osc)")
     p.add_argument("kind", choices=["vmc", "osc"])

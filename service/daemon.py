@@ -27,10 +27,12 @@ import isptrack
 from isptrack import calib, kernels, recording
 from isptrack import config as cfgmod
 from isptrack import messages as msg
-from isptrack.body import BodyModel, CalibrationError, Geometry, MountCalibration
+from isptrack.body import BodyModel, CalibrationError, MountCalibration
+from isptrack.functional import ADVICE, HINGES, JOINTS
 from isptrack.fusion import FLAG_ACC, FLAG_MAG
 from isptrack.fusion.zhu2004 import BiasParams, RobustParams, Zhu2004Params
-from isptrack.tracker import Tracker
+from isptrack.protocol import REFERENCE_LSB
+from isptrack.tracker import FLAG_RECOVERING, Tracker
 from service import sensorcal, systemd
 from service.ioproc import IoProcess
 from service.ports import PortManager
@@ -123,7 +125,7 @@ class Daemon:
         segs = cfg.segments()
         self.segments = segs
         self.seg_index = {s: i for i, s in enumerate(segs)}
-        geom = Geometry.from_height(cfg.body.height_m, cfg.body.lengths_m)
+        geom = cfg.body.geometry()
         body = BodyModel(segs, geom, root=cfg.body.root, clamp=cfg.body.clamp_limits, anchor=cfg.body.anchor)
         f = cfg.fusion
         kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
@@ -139,7 +141,10 @@ class Daemon:
         cal = self._load_calibration() if replay is None else None
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
-                               loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz)
+                               loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz,
+                               functional=cfg.calibration.functional, gyr_range_rps=self._gyr_ranges())
+        self.functional_proc: dict | None = None     # procedure=functional while it runs
+        self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")
         if cfg.loop.io_in_process and replay is None:
             self.ports = IoProcess(cfg.isp, segs, cfg.loop.io_period_s, calstore=self.calstore)
@@ -149,8 +154,7 @@ class Daemon:
         self.procedure: sensorcal.Procedure | None = None
         self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):
-            self.tracker.calibration = MountCalibration.from_dict(self.replay.header["mount_calibration"])
-            self.tracker.calibrated = True
+            self.tracker.set_calibration(MountCalibration.from_dict(self.replay.header["mount_calibration"]))
         self.frames_out = open(frames_out, "wb") if frames_out else None
         self.recorder_lock = threading.Lock()
         if cfg.record.enabled and replay is None:
@@ -167,6 +171,11 @@ class Daemon:
                                  child=[segs[i] for i in body.joint_child])
         self.session: zenoh.Session | None = None
         self.last_sensor_calibration: dict | None = None
+
+    def _gyr_ranges(self) -> np.ndarray:
+        """Each segment's gyro range, rad/s: 32767 counts of its configured (or the reference) sensitivity."""
+        lsb = {i.segment: (i.gyr_lsb or REFERENCE_LSB[1]) for i in self.cfg.isp}
+        return np.array([32767 * lsb[s] for s in self.segments])
 
     def _new_recorder(self) -> Recorder:
         rec_dir = Path(self.cfg.record.dir)
@@ -266,8 +275,8 @@ class Daemon:
                 q.reply(q.key_expr, json.dumps(self._start_procedure(proc, params.get("isp", "all"))),
                         encoding=msg.JSON)
                 return
-            if proc not in ("npose", "tpose"):
-                raise ValueError(f"unknown procedure {proc!r}: known are npose, tpose, "
+            if proc not in ("npose", "tpose", "functional"):
+                raise ValueError(f"unknown procedure {proc!r}: known are npose, tpose, functional, "
                                  f"{', '.join(sensorcal.PROCEDURES)}")
             heading = params.get("heading_deg")
             heading_rad = None if heading in (None, "") else float(np.radians(float(heading)))
@@ -388,6 +397,76 @@ class Daemon:
         log.info("%s calibration done (heading %.1f deg)", pose, res["heading_deg"])
         return res
 
+    # --- functional calibration (procedure=functional), in the loop thread
+    def _start_functional(self, heading_rad=None) -> dict:
+        """The N-pose now, then movement until every hinge present (knees, elbows) has flexed enough or the
+        timeout; progress on calibration/progress twice a second."""
+        present = [j for j in HINGES if j in self.tracker.hinges.joints]
+        if not present:
+            return {"ok": False, "error": "no hinge joint (knee or elbow) has ISPs on both its segments"}
+        res = self._calibrate(heading_rad, "npose")
+        if not res.get("ok"):
+            return res
+        self.functional_proc = {"t0": time.monotonic(), "next": 0.0, "hinges": present}
+        log.info("functional calibration started: %s", ", ".join(present))
+        return {"ok": True, "started": "functional", "npose": res, "hinges": present,
+                "steps": ["walk a few steps", "squat once", "bend both elbows a few times"],
+                "timeout_s": self.cfg.calibration.functional_timeout_s,
+                "progress": msg.key(self.subject, "calibration", "progress")}
+
+    def _functional_step(self) -> None:
+        fp = self.functional_proc
+        el = time.monotonic() - fp["t0"]
+        if el < fp["next"] and self.state != "stopping":
+            return
+        fp["next"] = el + 0.5
+        tr = self.tracker
+        full = tr.hinges.params.full_excitation
+        fits = {(f.joint, f.segment): f for f in tr.hinges.fits()}
+        joints = {}
+        for j in fp["hinges"]:
+            f = fits.get((j, JOINTS[j][0]))
+            p = 0.0 if f is None or not f.usable else min(1.0, f.excitation / full)
+            joints[j] = {"progress": round(p, 3), "hint": "ok" if p >= 1 else ADVICE[j]}
+        done = all(x["progress"] >= 1.0 for x in joints.values())
+        timeout = el >= self.cfg.calibration.functional_timeout_s
+        if not (done or timeout):
+            self._progress({"v": 1, "procedure": "functional", "state": "running", "elapsed_s": round(el, 1),
+                            "joints": joints})
+            return
+        self.functional_proc = None
+        result = tr.refine()
+        if done and result is not None and result.ok:
+            err = self._save_calibration(tr.calibration)
+            self._fn_saved = time.monotonic()
+            out = {"v": 1, "procedure": "functional", "state": "done", "ok": True, "joints": joints,
+                   "saved": err is None, "file": str(self.cal_path), **self._functional_summary()}
+            self.last_calibration = {**self.last_calibration, "state": "calibrated", "procedure": "functional",
+                                     "functional": self._functional_summary()}
+        else:
+            missing = [f"{j}: {ADVICE[j]}" for j, x in joints.items() if x["progress"] < 1.0]
+            out = {"v": 1, "procedure": "functional", "state": "failed", "ok": False, "joints": joints,
+                   "error": "the movement did not excite every joint axis within "
+                            f"{self.cfg.calibration.functional_timeout_s:g} s: " + "; ".join(missing)}
+        log.info("functional calibration %s", out["state"] if out["ok"] else out["error"])
+        self._progress(out)
+
+    def _progress(self, m: dict) -> None:
+        try:
+            self.pub_progress.put(msg.pack(m))
+        except Exception as e:  # a lost progress message must not stop the loop
+            log.warning("progress publish failed: %s", e)
+
+    def _functional_summary(self) -> dict:
+        tr = self.tracker
+        cal = tr.calibration
+        r = tr.functional_result
+        return {"mode": tr.functional, "heading_deg": round(float(np.degrees(cal.heading_rad)), 3),
+                "heading_correction_deg": (round(float(np.degrees(cal.npose_heading_rad - cal.heading_rad)), 3)
+                                           if cal.npose_heading_rad is not None else 0.0),
+                "confidence": {s: round(float(c), 3) for s, c in zip(tr.segments, cal.confidence)},
+                "missing": r.missing if r is not None else []}
+
     # --- health
     def _isp_health(self, res=None) -> list[dict]:
         out = []
@@ -411,6 +490,9 @@ class Daemon:
                 "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
                 "ignoring": ignoring, "last_error": p.last_error or None,
                 "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),
+                "mount_confidence": round(float(tr.calibration.confidence[i]), 3),
+                "saturated": int(tr.saturated[i]), "recoveries": int(tr.recoveries[i]),
+                "recovering": bool(res is not None and res.flags[i] & FLAG_RECOVERING),
             })
         return out
 
@@ -426,7 +508,9 @@ class Daemon:
                 "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
                 "io": ({"process": self.ports.pid, "restarts": self.ports.restarts}
                        if isinstance(self.ports, IoProcess) else {"process": None}),
-                "calibration": self.last_calibration, "sensor_calibration": self.last_sensor_calibration,
+                "calibration": {**self.last_calibration, "functional": self._functional_summary(),
+                                "procedure_running": self.functional_proc is not None},
+                "sensor_calibration": self.last_sensor_calibration,
                 "recording": (self.ports.recorder.status() if self.ports.recorder is not None
                               else {"recording": False}),
                 "config": self.source}
@@ -556,8 +640,15 @@ class Daemon:
                 heading, pose, done, box = self.calib_requests.get_nowait()
             except queue.Empty:
                 break
-            box.update(self._calibrate(heading, pose))
+            box.update(self._start_functional(heading) if pose == "functional" else self._calibrate(heading, pose))
             done.set()
+        if self.functional_proc is not None:
+            self._functional_step()
+        elif (self.tracker.calibration.functional is not None and self.tracker.calibrated and
+              time.monotonic() - self._fn_saved > 30.0 and self.replay is None):
+            self._fn_saved = time.monotonic()          # the online refinement, persisted every 30 s
+            if self._save_calibration(self.tracker.calibration) is None:
+                self.last_calibration["functional"] = self._functional_summary()
         if auto and res.valid.all() and self.tracker.window.full():
             self._calibrate()      # refused quietly while the subject is not still; retried later
 
