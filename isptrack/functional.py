@@ -65,6 +65,8 @@ class FunctionalParams:
     full_excitation: float = 0.05  # excitation at which an estimate's confidence is 1
     max_planarity: float = 0.05    # lambda_1 / lambda_2 above this: the motion was not about one axis
     update_s: float = 1.0          # online: refit this often, s
+    own_excitation: float = 0.04   # and only from joints that flexed this much (about 11 deg rms): a small
+                                   # flexion turns the axis with any tilt error in phase with it
     own_deg: float = 8.0           # a segment's own estimate replaces the body's when they differ by more
                                    # (an N-pose held imperfectly: a foot turned out); closer, the body's
                                    # mean of all joints is the better estimate
@@ -143,10 +145,12 @@ def fit_axis(joint: str, segment: str, S: np.ndarray, m: np.ndarray, sign: float
     return AxisFit(joint, segment, n, float(np.arctan2(-n[1], n[0])), exc, plan, usable, reason)
 
 
-def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0) -> FunctionalResult:
+def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
+          own_excitation: float = 0.04) -> FunctionalResult:
     """Per-segment turns from axis fits. The body's heading error is the weighted circular mean of every
     usable estimate. A segment whose own usable estimates (their weighted mean) differ from it by more
-    than ``own_deg`` takes its own, every other segment the body's. Confidence: the largest weight among
+    than ``own_deg`` takes its own (only estimates of joints excited by ``own_excitation`` count for that),
+    every other segment the body's. Confidence: the largest weight among
     the estimates used, min(1, excitation / full_excitation)."""
     S = len(segments)
     idx = {s: i for i, s in enumerate(segments)}
@@ -154,6 +158,8 @@ def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0) -> Fun
     conf = np.zeros(S)
     used = [f for f in fits if f.weight > 0]
     for f in used:
+        if f.excitation < own_excitation:
+            continue
         i = idx[f.segment]
         cs[i] += f.weight * np.array([np.cos(f.d), np.sin(f.d)])
         conf[i] = max(conf[i], f.weight)
@@ -256,7 +262,7 @@ class AxisStats:
         return out
 
     def solve(self) -> FunctionalResult:
-        return solve(self.segments, self.fits(), self.params.own_deg)
+        return solve(self.segments, self.fits(), self.params.own_deg, self.params.own_excitation)
 
 
 def corrected(R_sensor_seg: np.ndarray, d: np.ndarray) -> np.ndarray:

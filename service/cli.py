@@ -281,7 +281,7 @@ def cmd_sim(args) -> int:
         unplug.append((seg, float(at), float(dur)))
     o = SimOptions(motion=args.motion, rate=args.rate, seed=args.seed, hold=args.hold, heading=args.heading,
                    protocol=args.protocol, drift_ppm=args.drift_ppm, noise=not args.ideal, loss=args.loss,
-                   corrupt=args.corrupt, burst_ms=args.burst_ms)
+                   corrupt=args.corrupt, burst_ms=args.burst_ms, askew=args.askew)
     return simpty.run(args.dir, o, segs, rates, args.truth, args.truth_hz, args.duration, unplug)
 
 
@@ -621,6 +621,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--protocol", choices=["binary", "ascii"], default="binary")
     p.add_argument("--drift-ppm", type=float, default=None, help="clock drift of every ISP (default random)")
     p.add_argument("--ideal", action="store_true", help="noise-free sensors")
+    p.add_argument("--askew", action="store_true", help="every pack askew up to 30 deg, the lower trunk's too "
+                   "(its heading must then come from motion: procedure=functional)")
     p.add_argument("--loss", type=float, default=0.0, help="frame loss probability")
     p.add_argument("--corrupt", type=float, default=0.0, help="per-byte corruption probability")
     p.add_argument("--burst-ms", type=float, default=0.0, help="deliver bytes in chunks this far apart")

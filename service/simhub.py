@@ -18,7 +18,7 @@ import numpy as np
 
 from isptrack.body import SEGMENTS
 from isptrack.sim.motion import make_motion
-from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, Faults, SensorParams
+from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, Faults, SensorParams, random_mounts
 
 log = logging.getLogger("isptrack.sim")
 
@@ -44,6 +44,7 @@ class SimOptions:
     unplug_at: float | None = None
     unplug_s: float = 3.0
     dev: int = 0
+    askew: bool = False                # every pack askew on its segment, the lower trunk's too
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -79,7 +80,8 @@ def make_isp(segment: str, o: SimOptions, motion) -> EmulatedIsp:
     sensors = SensorParams() if o.noise else SensorParams.ideal()
     faults = Faults(frame_loss=o.loss, byte_corruption=o.corrupt, burst_ms=o.burst_ms,
                     unplug_at=o.unplug_at, unplug_s=o.unplug_s)
-    return EmulatedIsp(motion, segment, dev, sensors, faults, seed=o.seed)
+    mounts = random_mounts(o.seed, 30.0, root="any") if o.askew else None
+    return EmulatedIsp(motion, segment, dev, sensors, faults, seed=o.seed, mounts=mounts)
 
 
 class Stream:

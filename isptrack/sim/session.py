@@ -105,7 +105,7 @@ def run_body(motion: Motion, duration_s: float, *, sensors: SensorParams | None 
             tr.calibrate(heading_rad)
             calibrated = True
             events.append((t, "npose"))
-        if calibrated and k % record_every == 0:
+        elif calibrated and k % record_every == 0:     # from the first tick with the calibration
             ts.append(t)
             Re.append(res.pose.R_world_seg.copy())
             Pe.append(res.pose.p_prox.copy())
