@@ -18,8 +18,9 @@ SEGS = list(SEGMENTS)
 
 
 def _frames(d_deg, flex, twist=None):
-    """Segment orientations of thigh_r and shank_r, the foot with the shank (the rest identity) for a knee flexing by ``flex`` (N,),
-    with both estimated frames turned by d about their long axes; ``twist`` a second DoF in the child."""
+    """Segment orientations of thigh_r and shank_r, the foot with the shank (the rest identity) for a knee
+    flexing by ``flex`` (N,), with both estimated frames turned by d about their long axes; ``twist`` a
+    second DoF in the child."""
     n = len(flex)
     R = np.repeat(np.eye(3)[None, None], n, 0).repeat(len(SEGS), 1)
     Rz = rot.rot_z(np.radians(d_deg))
