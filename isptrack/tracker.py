@@ -25,7 +25,7 @@ import numpy as np
 
 from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
-from isptrack.functional import AxisStats, FunctionalParams, FunctionalResult
+from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004Params
 
 MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
@@ -79,11 +79,12 @@ class Tracker:
                  still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
                  batched: bool = True, correct_hz: float | None = None, functional: str = "online",
                  functional_params: FunctionalParams | None = None, gyr_range_rps=32.767,
-                 recover_deg: float = 10.0, recover_s: float = 0.5):
+                 recover_deg: float = 10.0, recover_s: float = 0.5, hold_heading: bool = True):
         self._args = dict(method=method, rate_hz=rate_hz, timeout_s=timeout_s, params=params, body=body,
                           still_s=still_s, loop_hz=loop_hz, reference=reference, batched=batched,
                           correct_hz=correct_hz, functional=functional, functional_params=functional_params,
-                          gyr_range_rps=gyr_range_rps, recover_deg=recover_deg, recover_s=recover_s)
+                          gyr_range_rps=gyr_range_rps, recover_deg=recover_deg, recover_s=recover_s,
+                          hold_heading=hold_heading)
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz)
@@ -136,6 +137,16 @@ class Tracker:
         self._quiet = np.zeros(self.S)                     # s quasi-static without a break
         self._recover_ticks = np.zeros(self.S, dtype=np.int64)   # ticks left flagged FLAG_RECOVERING
         self.recoveries = np.zeros(self.S, dtype=np.int64)
+        # relative heading held by the knees: a pack whose field departs from the one it learned (a magnet
+        # near the thigh) takes its heading from its hinge neighbour (their x axes coincide)
+        idx = {s: i for i, s in enumerate(self.segments)}
+        self._knees = np.array([(idx[p], idx[c]) for j, (p, c, _, _) in JOINTS.items()
+                                if hold_heading and j.startswith("knee") and p in idx and c in idx],
+                               dtype=int).reshape(-1, 2)
+        self._field = np.full((self.S, 2), np.nan)           # learned field norm (uT) and dip (deg)
+        self._mag_dist = np.zeros(self.S)                     # disturbance score, 0..1, low-passed
+        self._held_ticks = np.zeros(self.S, dtype=np.int64)
+        self.heading_held = np.zeros(self.S)                  # s each segment's heading was held
         self.saturated = np.zeros(self.S, dtype=np.int64)  # saturated samples seen, per segment
 
     def push(self, i: int, rows: np.ndarray) -> None:
@@ -276,6 +287,9 @@ class Tracker:
         if self._recover_ticks.any():
             flags = flags | np.where(self._recover_ticks > 0, FLAG_RECOVERING, 0).astype(np.uint8)
             self._recover_ticks = np.maximum(self._recover_ticks - 1, 0)
+        if self._held_ticks.any():
+            flags = flags | np.where(self._held_ticks > 0, FLAG_HEADING_HELD, 0).astype(np.uint8)
+            self._held_ticks = np.maximum(self._held_ticks - 1, 0)
         res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
         self.tick_no += 1
         return res
@@ -285,6 +299,8 @@ class Tracker:
         gravity disagreeing with a quasi-static accelerometer) and restart those segments' filters."""
         have = counts > 0
         valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
+        if len(self._knees) and hasattr(self.filter, "turn_heading"):
+            self._hold_heading(rows, dt, counts, have)
         sat_rows = (np.abs(rows[:, :, 1:4]) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
         sat = sat_rows.any(1)
         if sat.any():
@@ -318,6 +334,51 @@ class Tracker:
                                            self._recover_ticks)
         self._lost &= ~restart
         self._disagree[restart] = 0.0
+
+    def _hold_heading(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray, have: np.ndarray) -> None:
+        """Relative heading held by the knees (after a Kalman step). Each pack's field (norm and dip against
+        its gravity) is compared with the one it learned over 30 s of undisturbed samples; a departure of
+        more than 2 uT or 2.5 deg marks it disturbed (score 0..1, full at 6 uT or 6.5 deg, decaying over
+        1 s). For a knee whose thigh or shank is disturbed more than the other, the disturbed one's heading
+        is turned towards the one that makes both segments' x axes (the hinge) coincide, with a 0.2 s time
+        constant, in the filter's own state, and flagged FLAG_HEADING_HELD."""
+        f = self.filter
+        mag = rows[self._seg, np.maximum(counts - 1, 0), 7:10]
+        R_ws = f.matrix()
+        up = R_ws[:, 2, :]
+        hn = np.sqrt((mag * mag).sum(-1))
+        dip = np.degrees(np.arcsin(np.clip(-(up * mag).sum(-1) / np.maximum(hn, 1e-9), -1.0, 1.0)))
+        span = dt.sum(1)
+        new = have & np.isnan(self._field[:, 0]) & f.initialised
+        self._field[new] = np.stack([hn, dip], -1)[new]
+        dev_n = np.abs(hn - self._field[:, 0])
+        dev_d = np.abs(dip - self._field[:, 1])
+        score = np.clip(np.maximum((dev_n - 2.0) / 4.0, (dev_d - 2.5) / 4.0), 0.0, 1.0)
+        score = np.where(have & ~np.isnan(score), score, 0.0)
+        self._mag_dist = np.maximum(score, self._mag_dist * np.exp(-span / 1.0))
+        learn = have & (self._mag_dist < 0.05) & ~new
+        k = np.minimum(1.0, span / 30.0)[:, None] * learn[:, None]
+        self._field = np.where(np.isnan(self._field), self._field,
+                               self._field + k * (np.stack([hn, dip], -1) - self._field))
+        if not (self._mag_dist > 0.05).any():
+            return
+        R_seg = self.calibration.apply(R_ws)
+        p, c = self._knees[:, 0], self._knees[:, 1]
+        xp, xc = R_seg[p, :, 0], R_seg[c, :, 0]                       # the hinge axes, in the world
+        e = np.arctan2(xp[:, 0] * xc[:, 1] - xp[:, 1] * xc[:, 0], xp[:, 0] * xc[:, 0] + xp[:, 1] * xc[:, 1])
+        w_h = np.minimum(np.hypot(xp[:, 0], xp[:, 1]), np.hypot(xc[:, 0], xc[:, 1]))  # near horizontal
+        dp, dc = self._mag_dist[p], self._mag_dist[c]
+        gain = np.minimum(1.0, span.max() / 0.2) * np.clip((w_h - 0.5) / 0.3, 0.0, 1.0)
+        turn = np.zeros(self.S)
+        who = np.where(dp > dc, p, c)
+        amount = np.abs(dp - dc) * gain * np.where(dp > dc, e, -e)
+        moving = np.abs(dp - dc) > 0.05
+        np.add.at(turn, who[moving], amount[moving])
+        held = turn != 0.0
+        if held.any():
+            f.turn_heading(turn)
+            self.heading_held += held * span
+            self._held_ticks = np.where(held, max(self.hold, 1) + 1, self._held_ticks)
 
     def warm_up(self) -> None:
         """Run a twin of this tracker (same segments, method and rates; this one untouched) over a few ticks

@@ -93,7 +93,8 @@ def test_functional_procedure_over_zenoh(tmp_path):
         for k, f in enumerate(fr):
             q_pc, _, _ = body.joint_angles(R_true[k])
             R_pc = rot.rot_axis_angle(np.array(f["axis"]), np.array(f["angle"]))
-            errs.append(np.degrees(rot.axis_angle_from_matrix(np.swapaxes(R_pc, -1, -2) @ rot.matrix_from_quat(q_pc))[1]))
+            d = np.swapaxes(R_pc, -1, -2) @ rot.matrix_from_quat(q_pc)
+            errs.append(np.degrees(rot.axis_angle_from_matrix(d)[1]))
         assert np.median(errs) < 1.5, np.median(errs)
 
         # standing still now: the N-pose succeeds, the movement never comes, refused with what was missing

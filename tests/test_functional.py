@@ -161,3 +161,21 @@ def test_a_refined_calibration_persists_with_its_npose():
     c = MountCalibration.from_dict(old)
     assert c.functional is None and np.allclose(c.npose_R_sensor_seg, c.R_sensor_seg) and c.confidence.max() == 0
     assert FunctionalParams().min_excitation > 0
+
+
+def test_a_magnet_near_the_thigh_the_knee_holds_its_heading():
+    from isptrack.sim.sensors import Disturbance
+    from isptrack.tracker import FLAG_HEADING_HELD
+    dist = (Disturbance("thigh_r", 8.0, 14.0, (15.0, 10.0, -5.0)),)
+    r = _run("walk", dur=16.0, seed=3, sensors=SensorParams(), disturbances=dist)
+    je = dict(zip(r.body.joints, np.sqrt((r.joint_errors_deg(8.0) ** 2).mean(0))))
+    assert je["hip_r"] <= 3.0 and je["knee_r"] <= 3.0, je
+    i = SEGS.index("thigh_r")
+    held = r.t[(r.flags[:, i] & FLAG_HEADING_HELD) > 0]
+    assert len(held) and held.min() >= 8.0 and held.min() < 9.0
+    assert not (r.flags[:, SEGS.index("shank_r")] & FLAG_HEADING_HELD).any()
+    # held by nothing, the thigh's joints are several degrees off
+    free = _run("walk", dur=16.0, seed=3, sensors=SensorParams(), disturbances=dist,
+                tracker_kw=dict(hold_heading=False))
+    je = dict(zip(free.body.joints, np.sqrt((free.joint_errors_deg(8.0) ** 2).mean(0))))
+    assert je["hip_r"] > 4.0 and je["knee_r"] > 4.0, je

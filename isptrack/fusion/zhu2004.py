@@ -183,6 +183,15 @@ class Zhu2004:
         self.x[m, 6:] = xb
         self.P[m, 6:, 6:] = Pb
 
+    def turn_heading(self, angle) -> None:
+        """Turn every segment's orientation by ``angle`` (B,) rad about the world's vertical (R_world_sensor
+        <- R_z(angle) R_world_sensor), the state's field vector rotated about its gravity: a heading set
+        from outside (the joints, isptrack.tracker)."""
+        a = np.asarray(angle, dtype=float)
+        g = self.x[:, :3]
+        u = g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+        self.x[:, 3:6] = (rot.rot_axis_angle(u, -a) @ self.x[:, 3:6, None])[:, :, 0]
+
     @staticmethod
     def _keep(full, run, new, old):
         """``new`` where the segment ran this step, ``old`` elsewhere (rows of (B, ...) arrays)."""
