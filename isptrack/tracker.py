@@ -299,8 +299,9 @@ class Tracker:
         gravity disagreeing with a quasi-static accelerometer) and restart those segments' filters."""
         have = counts > 0
         valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
+        R_ws = None
         if len(self._knees) and hasattr(self.filter, "turn_heading"):
-            self._hold_heading(rows, dt, counts, have)
+            R_ws = self._hold_heading(rows, dt, counts, have)
         sat_rows = (np.abs(rows[:, :, 1:4]) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
         sat = sat_rows.any(1)
         if sat.any():
@@ -320,7 +321,7 @@ class Tracker:
         acc = (acc_r * valid_rows[:, :, None]).sum(1) / n        # the step's mean accelerometer and magnetometer
         mag = (rows[:, :, 7:10] * valid_rows[:, :, None]).sum(1) / n
         an = np.sqrt((acc * acc).sum(-1))
-        g_est = f.matrix()[:, 2, :]                               # the world's up in sensor axes
+        g_est = (f.matrix() if R_ws is None else R_ws)[:, 2, :]   # the world's up in sensor axes
         cos = (g_est * acc).sum(-1) / np.maximum(an, 1e-9)
         bad = quasi & (cos < self.recover_cos)
         self._disagree = np.where(bad, self._disagree + span, np.where(quasi, 0.0, self._disagree))
@@ -335,13 +336,14 @@ class Tracker:
         self._lost &= ~restart
         self._disagree[restart] = 0.0
 
-    def _hold_heading(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray, have: np.ndarray) -> None:
+    def _hold_heading(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray, have: np.ndarray) -> np.ndarray:
         """Relative heading held by the knees (after a Kalman step). Each pack's field (norm and dip against
         its gravity) is compared with the one it learned over 30 s of undisturbed samples; a departure of
         more than 2 uT or 2.5 deg marks it disturbed (score 0..1, full at 6 uT or 6.5 deg, decaying over
         1 s). For a knee whose thigh or shank is disturbed more than the other, the disturbed one's heading
         is turned towards the one that makes both segments' x axes (the hinge) coincide, with a 0.2 s time
-        constant, in the filter's own state, and flagged FLAG_HEADING_HELD."""
+        constant, in the filter's own state, and flagged FLAG_HEADING_HELD. Returns the filter's
+        orientations (S, 3, 3) as they were (turns about the vertical leave gravity as it was)."""
         f = self.filter
         mag = rows[self._seg, np.maximum(counts - 1, 0), 7:10]
         R_ws = f.matrix()
@@ -361,7 +363,7 @@ class Tracker:
         self._field = np.where(np.isnan(self._field), self._field,
                                self._field + k * (np.stack([hn, dip], -1) - self._field))
         if not (self._mag_dist > 0.05).any():
-            return
+            return R_ws
         R_seg = self.calibration.apply(R_ws)
         p, c = self._knees[:, 0], self._knees[:, 1]
         xp, xc = R_seg[p, :, 0], R_seg[c, :, 0]                       # the hinge axes, in the world
@@ -379,6 +381,7 @@ class Tracker:
             f.turn_heading(turn)
             self.heading_held += held * span
             self._held_ticks = np.where(held, max(self.hold, 1) + 1, self._held_ticks)
+        return R_ws
 
     def warm_up(self) -> None:
         """Run a twin of this tracker (same segments, method and rates; this one untouched) over a few ticks

@@ -74,8 +74,12 @@ class Zhu2004Params:
 
     @classmethod
     def plain(cls, **kw) -> "Zhu2004Params":
-        """The paper's filter as printed: fixed noises, no fading, no adaptation."""
-        base = dict(adaptive=False, fading=False, acc_motion_std_mps2=1.0)
+        """The paper's filter as printed: fixed noises, no fading, no adaptation. The noises are the
+        paper's own model's, chosen on BROAD's 14 trials (bench/broad.py; docs/fusion.md): an accelerometer
+        std of 2 m/s^2 for the body's linear acceleration (the paper lumps it into the measurement noise),
+        a magnetometer density of 0.5 uT/sqrt(Hz) for what calibration leaves of hard and soft iron
+        (5.03 deg total RMSE with 1 m/s^2 and 0.1 uT/sqrt(Hz), 3.92 with these)."""
+        base = dict(adaptive=False, fading=False, acc_motion_std_mps2=2.0, mag_noise_ut_rthz=0.5)
         base.update(kw)
         return cls(**base)
 
