@@ -135,6 +135,8 @@ class Tracker:
         self._lost = np.zeros(self.S, dtype=bool)          # saturated: waiting for a sample to restart on
         self._disagree = np.zeros(self.S)                  # s of quasi-static disagreement so far
         self._quiet = np.zeros(self.S)                     # s quasi-static without a break
+        self._since = np.zeros(self.S)                     # s of samples since the last full watch
+        self._loop_hz = loop_hz
         self._recover_ticks = np.zeros(self.S, dtype=np.int64)   # ticks left flagged FLAG_RECOVERING
         self.recoveries = np.zeros(self.S, dtype=np.int64)
         # relative heading held by the knees: a pack whose field departs from the one it learned (a magnet
@@ -296,24 +298,31 @@ class Tracker:
 
     def _watch(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray) -> None:
         """After a Kalman step: detect a lost track (saturated gyro samples in ``rows``, or the filter's
-        gravity disagreeing with a quasi-static accelerometer) and restart those segments' filters."""
+        gravity disagreeing with a quasi-static accelerometer) and restart those segments' filters; hold
+        disturbed headings by the knees. Every step scans its samples for saturation and stillness; the
+        rest (the filter's orientation, the field, the joints) runs at most every 20 ms, or at once when
+        a lost segment may restart."""
         have = counts > 0
         valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
-        R_ws = None
-        if len(self._knees) and hasattr(self.filter, "turn_heading"):
-            R_ws = self._hold_heading(rows, dt, counts, have)
-        sat_rows = (np.abs(rows[:, :, 1:4]) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
+        gyr_r, acc_r = rows[:, :, 1:4], rows[:, :, 4:7]
+        sat_rows = (np.abs(gyr_r) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
         sat = sat_rows.any(1)
         if sat.any():
             self.saturated += sat_rows.sum(1)
             self._lost |= sat
         # quasi-static: every sample of the step near 1 g and slowly turning; the restart waits for 0.1 s of it
-        acc_r, gyr_r = rows[:, :, 4:7], rows[:, :, 1:4]
-        an_r = np.sqrt((acc_r * acc_r).sum(-1))
-        still = (np.abs(an_r - 9.80665) < 0.25) & ((gyr_r * gyr_r).sum(-1) < 0.6**2)
+        still = ((np.abs(np.sqrt((acc_r * acc_r).sum(-1)) - 9.80665) < 0.25) &
+                 ((gyr_r * gyr_r).sum(-1) < 0.6**2))
         quasi = have & ~sat & (still | ~valid_rows).all(1)
         span = dt.sum(1)
         self._quiet = np.where(quasi, self._quiet + span, 0.0)
+        self._since += span
+        if self._since.max() < 0.02 and not (self._lost & quasi & (self._quiet >= 0.1)).any():
+            return
+        span, self._since = self._since, np.zeros(self.S)
+        R_ws = None
+        if len(self._knees) and hasattr(self.filter, "turn_heading"):
+            R_ws = self._hold_heading(rows, span, counts, have)
         if not quasi.any():
             return
         f = self.filter
@@ -331,12 +340,11 @@ class Tracker:
         if restart.any() and hasattr(f, "reset"):
             f.reset(restart, acc, mag)
             self.recoveries += restart
-            self._recover_ticks = np.where(restart, int(round(1.0 / max(span.max(), 1e-3) * self.hold)) + 1,
-                                           self._recover_ticks)
+            self._recover_ticks = np.where(restart, int(round(self._loop_hz)) + 1, self._recover_ticks)  # 1 s
         self._lost &= ~restart
         self._disagree[restart] = 0.0
 
-    def _hold_heading(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray, have: np.ndarray) -> np.ndarray:
+    def _hold_heading(self, rows: np.ndarray, span: np.ndarray, counts: np.ndarray, have: np.ndarray) -> np.ndarray:
         """Relative heading held by the knees (after a Kalman step). Each pack's field (norm and dip against
         its gravity) is compared with the one it learned over 30 s of undisturbed samples; a departure of
         more than 2 uT or 2.5 deg marks it disturbed (score 0..1, full at 6 uT or 6.5 deg, decaying over
@@ -350,7 +358,6 @@ class Tracker:
         up = R_ws[:, 2, :]
         hn = np.sqrt((mag * mag).sum(-1))
         dip = np.degrees(np.arcsin(np.clip(-(up * mag).sum(-1) / np.maximum(hn, 1e-9), -1.0, 1.0)))
-        span = dt.sum(1)
         new = have & np.isnan(self._field[:, 0]) & f.initialised
         self._field[new] = np.stack([hn, dip], -1)[new]
         dev_n = np.abs(hn - self._field[:, 0])
