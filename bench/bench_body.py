@@ -22,12 +22,13 @@ DIMS = dict(hip_height=0.84, knee_height=0.45, ankle_height=0.07, shoulder_heigh
             elbow_span=0.94, wrist_span=1.38, arm_span=1.62, hip_width=0.30, foot_length=0.24, neck=0.04)
 
 
-def body_case(motion, seed, noisy, functional="online", dims=False, dur=12.0, t_from=6.0):
+def body_case(motion, seed, noisy, functional="online", dims=False, dur=12.0, t_from=6.0, true_heading=False):
     h = float(np.random.default_rng(seed).uniform(-180, 180))
     geom = Geometry.from_dimensions(1.62, DIMS) if dims else None
     mot = make_motion(motion, hold_s=2.0, heading_deg=h, seed=seed, **({"geometry": geom} if geom else {}))
     r = run_body(mot, dur, seed=seed, sensors=SensorParams() if noisy else None, functional=functional,
-                 geometry=Geometry.from_dimensions(1.62, DIMS) if dims else None)
+                 geometry=Geometry.from_dimensions(1.62, DIMS) if dims else None,
+                 heading_rad=np.radians(h) if true_heading else None)
     return r.summary(t_from)
 
 
@@ -85,14 +86,18 @@ def main(argv=None):
     off = [body_case("daily", s, False, "off", dims=True) for s in seeds]
     row("ideal, daily, own dimensions configured: joint positions, cm", "<= 1",
         [100 * x["position_rms_m"] for x in on], [100 * x["position_rms_m"] for x in off])
-    for motion, dur, t_from in (("walk", 14.0, 8.0), ("wave", 14.0, 8.0), ("functional", 16.0, 10.0),
-                                ("daily", 14.0, 8.0)):
+    for motion, dur, t_from in (("walk", 14.0, 8.0), ("wave", 14.0, 8.0), ("jump", 14.0, 8.0),
+                                ("functional", 16.0, 10.0), ("daily", 14.0, 8.0)):
         on = [body_case(motion, s, True, dur=dur, t_from=t_from) for s in seeds]
         off = [body_case(motion, s, True, "off", dur=dur, t_from=t_from) for s in seeds]
         row(f"sensor errors, {motion}: joint-angle RMS, deg", "<= 2", [x["joint_rms_deg"] for x in on],
             [x["joint_rms_deg"] for x in off])
         row(f"sensor errors, {motion}: joint positions, cm", "<= 2", [100 * x["position_rms_m"] for x in on],
             [100 * x["position_rms_m"] for x in off])
+        if motion in ("wave", "jump"):      # what the fusion alone allows: the true heading given to the N-pose
+            tru = [body_case(motion, s, True, "off", dur=dur, t_from=t_from, true_heading=True) for s in seeds]
+            row(f"  {motion}, the true heading given instead (the fusion's floor)", "", [x["joint_rms_deg"] for x in tru],
+                [x["joint_rms_deg"] for x in tru])
     rec = np.array([recovery_case(s) for s in seeds])
     print(f"{'recovery after 1 s of gyro saturation, s (without: never)':<58}{'<= 2':>8}{rec[:, 0].mean():8.2f}"
           f"{rec[:, 0].max():8.2f}{'inf' if np.isinf(rec[:, 1]).all() else f'{rec[:, 1].mean():.2f}':>14}")

@@ -237,6 +237,55 @@ class Functional(Motion):
         return rv, np.stack([z, z, -0.35 * w_squat * sq], -1)
 
 
+class Jump(Motion):
+    """Jumps on the spot every ``period_s``, ``flight_s`` of it in the air. On the ground the pelvis follows
+    the parabola that lands at the take-off speed and leaves at it (velocity continuous, a constant push of
+    2 v0 / ground time upwards), in the air the ballistic path; hips, knees and ankles flex with a smooth
+    bump that is zero, with zero rate, at take-off and landing; the arms swing with it."""
+
+    name = "jump"
+
+    def __init__(self, *a, period_s: float = 1.0, flight_s: float = 0.35, **k):
+        super().__init__(*a, **k)
+        self.period = period_s
+        self.flight = flight_s
+
+    def _phase(self, t):
+        """(on: jumping has begun, s: 0..1 through the ground phase, air: in flight, tau: s from mid-flight)."""
+        t1 = t - self.hold_s - 1.0                      # after the ramp out of the N-pose
+        on = t1 > 0
+        u = np.mod(np.maximum(t1, 0.0), self.period)    # 0: landing ... ground ... take-off ... flight
+        ground = self.period - self.flight
+        air = on & (u >= ground)
+        return on, np.clip(u / ground, 0.0, 1.0), air, u - ground - 0.5 * self.flight
+
+    def joint_rotvecs(self, t):
+        on, s, air, _ = self._phase(t)
+        c = np.where(on & ~air, np.sin(np.pi * s) ** 2, 0.0)
+        z = np.zeros_like(t)
+        v = lambda x: np.stack([x, z, z], -1)  # noqa: E731
+        out = {}
+        for side in ("r", "l"):
+            out[f"thigh_{side}"] = v(1.0 * c)
+            out[f"shank_{side}"] = v(-1.6 * c)
+            out[f"foot_{side}"] = v(0.6 * c)
+            out[f"upper_arm_{side}"] = v(-0.7 * c)
+            out[f"lower_arm_{side}"] = v(0.4 + 0.6 * c)
+        out["upper_trunk"] = v(-0.3 * c)
+        return out
+
+    def root(self, t):
+        z = np.zeros_like(t)
+        on, s, air, tau = self._phase(t)
+        g = 9.80665
+        v0 = 0.5 * g * self.flight
+        ground = self.period - self.flight
+        h = np.where(air, 0.5 * g * ((0.5 * self.flight) ** 2 - tau**2), -ground * v0 * s * (1.0 - s))
+        h = np.where(on, h, 0.0)
+        c = np.where(on & ~air, np.sin(np.pi * s) ** 2, 0.0)
+        return np.stack([-0.2 * c, z, z], -1), np.stack([z, z, h], -1)
+
+
 class Flick(Motion):
     """Standing; the right hand flicked about its forward (y) axis ``flicks`` times, fast one way (a peak of
     about ``peak_dps``) and slowly back, from ``start_s`` after the hold: a gyro past its range loses
@@ -435,8 +484,8 @@ class Faces(Motion):
         return np.broadcast_to(R[:, None], (n, S, 3, 3)).copy(), np.broadcast_to([0.0, 0.0, 1.0], (n, S, 3)).copy()
 
 
-MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, Daily, Functional, Flick, ArmWall, Plane, Table,
-                                Tumble, Faces)}
+MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, Daily, Functional, Jump, Flick, ArmWall, Plane,
+                                Table, Tumble, Faces)}
 
 
 def make_motion(name: str, **kw) -> Motion:
