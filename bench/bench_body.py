@@ -96,8 +96,8 @@ def main(argv=None):
             [100 * x["position_rms_m"] for x in off])
         if motion in ("wave", "jump"):      # what the fusion alone allows: the true heading given to the N-pose
             tru = [body_case(motion, s, True, "off", dur=dur, t_from=t_from, true_heading=True) for s in seeds]
-            row(f"  {motion}, the true heading given instead (the fusion's floor)", "", [x["joint_rms_deg"] for x in tru],
-                [x["joint_rms_deg"] for x in tru])
+            floor = [x["joint_rms_deg"] for x in tru]
+            row(f"  {motion}, the true heading given instead (the fusion's floor)", "", floor, floor)
     rec = np.array([recovery_case(s) for s in seeds])
     print(f"{'recovery after 1 s of gyro saturation, s (without: never)':<58}{'<= 2':>8}{rec[:, 0].mean():8.2f}"
           f"{rec[:, 0].max():8.2f}{'inf' if np.isinf(rec[:, 1]).all() else f'{rec[:, 1].mean():.2f}':>14}")
