@@ -66,18 +66,6 @@ class ClockAligner:
         self.epochs += 1
         self._reset()
 
-    def unwrap(self, t_us: np.ndarray) -> np.ndarray:
-        """Raw u32 device times -> continuous int64 microseconds of this epoch."""
-        t = np.asarray(t_us, dtype=np.int64)
-        if len(t) == 0:
-            return t
-        prev = t[0] if self._last_raw is None else self._last_raw
-        d = np.diff(t, prepend=prev)
-        wraps = self._wraps + np.cumsum(d < -(WRAP_US // 2))
-        self._wraps = int(wraps[-1])
-        self._last_raw = int(t[-1])
-        return t + wraps * WRAP_US
-
     def update(self, t_us: np.ndarray, r_ns: np.ndarray | int, restart: np.ndarray | None = None) -> np.ndarray:
         """Feed samples (raw device t_us (n,), receive times r_ns) and return their host times (n,) ns.
 
@@ -172,9 +160,6 @@ class ClockAligner:
                 a = float(np.min(y - d * (t - t_ref)))
             self._a, self._d, self._t_ref = a, d, t_ref
         self.drift_ppm = -self._d * 1e6
-
-    def _line(self, tdev):
-        return self._a + self._d * (tdev - self._t_ref)
 
 
 def lower_envelope_line(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:

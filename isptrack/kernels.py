@@ -43,13 +43,6 @@ ENABLED = numba is not None
 _EPS = 1e-12
 
 
-def disable(reason: str) -> None:
-    """Use the numpy reference from now on (``reason`` is reported in :func:`status`)."""
-    global ENABLED, REASON
-    ENABLED = False
-    REASON = reason
-
-
 def status() -> dict:
     """For health reports: whether the compiled kernels run, and why not."""
     return {"compiled": ENABLED, "numba": getattr(numba, "__version__", None), "reason": REASON or None}

@@ -195,11 +195,6 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (skew(a) @ b[..., None])[..., 0]
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.sqrt((v * v).sum(-1))[..., None]
-    return v / np.maximum(n, _EPS)
-
-
 def triad(g: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Orientation R_world_sensor (east-north-up) from gravity ``g`` (specific force at rest, points up)
     and magnetic field ``h`` measured in sensor axes, (..., 3) each.

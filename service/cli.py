@@ -1,16 +1,20 @@
 """``isptrack``: the command-line tools around the daemon.
 
     isptrack decode FILE|-          decode a capture of a serial line: one JSON object per message
-    isptrack sim --dir DIR          simulated ISPs on pseudo-terminals (ports DIR/<segment>)
     isptrack list [PORT ...]        the ISPs attached, with their serial numbers (from INFO)
+    isptrack sim --dir DIR          simulated ISPs on pseudo-terminals (ports DIR/<segment>)
     isptrack record OUT             the frames published on zenoh, to a file
+    isptrack recording ACTION       start, stop or inquire the daemon's own raw recording
     isptrack export IN --format F   frames to BVH, CSV or OpenSim .sto
+    isptrack plot IN OUT.png        frames to a picture: joint angles over time, paths of segment ends
     isptrack echo KEYEXPR           every zenoh message under KEYEXPR as a JSON line
     isptrack health                 the daemon's health report; exit 0 only when running and healthy
     isptrack calibrate              N-pose (or functional: N-pose then movement) calibration of the packs'
                                     mounting on the body; per-ISP sensor calibrations
     isptrack body                   the body model a configuration makes (offsets, lengths, heights)
     isptrack watch                  live terminal view of joint angles, rates and validity
+    isptrack view                   live view in the browser: the body in 3D, joint angles, health
+    isptrack bridge vmc|osc         frames to OSC over UDP: avatars (VMC) or plain OSC
 
 Zenoh tools take ``--mode/--connect/--listen/--config`` like zenoh's own examples.
 """

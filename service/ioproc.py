@@ -120,7 +120,7 @@ def _state(pm: PortManager, store: _CycleStore) -> dict:
               "opens": p.opens, "last_error": p.last_error, "bytes": p.bytes, "unknown_device": p.unknown_device,
               "first_rx_after_open_ns": p.first_rx_after_open_ns, "counters": p.decoder.counters.as_dict(),
               "devices": [{"segment": d.segment, "device": d.device, "serial": d.serial, "samples": d.samples,
-                           "rate_hz": d.rate_hz, "last_rx_ns": d.last_rx_ns, "last_sample_ns": d.last_sample_ns,
+                           "rate_hz": d.rate_hz,
                            "cal_key": d.cal_key, "cal": d.cal.to_dict() if d.cal is not None else None,
                            "offset_ns": d.aligner.offset_ns, "drift_ppm": d.aligner.drift_ppm,
                            "converged": d.aligner.converged, "epochs": d.aligner.epochs,
@@ -250,8 +250,6 @@ class _DeviceMirror:
         self.serial = None
         self.samples = 0
         self.rate_hz = 0.0
-        self.last_rx_ns = 0
-        self.last_sample_ns = 0.0
         self.cal_key = ""
         self._cal = None
         self._cal_dict = None
@@ -279,7 +277,7 @@ class _DeviceMirror:
         self._owner._command({"cmd": "capture", "segment": self.segment, "on": v is not None})
 
     def _update(self, s: dict) -> None:
-        for k in ("serial", "samples", "rate_hz", "last_rx_ns", "last_sample_ns", "cal_key", "dropped"):
+        for k in ("serial", "samples", "rate_hz", "cal_key", "dropped"):
             setattr(self, k, s[k])
         self.aligner = SimpleNamespace(offset_ns=s["offset_ns"], drift_ppm=s["drift_ppm"],
                                        converged=s["converged"], epochs=s["epochs"])

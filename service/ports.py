@@ -95,8 +95,6 @@ class DeviceStats:
     device: int
     aligner: ClockAligner = field(default_factory=ClockAligner)
     samples: int = 0
-    last_rx_ns: int = 0
-    last_sample_ns: float = 0.0
     serial: str | None = None
     rate_hz: float = 0.0          # measured
     cal: object = None            # isptrack.calib.SensorCalibration applied to this device's samples
@@ -129,18 +127,11 @@ class Port:
         self.unknown_device = 0
         self.last_error = ""
         self.bytes = 0
-        self.opened_ns = 0
         self.first_rx_after_open_ns = 0
 
     @property
     def is_open(self) -> bool:
         return self.ser is not None
-
-    def stats(self) -> dict:
-        c = self.decoder.counters
-        return {"url": self.url, "open": self.is_open, "bytes": self.bytes, "frames": c.frames,
-                "errors": self.errors, "reconnects": self.reconnects, "last_error": self.last_error,
-                "unknown_device": self.unknown_device, "decoder": c.as_dict()}
 
 
 def by_port(isps: list[IspConfig]) -> dict[str, list[IspConfig]]:
@@ -258,7 +249,6 @@ class PortManager:
             p.backoff = min(BACKOFF_MAX_S, p.backoff * 2)
             return
         p.ser, p.fd = ser, fd
-        p.opened_ns = time.monotonic_ns()
         p.first_rx_after_open_ns = 0
         if p.opens:
             p.reconnects += 1
@@ -364,8 +354,6 @@ class PortManager:
             rows = d.cal.apply_rows(rows)
         self.store.push(d.index, rows)
         d.samples += len(host)
-        d.last_rx_ns = t_rx
-        d.last_sample_ns = float(host[-1])
         if d._rate_t == 0:
             d._rate_t = t_rx
         d._rate_n += len(host)

@@ -127,7 +127,7 @@ def test_intact_frames_recovered_among_damage(items, rnd):
     assert set(got) <= set(range(len(items)))
 
 
-def test_throughput_smoke():
+def test_a_long_run_of_samples_decodes_in_one_feed():
     data = P.encode_info(INFO) + P.encode_samples(3, np.arange(5000), np.arange(5000) * 1000,
                                                    np.zeros((5000, 9), dtype=int))
     d = P.BinaryDecoder()

@@ -19,7 +19,7 @@ the horizontal part of H.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -82,9 +82,6 @@ class Zhu2004Params:
         base = dict(adaptive=False, fading=False, acc_motion_std_mps2=2.0, mag_noise_ut_rthz=0.5)
         base.update(kw)
         return cls(**base)
-
-    def with_(self, **kw) -> "Zhu2004Params":
-        return replace(self, **kw)
 
 
 class Zhu2004:
