@@ -14,6 +14,7 @@ import numpy as np
 
 from isptrack import kernels
 from isptrack.body import SEGMENTS
+from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 from isptrack.tracker import Tracker
 
 
@@ -22,15 +23,15 @@ def run(correct_hz, compiled, ticks=3000):
     tr = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz)
     tr.warm_up()
     rng = np.random.default_rng(0)
-    rows = np.zeros((15, 1, 10))
-    rows[:, 0, 4:7] = [0.0, 0.0, 9.81]
-    rows[:, 0, 7:10] = [0.0, 21.0, -45.0]
+    rows = np.zeros((15, 1, WIDTH))
+    rows[:, 0, ACC] = [0.0, 0.0, 9.81]
+    rows[:, 0, MAG] = [0.0, 21.0, -45.0]
     ones = np.ones(15, dtype=np.int64)
     cost = []
     for k in range(ticks):
         t = (k + 1) * 1_000_000
-        rows[:, 0, 0] = t
-        rows[:, 0, 1:4] = rng.normal(0, 0.5, (15, 3))
+        rows[:, 0, T] = t
+        rows[:, 0, GYR] = rng.normal(0, 0.5, (15, 3))
         t0 = time.perf_counter_ns()
         tr.push_many(rows, ones)
         tr.tick(t)

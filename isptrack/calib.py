@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isptrack.rows import ACC, GYR, MAG
+
 G = 9.80665
 
 
@@ -182,11 +184,11 @@ class SensorCalibration:
     quality: dict = field(default_factory=dict)     # per procedure: date and figures
 
     def apply_rows(self, rows: np.ndarray) -> np.ndarray:
-        """Calibrate rows (n, 10) = [t, gyr3, acc3, mag3] (a new array)."""
+        """Calibrate rows (n, WIDTH) of isptrack.rows (a new array)."""
         out = rows.copy()
-        out[:, 1:4] -= self.gyr_bias
-        out[:, 4:7] = (rows[:, 4:7] - self.acc_offset) * self.acc_scale
-        out[:, 7:10] = (rows[:, 7:10] - self.mag_offset) @ self.mag_soft.T
+        out[:, GYR] -= self.gyr_bias
+        out[:, ACC] = (rows[:, ACC] - self.acc_offset) * self.acc_scale
+        out[:, MAG] = (rows[:, MAG] - self.mag_offset) @ self.mag_soft.T
         return out
 
     def set_gyro(self, f: GyroFit, date: str = ""):

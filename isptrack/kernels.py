@@ -15,7 +15,7 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 Each is the numpy reference's arithmetic written out per segment; the tests hold the two to 1e-12.
 ``ENABLED`` says whether the compiled kernels are used: numba is installed, ``ISPTRACK_JIT`` is not
 ``0``, memory may be made executable (not under systemd's ``MemoryDenyWriteExecute``: numba checks at
-import, see docs/deployment.md) and :func:`disable` was not called. :func:`status` says why not. Callers
+import, see docs/deployment.md). :func:`status` says why not. Callers
 test it per call, so a test may switch it. Functions compile on first use (about a second each) and are
 cached on disk next to this file or in ``NUMBA_CACHE_DIR``.
 """
@@ -26,6 +26,8 @@ import math
 import os
 
 import numpy as np
+
+from isptrack.rows import GYR0, WIDTH, T
 
 REASON = ""
 numba = None
@@ -622,11 +624,11 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
 
 @_jit
 def queue_push(pend, p1, rows, counts):
-    """Append rows[i, :counts[i]] (S, K, 10) to each segment's queue pend[i, :p1[i]], advancing p1 (S,)."""
+    """Append rows[i, :counts[i]] (S, K, WIDTH) to each segment's queue pend[i, :p1[i]], advancing p1 (S,)."""
     for i in range(rows.shape[0]):
         e = p1[i]
         for k in range(counts[i]):
-            for c in range(10):
+            for c in range(WIDTH):
                 pend[i, e + k, c] = rows[i, k, c]
         p1[i] = e + counts[i]
 
@@ -634,7 +636,7 @@ def queue_push(pend, p1, rows, counts):
 @_jit
 def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr):
     """From each segment's queue pend[i, start[i]:limit[i]], the rows up to the first later than t_ns,
-    into rows (S, K, 10), their intervals since the previous sample into dt (S, K) (prev_ns (S,) for the
+    into rows (S, K, WIDTH), their intervals since the previous sample into dt (S, K) (prev_ns (S,) for the
     first; 1e-6 s without one; clipped to [1e-6, 1] s; both arrays left as they are past each count) and
     counts (S,); the newest taken row's time and gyro into last_ns (S,) and gyr (S, 3). Returns the
     largest count."""
@@ -643,10 +645,10 @@ def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr
         prev = prev_ns[i]
         n = 0
         for idx in range(start[i], limit[i]):
-            t = pend[i, idx, 0]
+            t = pend[i, idx, T]
             if t > t_ns:
                 break
-            for c in range(10):
+            for c in range(WIDTH):
                 rows[i, n, c] = pend[i, idx, c]
             d = (t - prev) * 1e-9 if prev >= 0 else 0.0
             dt[i, n] = min(max(d, 1e-6), 1.0)
@@ -654,8 +656,8 @@ def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr
             n += 1
         counts[i] = n
         if n:
-            last_ns[i] = np.int64(rows[i, n - 1, 0])
+            last_ns[i] = np.int64(rows[i, n - 1, T])
             for c in range(3):
-                gyr[i, c] = rows[i, n - 1, 1 + c]
+                gyr[i, c] = rows[i, n - 1, GYR0 + c]
         K = max(K, n)
     return K

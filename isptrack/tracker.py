@@ -27,6 +27,7 @@ from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004Params
+from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 
 MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
 FLAG_RECOVERING = 8    # the filter lost track (gyro saturated, or disagreed with acc/mag) and is recovering
@@ -100,7 +101,7 @@ class Tracker:
         self.window = _Window(max(2, int(round(still_s * loop_hz))), self.S)
         # queued samples of segment i: _pend[i, _p0[i]:_p1[i]]; those before _pp[i] were taken by ticks
         # between corrections (multi-rate) and wait for the next one; _last_f: the filter's newest sample
-        self._pend = np.zeros((self.S, 256, 10))
+        self._pend = np.zeros((self.S, 256, WIDTH))
         self._p0 = np.zeros(self.S, dtype=np.int64)
         self._pp = np.zeros(self.S, dtype=np.int64)
         self._p1 = np.zeros(self.S, dtype=np.int64)
@@ -152,7 +153,7 @@ class Tracker:
         self.saturated = np.zeros(self.S, dtype=np.int64)  # saturated samples seen, per segment
 
     def push(self, i: int, rows: np.ndarray) -> None:
-        """Queue samples of segment ``i``: rows (n, 10) = [t_host_ns, gyr xyz, acc xyz, mag xyz]."""
+        """Queue samples of segment ``i``: rows (n, WIDTH) of isptrack.rows ([t_host_ns, gyr, acc, mag])."""
         n = len(rows)
         if n:
             self._room(n)
@@ -161,7 +162,7 @@ class Tracker:
             self._p1[i] = e + n
 
     def push_many(self, rows: np.ndarray, counts: np.ndarray) -> None:
-        """Queue samples of every segment at once: rows (S, K, 10) as :meth:`push`'s, of which the first
+        """Queue samples of every segment at once: rows (S, K, WIDTH) as :meth:`push`'s, of which the first
         counts[i] (S,) of segment i are samples (the rest is padding)."""
         K = rows.shape[1]
         if K == 0:
@@ -190,7 +191,7 @@ class Tracker:
         idx = np.minimum(self._p0[:, None] + self._ar[:L], self._pend.shape[1] - 1)
         moved = self._pend[self._seg[:, None], idx]
         if cap != self._pend.shape[1]:
-            self._pend = np.zeros((self.S, cap, 10))
+            self._pend = np.zeros((self.S, cap, WIDTH))
         self._pend[:, :L] = moved
         self._p1 -= self._p0
         self._pp -= self._p0
@@ -202,7 +203,7 @@ class Tracker:
         the first's; -1: none) and counts (S,). Sets ``last_ns`` and ``gyr`` from the newest taken."""
         n = self._p1 - start
         Kmax = int(n.max()) if self.S else 0
-        rows, dt = np.zeros((self.S, Kmax, 10)), np.full((self.S, Kmax), 1e-6)   # padding: 1e-6 s, as clipped
+        rows, dt = np.zeros((self.S, Kmax, WIDTH)), np.full((self.S, Kmax), 1e-6)   # padding: 1e-6 s, as clipped
         if Kmax == 0:
             return rows, dt, self._zeros
         if kernels.ENABLED:
@@ -212,21 +213,21 @@ class Tracker:
             return rows[:, :K], dt[:, :K], counts
         ar = self._ar[:Kmax]
         idx = np.minimum(start[:, None] + ar, self._pend.shape[1] - 1)
-        win = self._pend[self._seg[:, None], idx]                       # (S, K, 10), a copy
-        ok = (ar < n[:, None]) & (win[:, :, 0] <= t_ns)
+        win = self._pend[self._seg[:, None], idx]                       # (S, K, WIDTH), a copy
+        ok = (ar < n[:, None]) & (win[:, :, T] <= t_ns)
         counts = np.where(ok.all(1), Kmax, np.argmin(ok, axis=1))       # up to the first sample not due
         K = int(counts.max())
         rows = win[:, :K]
         rows[ar[:K] >= counts[:, None]] = 0.0
         if K == 0:
             return rows, dt[:, :0], counts
-        t = rows[:, :, 0]
+        t = rows[:, :, T]
         prev = np.concatenate([prev_ns.astype(np.float64)[:, None], t[:, :-1]], axis=1)
         dt = np.clip(np.where(prev >= 0, (t - prev) * 1e-9, 0.0), 1e-6, 1.0)
         have = counts > 0
         newest = rows[self._seg, np.maximum(counts - 1, 0)]
-        self.last_ns = np.where(have, newest[:, 0].astype(np.int64), self.last_ns)
-        self.gyr = np.where(have[:, None], newest[:, 1:4], self.gyr)
+        self.last_ns = np.where(have, newest[:, T].astype(np.int64), self.last_ns)
+        self.gyr = np.where(have[:, None], newest[:, GYR], self.gyr)
         return rows, dt, counts
 
     def _update(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray) -> None:
@@ -240,11 +241,11 @@ class Tracker:
                 b = min(K, a + MAX_STEP)
                 c = np.clip(counts - a, 0, b - a)
                 if c.any():
-                    f.update_many(rows[:, a:b, 1:4], rows[:, a:b, 4:7], rows[:, a:b, 7:10], dt[:, a:b], c)
+                    f.update_many(rows[:, a:b, GYR], rows[:, a:b, ACC], rows[:, a:b, MAG], dt[:, a:b], c)
             return
         for r in range(K):
             x = rows[:, r]
-            f.update(x[:, 1:4], x[:, 4:7], x[:, 7:10], dt[:, r], counts > r)
+            f.update(x[:, GYR], x[:, ACC], x[:, MAG], dt[:, r], counts > r)
 
     def tick(self, t_ns: int) -> TickResult:
         """Advance every segment to host instant ``t_ns`` and compute the body there."""
@@ -257,7 +258,7 @@ class Tracker:
             rows, dt, counts = self._take(self._pp, t_ns, self.last_ns)
             self._pp += counts
             if rows.shape[1]:
-                C = f.transition(rows[:, :, 1:4], dt, counts, gyr_before)
+                C = f.transition(rows[:, :, GYR], dt, counts, gyr_before)
                 self._pre = C if self._pre is None else C @ self._pre
             consumed = counts
         else:
@@ -304,7 +305,7 @@ class Tracker:
         a lost segment may restart."""
         have = counts > 0
         valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
-        gyr_r, acc_r = rows[:, :, 1:4], rows[:, :, 4:7]
+        gyr_r, acc_r = rows[:, :, GYR], rows[:, :, ACC]
         sat_rows = (np.abs(gyr_r) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
         sat = sat_rows.any(1)
         if sat.any():
@@ -328,7 +329,7 @@ class Tracker:
         f = self.filter
         n = np.maximum(counts, 1)[:, None]
         acc = (acc_r * valid_rows[:, :, None]).sum(1) / n        # the step's mean accelerometer and magnetometer
-        mag = (rows[:, :, 7:10] * valid_rows[:, :, None]).sum(1) / n
+        mag = (rows[:, :, MAG] * valid_rows[:, :, None]).sum(1) / n
         an = np.sqrt((acc * acc).sum(-1))
         g_est = (f.matrix() if R_ws is None else R_ws)[:, 2, :]   # the world's up in sensor axes
         cos = (g_est * acc).sum(-1) / np.maximum(an, 1e-9)
@@ -353,7 +354,7 @@ class Tracker:
         constant, in the filter's own state, and flagged FLAG_HEADING_HELD. Returns the filter's
         orientations (S, 3, 3) as they were (turns about the vertical leave gravity as it was)."""
         f = self.filter
-        mag = rows[self._seg, np.maximum(counts - 1, 0), 7:10]
+        mag = rows[self._seg, np.maximum(counts - 1, 0), MAG]
         R_ws = f.matrix()
         up = R_ws[:, 2, :]
         hn = np.sqrt((mag * mag).sum(-1))
@@ -395,12 +396,13 @@ class Tracker:
         of still synthetic samples, one and several per tick, so that the compiled kernels
         (isptrack.kernels) are compiled, or loaded from their cache, before the first real tick."""
         twin = Tracker(self.segments, **self._args)
-        rows = np.zeros((self.S, 3, 10))
-        rows[:, :, 6], rows[:, :, 8], rows[:, :, 9] = 9.80665, 21.0, -45.0
+        rows = np.zeros((self.S, 3, WIDTH))
+        rows[:, :, ACC] = [0.0, 0.0, 9.80665]
+        rows[:, :, MAG] = [0.0, 21.0, -45.0]
         t = 1_000_000
         for k in range(2 * twin.hold + 2):
             n = 1 + k % 3
-            rows[:, :n, 0] = t + np.arange(1, n + 1) * 1_000_000
+            rows[:, :n, T] = t + np.arange(1, n + 1) * 1_000_000
             twin.push_many(rows[:, :n], np.full(self.S, n))
             t += n * 1_000_000
             twin.tick(t)

@@ -39,6 +39,7 @@ import numpy as np
 from isptrack import calib
 from isptrack.config import IspConfig
 from isptrack.protocol import Counters
+from isptrack.rows import WIDTH
 from service.ports import PortManager, SampleStore, by_port
 
 log = logging.getLogger("isptrack.ioproc")
@@ -94,7 +95,7 @@ class _CycleStore:
         if not counts.any():
             return None
         K = int(counts.max())
-        out = np.zeros((len(self.segments), K, 10))
+        out = np.zeros((len(self.segments), K, WIDTH))
         for i, rs in enumerate(self.rows):
             if rs:
                 out[i, :counts[i]] = rs[0] if len(rs) == 1 else np.concatenate(rs)
@@ -436,7 +437,7 @@ class IoProcess:
         S = len(self.store.segments)
         K = struct.unpack_from("<q", body)[0]
         counts = np.frombuffer(body, dtype=np.int64, count=S, offset=8)
-        rows = np.frombuffer(body, dtype=np.float64, count=S * K * 10, offset=8 + 8 * S).reshape(S, K, 10)
+        rows = np.frombuffer(body, dtype=np.float64, count=S * K * WIDTH, offset=8 + 8 * S).reshape(S, K, WIDTH)
         for i in np.flatnonzero(counts):
             self.store.push(int(i), rows[i, :counts[i]])
 

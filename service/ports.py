@@ -23,6 +23,8 @@ from isptrack import recording
 from isptrack.align import ClockAligner
 from isptrack.config import IspConfig
 from isptrack.protocol import make_decoder
+from isptrack.rows import WIDTH
+from isptrack.rows import make as make_rows
 
 log = logging.getLogger("isptrack.ports")
 
@@ -47,7 +49,7 @@ class SampleStore:
         self.index = {s: i for i, s in enumerate(self.segments)}
         self.cap = capacity
         S = len(self.segments)
-        self._a = np.zeros((S, capacity, 10))
+        self._a = np.zeros((S, capacity, WIDTH))
         self._n = np.zeros(S, dtype=np.int64)
         self._lock = threading.Lock()
         self.dropped = np.zeros(S, dtype=np.int64)
@@ -343,11 +345,7 @@ class PortManager:
         """One read's samples of one device: host times, sensor calibration, into the segment's buffer.
         Shared by the live I/O thread and replay. Returns the host times."""
         host = d.aligner.update(t_us, t_rx, restart)
-        rows = np.empty((len(host), 10))
-        rows[:, 0] = host
-        rows[:, 1:4] = gyr
-        rows[:, 4:7] = acc
-        rows[:, 7:10] = mag
+        rows = make_rows(host, gyr, acc, mag)
         if d.capture is not None:
             d.capture.append(rows.copy())
         if d.cal is not None:

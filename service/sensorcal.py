@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from isptrack import calib
+from isptrack.rows import ACC, GYR, MAG
+from isptrack.rows import empty as empty_rows
 
 log = logging.getLogger("isptrack.calibration")
 
@@ -74,9 +76,9 @@ class Procedure(threading.Thread):
         if len(rows) == 0:
             return 0.0, "waiting for samples"
         if self.procedure == "magnetometer":
-            cov, missing = calib.coverage(rows[:, 7:10] - rows[:, 7:10].mean(axis=0))
+            cov, missing = calib.coverage(rows[:, MAG] - rows[:, MAG].mean(axis=0))
             return cov, calib.hint_for(missing)
-        poses = calib.distinct_poses(calib.still_windows(rows[:, 4:7], rows[:, 1:4], self.rate.get(d.segment, 100.0)))
+        poses = calib.distinct_poses(calib.still_windows(rows[:, ACC], rows[:, GYR], self.rate.get(d.segment, 100.0)))
         return min(1.0, len(poses) / 6.0), f"{len(poses)} of 6 faces: rest the pack on another face for a second"
 
     def run(self):
@@ -90,7 +92,7 @@ class Procedure(threading.Thread):
                 el = time.monotonic() - t0
                 done = True
                 for d in self.devices:
-                    rows = np.concatenate(d.capture) if d.capture else np.zeros((0, 10))
+                    rows = np.concatenate(d.capture) if d.capture else empty_rows(0)
                     p, hint = self._progress(d, rows)
                     if self.procedure == "gyro":
                         p = min(1.0, el / lo)
@@ -102,7 +104,7 @@ class Procedure(threading.Thread):
                     break
             results = {}
             for d in self.devices:
-                rows = np.concatenate(d.capture) if d.capture else np.zeros((0, 10))
+                rows = np.concatenate(d.capture) if d.capture else empty_rows(0)
                 results[d.segment] = self._fit(d, rows)
         finally:
             for d in self.devices:
@@ -117,11 +119,11 @@ class Procedure(threading.Thread):
     def _fit(self, d, rows) -> dict:
         try:
             if self.procedure == "gyro":
-                f = calib.fit_gyro_bias(rows[:, 1:4], rows[:, 4:7])
+                f = calib.fit_gyro_bias(rows[:, GYR], rows[:, ACC])
             elif self.procedure == "magnetometer":
-                f = calib.fit_magnetometer(rows[:, 7:10])
+                f = calib.fit_magnetometer(rows[:, MAG])
             else:
-                f = calib.fit_accelerometer(calib.still_windows(rows[:, 4:7], rows[:, 1:4],
+                f = calib.fit_accelerometer(calib.still_windows(rows[:, ACC], rows[:, GYR],
                                                                 self.rate.get(d.segment, 100.0)))
         except calib.FitError as e:
             return {"ok": False, "error": str(e)}

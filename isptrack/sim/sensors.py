@@ -15,6 +15,8 @@ import numpy as np
 from isptrack import protocol as wire
 from isptrack import rotations as rot
 from isptrack.body import SEGMENTS
+from isptrack.rows import T
+from isptrack.rows import make as make_rows
 from isptrack.sim.motion import Motion, derivatives, derivatives_on_grid, interval_rates
 
 G = 9.80665
@@ -296,7 +298,7 @@ class EmulatedIsp:
                 acc, gyr, mag = self.model.apply(R, w, a, self._field(t))
             # every part saturates at its range (32767 counts), ideal or not
             acc, gyr, mag = (np.clip(x, -32767 * lsb, 32767 * lsb) for x, lsb in zip((acc, gyr, mag), d.lsb))
-            self.last_rows = np.concatenate([np.round(t * 1e9)[:, None], gyr, acc, mag], axis=1)
+            self.last_rows = make_rows(np.round(t * 1e9), gyr, acc, mag)
             self.last_t = float(t[-1])
             keep = np.ones(len(k), dtype=bool)
             if self.faults.frame_loss:
@@ -363,7 +365,7 @@ class _Queue:
     def pop(self, t_end: float):
         rows = None
         if self.rows is not None:
-            nr = int(np.searchsorted(self.rows[:, 0], t_end * 1e9, side="right"))
+            nr = int(np.searchsorted(self.rows[:, T], t_end * 1e9, side="right"))
             if nr:
                 rows, self.rows = self.rows[:nr], (self.rows[nr:] if nr < len(self.rows) else None)
         due = self.t <= t_end
