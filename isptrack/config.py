@@ -14,6 +14,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from isptrack.body import DIMENSIONS, SEGMENTS
+from isptrack.fusion import DEFAULT as DEFAULT_METHOD
+from isptrack.fusion import METHODS
 
 EX_CONFIG = 78  # sysexits.h: configuration error
 
@@ -79,8 +81,7 @@ class PublishConfig(_Model):
 
 
 class FusionConfig(_Model):
-    method: Literal["zhu2004_robust", "zhu2004_bias", "zhu2004", "zhu2004_fading", "gyro",
-                    "accmag"] = "zhu2004_robust"
+    method: Literal[METHODS] = DEFAULT_METHOD   # isptrack.fusion.PARAMS: one table
     # None: the method's own default (docs/fusion.md)
     gyr_noise_rps_rthz: float | None = Field(None, gt=0.0, description="gyro noise density, rad/s/sqrt(Hz)")
     acc_noise_mps2_rthz: float | None = Field(None, gt=0.0, description="accelerometer noise density")

@@ -156,6 +156,30 @@ def frame_dict(subject: str, tick: int, t_ns: int, t_wall_ns: int, segments: lis
             "joint_valid": joint_valid.tolist(), "limit": limit.tolist()}
 
 
+def joint_dict(frame: dict, j: int) -> dict:
+    """Joint ``j`` of a frame dict as its ``body/<subject>/joint/<joint>`` message (:class:`JointMsg`)."""
+    return {"v": VERSION, "tick": frame["tick"], "t_ns": frame["t_ns"], "parent": frame["parent"][j],
+            "child": frame["child"][j], "angle": frame["angle"][j], "axis": frame["axis"][j],
+            "valid": frame["joint_valid"][j], "limit": frame["limit"][j]}
+
+
+def segment_dict(frame: dict, i: int) -> dict:
+    """Segment ``i`` of a frame dict as its ``body/<subject>/segment/<segment>`` message (:class:`SegmentMsg`)."""
+    return {"v": VERSION, "tick": frame["tick"], "t_ns": frame["t_ns"], "q": frame["q"][i],
+            "p_prox": frame["p_prox"][i], "p_dist": frame["p_dist"][i], "valid": frame["valid"][i],
+            "flags": frame["flags"][i]}
+
+
+def status_dict(subject: str, health: dict, t_wall_ns: int) -> dict:
+    """The compact ``body/<subject>/status`` message (:class:`Status`) from a health report."""
+    isp = [{"segment": x["segment"], "rate_hz": x["rate_hz"], "lost": x["lost"], "corrupt": x["corrupt"],
+            "offset_ms": x["clock_offset_ms"], "drift_ppm": x["clock_drift_ppm"], "valid": x["valid"]}
+           for x in health["isp"]]
+    lp = health["loop"]
+    return {"v": VERSION, "subject": subject, "state": health["state"], "t_wall_ns": t_wall_ns,
+            "loop_hz": lp["measured_hz"], "overruns": lp["overruns"], "skipped": lp["skipped"], "isp": isp}
+
+
 def pack(obj: dict) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 

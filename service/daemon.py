@@ -18,99 +18,33 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from urllib.parse import parse_qs
 
 import numpy as np
 import zenoh
 
 import isptrack
-from isptrack import calib, kernels, recording
 from isptrack import config as cfgmod
+from isptrack import fusion, kernels, recording
 from isptrack import messages as msg
 from isptrack.body import BodyModel, CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
-from isptrack.fusion import FLAG_ACC, FLAG_MAG
-from isptrack.fusion.zhu2004 import BiasParams, RobustParams, Zhu2004Params
 from isptrack.protocol import REFERENCE_LSB
-from isptrack.tracker import FLAG_RECOVERING, Tracker
+from isptrack.tracker import Tracker
 from service import sensorcal, systemd
+from service.health import LoopStats
+from service.health import health as health_report
 from service.ioproc import IoProcess
 from service.ports import PortManager
 from service.recorder import Recorder
+from service.replay import ReplayFeeder
+from service.zapi import ZenohApi
 from service.zsession import make_config
 
 log = logging.getLogger("isptrackd")
 
 
-class LoopStats:
-    """Timing of the fixed-rate loop, for health: lateness of each tick's start and its work time."""
-
-    def __init__(self, n: int = 2000):
-        self.late_us: deque[float] = deque(maxlen=n)
-        self.work_us: deque[float] = deque(maxlen=n)
-        self.ticks = 0
-        self.overruns = 0
-        self.skipped = 0
-        self.t_first = 0
-        self.t_last = 0
-
-    def summary(self, rate_hz: float) -> dict:
-        late = np.array(self.late_us) if self.late_us else np.zeros(1)
-        work = np.array(self.work_us) if self.work_us else np.zeros(1)
-        span = (self.t_last - self.t_first) * 1e-9
-        return {"rate_hz": rate_hz, "measured_hz": (self.ticks - 1) / span if span > 0 else 0.0,
-                "ticks": self.ticks, "overruns": self.overruns, "skipped": self.skipped,
-                "jitter_us_p50": float(np.percentile(late, 50)), "jitter_us_p99": float(np.percentile(late, 99)),
-                "work_us_p50": float(np.percentile(work, 50)), "work_us_p99": float(np.percentile(work, 99))}
-
-
 def state_dir() -> Path:
     return Path(os.environ.get("STATE_DIRECTORY", ".").split(":")[0])
-
-
-class ReplayFeeder:
-    """Feeds a raw recording into the pipeline as if its samples arrived at their recorded receive times."""
-
-    def __init__(self, path: str, ports: PortManager, fast: bool):
-        self.f = open(path, "rb")
-        self.records = recording.read(self.f)
-        self.header = next(self.records)
-        if self.header.get("k") != "header":
-            raise ValueError(f"{path} is not an isptrack raw recording")
-        self.fast = fast
-        self.devs = {d.segment: d for _, d in ports.device_stats()}
-        self.ports = ports
-        for seg, c in (self.header.get("sensor_calibration") or {}).items():
-            if seg in self.devs and c:
-                self.devs[seg].cal = calib.SensorCalibration.from_dict(c)
-        for d in self.devs.values():
-            d.cal_key = d.cal_key or "replay"
-        self.t0 = int(self.header["t0_mono_ns"])
-        self.wall_off = int(self.header["wall_minus_mono_ns"])
-        self.pending = None
-        self.done = False
-        self.samples = 0
-
-    def feed(self, until_ns: int) -> None:
-        while True:
-            if self.pending is None:
-                try:
-                    self.pending = next(self.records)
-                except StopIteration:
-                    self.done = True
-                    return
-            r = self.pending
-            if r.get("k") != "s":
-                self.pending = None
-                continue
-            if r["rx"] > until_ns:
-                return
-            d = self.devs.get(r["seg"])
-            if d is not None:
-                t_us, rs, gyr, acc, mag = recording.values(r)
-                self.ports.ingest(d, t_us, r["rx"], rs, gyr, acc, mag)
-                self.samples += len(t_us)
-            self.pending = None
 
 
 class Daemon:
@@ -131,9 +65,7 @@ class Daemon:
         kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
                                 ("acc_noise_mps2_rthz", f.acc_noise_mps2_rthz),
                                 ("mag_noise_ut_rthz", f.mag_noise_ut_rthz)) if v is not None}
-        params = {"zhu2004": Zhu2004Params.plain, "zhu2004_fading": Zhu2004Params, "zhu2004_bias": BiasParams,
-                  "zhu2004_robust": RobustParams}.get(f.method)
-        params = params(**kw) if params else None
+        params = fusion.make_params(f.method, **kw)
         self.cal_path = Path(cfg.calibration.file)
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
@@ -158,7 +90,7 @@ class Daemon:
         self.frames_out = open(frames_out, "wb") if frames_out else None
         self.recorder_lock = threading.Lock()
         if cfg.record.enabled and replay is None:
-            self.ports.recorder = self._new_recorder()
+            self.ports.recorder = self.new_recorder()
         if cfg.publish.raw and replay is None:
             self.ports.raw_tap = deque(maxlen=200_000)
         self.loop_stats = LoopStats()
@@ -170,6 +102,7 @@ class Daemon:
                                  parent=[segs[i] for i in body.joint_parent],
                                  child=[segs[i] for i in body.joint_child])
         self.session: zenoh.Session | None = None
+        self.api: ZenohApi | None = None
         self.last_sensor_calibration: dict | None = None
 
     def _gyr_ranges(self) -> np.ndarray:
@@ -177,13 +110,13 @@ class Daemon:
         lsb = {i.segment: (i.gyr_lsb or REFERENCE_LSB[1]) for i in self.cfg.isp}
         return np.array([32767 * lsb[s] for s in self.segments])
 
-    def _new_recorder(self) -> Recorder:
+    def new_recorder(self) -> Recorder:
         rec_dir = Path(self.cfg.record.dir)
         if not rec_dir.is_absolute():
             rec_dir = state_dir() / rec_dir
-        return Recorder(rec_dir, self._record_header, int(self.cfg.record.max_mb * 1e6), self.cfg.record.max_s)
+        return Recorder(rec_dir, self.record_header, int(self.cfg.record.max_mb * 1e6), self.cfg.record.max_s)
 
-    def _record_header(self) -> dict:
+    def record_header(self) -> dict:
         tr = self.tracker
         sensors = {d.segment: d.cal.to_dict() for _, d in self.ports.device_stats() if d.cal is not None}
         return recording.header(self.cfg.model_dump(), tr.calibration.to_dict() if tr.calibrated else None,
@@ -224,136 +157,7 @@ class Daemon:
         z = self.cfg.zenoh
         return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
 
-    def _declare(self, s: zenoh.Session):
-        sub = self.subject
-        kw = dict(encoding=msg.MSGPACK, congestion_control=zenoh.CongestionControl.DROP)
-        self.pub_frame = s.declare_publisher(msg.key(sub, "frame"), express=True,
-                                             priority=zenoh.Priority.REAL_TIME, **kw)
-        self.pub_status = s.declare_publisher(msg.key(sub, "status"), **kw)
-        self.pub_progress = s.declare_publisher(msg.key(sub, "calibration", "progress"), **kw)
-        self.pub_joint = ({j: s.declare_publisher(msg.key(sub, "joint", j), express=True, **kw)
-                           for j in self.frame_static["joints"]} if self.cfg.publish.joints else {})
-        self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), express=True, **kw)
-                             for g in self.segments} if self.cfg.publish.segments else {})
-        self.q_health = s.declare_queryable(msg.key(sub, "health"), self._on_health)
-        self.q_calib = (s.declare_queryable(msg.key(sub, "calibrate"), self._on_calibrate)
-                        if self.cfg.calibration.queryable else None)
-        self.q_record = s.declare_queryable(msg.key(sub, "record"), self._on_record)
-        self.pub_raw = ({g: s.declare_publisher(msg.key(sub, "raw", g), **kw) for g in self.segments}
-                        if self.ports.raw_tap is not None else {})
-        self.token = s.liveliness().declare_token(msg.key(sub, "alive"))
-
-    def _undeclare(self):
-        if self.procedure is not None:
-            self.procedure.stop_event.set()
-            self.procedure.join(2.0)
-        for e in ([self.token, self.q_health, self.q_calib, self.q_record, self.pub_frame, self.pub_status,
-                   self.pub_progress] + list(self.pub_joint.values()) + list(self.pub_segment.values())
-                  + list(self.pub_raw.values())):
-            if e is None:
-                continue
-            try:
-                e.undeclare()
-            except Exception as ex:  # already gone with the session: nothing to do
-                log.debug("undeclare: %s", ex)
-
-    def _on_health(self, q: zenoh.Query) -> None:
-        try:
-            q.reply(q.key_expr, json.dumps(self.health_snapshot or self._health()), encoding=msg.JSON)
-        except Exception as e:
-            log.warning("health query failed: %s", e)
-
-    def _on_calibrate(self, q: zenoh.Query) -> None:
-        try:
-            params = {k: v[-1] for k, v in parse_qs(str(q.parameters), keep_blank_values=True).items()}
-            known = {"procedure", "heading_deg", "isp"}
-            bad = set(params) - known
-            if bad:
-                raise ValueError(f"unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
-            proc = params.get("procedure", "npose")
-            if proc in sensorcal.PROCEDURES:
-                q.reply(q.key_expr, json.dumps(self._start_procedure(proc, params.get("isp", "all"))),
-                        encoding=msg.JSON)
-                return
-            if proc not in ("npose", "tpose", "functional"):
-                raise ValueError(f"unknown procedure {proc!r}: known are npose, tpose, functional, "
-                                 f"{', '.join(sensorcal.PROCEDURES)}")
-            heading = params.get("heading_deg")
-            heading_rad = None if heading in (None, "") else float(np.radians(float(heading)))
-            if heading_rad is not None and not np.isfinite(heading_rad):
-                raise ValueError("heading_deg must be a finite number")
-        except ValueError as e:
-            q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
-            return
-        done = threading.Event()
-        box: dict = {}
-        self.calib_requests.put((heading_rad, proc, done, box))
-        if not done.wait(5.0):
-            q.reply_err(json.dumps({"ok": False, "error": "daemon busy: calibration not run"}),
-                        encoding=msg.JSON)
-            return
-        if box.get("ok"):
-            q.reply(q.key_expr, json.dumps(box), encoding=msg.JSON)
-        else:
-            q.reply_err(json.dumps(box), encoding=msg.JSON)
-
-    def _on_record(self, q: zenoh.Query) -> None:
-        """``body/<subject>/record?action=start|stop|status|header``: raw recording on the daemon's disk, or
-        the header a remote recorder of ``raw/**`` writes first (docs/recording.md)."""
-        try:
-            params = {k: v[-1] for k, v in parse_qs(str(q.parameters), keep_blank_values=True).items()}
-            bad = set(params) - {"action"}
-            if bad:
-                raise ValueError(f"unknown parameter(s) {sorted(bad)}; known: ['action']")
-            action = params.get("action", "status")
-            if action == "header":
-                q.reply(q.key_expr, msg.pack(self._record_header()), encoding=msg.MSGPACK)
-                return
-            if action not in ("start", "stop", "status"):
-                raise ValueError(f"unknown action {action!r}: known are start, stop, status, header")
-            if self.replay is not None and action == "start":
-                raise ValueError("replaying a recording: nothing to record")
-            with self.recorder_lock:
-                rec = self.ports.recorder
-                if action == "start":
-                    started = rec is None
-                    if started:
-                        rec = self._new_recorder()
-                        try:
-                            rec.open()
-                        except OSError as e:
-                            raise ValueError(f"cannot record: {e}") from e
-                        self.ports.recorder = rec
-                        log.info("recording started on request")
-                    out = {"ok": True, "started": started, **rec.status()}
-                elif action == "stop":
-                    self.ports.recorder = None
-                    if rec is not None:
-                        rec.close()
-                        log.info("recording stopped on request: %d records", rec.records)
-                    out = {"ok": True, "stopped": rec is not None,
-                           **(rec.status() if rec else {"recording": False})}
-                else:
-                    out = {"ok": True, **(rec.status() if rec else {"recording": False})}
-            q.reply(q.key_expr, json.dumps(out), encoding=msg.JSON)
-        except ValueError as e:
-            q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
-        except Exception as e:  # a failing query must not take zenoh's thread down
-            log.warning("record query failed: %s", e)
-
-    def _publish_raw(self) -> None:
-        """Everything the I/O thread decoded since the last call, one message per segment."""
-        tap = self.ports.raw_tap
-        by_seg: dict[str, list] = {}
-        for _ in range(len(tap)):
-            r = tap.popleft()
-            by_seg.setdefault(r["seg"], []).append(r)
-        for seg, recs in by_seg.items():
-            pub = self.pub_raw.get(seg)
-            if pub is not None:
-                pub.put(msg.pack({"v": 1, "seg": seg, "records": recs}))
-
-    def _start_procedure(self, proc: str, isp: str) -> dict:
+    def start_procedure(self, proc: str, isp: str) -> dict:
         """Start a sensor calibration procedure (raises ValueError with the reason)."""
         if self.procedure is not None and self.procedure.is_alive():
             raise ValueError(f"a {self.procedure.procedure} calibration is running: wait for it to finish")
@@ -368,7 +172,7 @@ class Daemon:
 
         def publish(obj):
             try:
-                self.pub_progress.put(msg.pack(obj))
+                self.api.progress(obj)
             except Exception as e:  # a lost progress message must not stop the procedure
                 log.warning("progress publish failed: %s", e)
             if obj.get("state") in ("done", "failed"):
@@ -431,7 +235,7 @@ class Daemon:
         done = all(x["progress"] >= 1.0 for x in joints.values())
         timeout = el >= self.cfg.calibration.functional_timeout_s
         if not (done or timeout):
-            self._progress({"v": 1, "procedure": "functional", "state": "running", "elapsed_s": round(el, 1),
+            self.api.progress({"v": 1, "procedure": "functional", "state": "running", "elapsed_s": round(el, 1),
                             "joints": joints})
             return
         self.functional_proc = None
@@ -440,24 +244,18 @@ class Daemon:
             err = self._save_calibration(tr.calibration)
             self._fn_saved = time.monotonic()
             out = {"v": 1, "procedure": "functional", "state": "done", "ok": True, "joints": joints,
-                   "saved": err is None, "file": str(self.cal_path), **self._functional_summary()}
+                   "saved": err is None, "file": str(self.cal_path), **self.functional_summary()}
             self.last_calibration = {**self.last_calibration, "state": "calibrated", "procedure": "functional",
-                                     "functional": self._functional_summary()}
+                                     "functional": self.functional_summary()}
         else:
             missing = [f"{j}: {ADVICE[j]}" for j, x in joints.items() if x["progress"] < 1.0]
             out = {"v": 1, "procedure": "functional", "state": "failed", "ok": False, "joints": joints,
                    "error": "the movement did not excite every joint axis within "
                             f"{self.cfg.calibration.functional_timeout_s:g} s: " + "; ".join(missing)}
         log.info("functional calibration %s", out["state"] if out["ok"] else out["error"])
-        self._progress(out)
+        self.api.progress(out)
 
-    def _progress(self, m: dict) -> None:
-        try:
-            self.pub_progress.put(msg.pack(m))
-        except Exception as e:  # a lost progress message must not stop the loop
-            log.warning("progress publish failed: %s", e)
-
-    def _functional_summary(self) -> dict:
+    def functional_summary(self) -> dict:
         tr = self.tracker
         cal = tr.calibration
         r = tr.functional_result
@@ -467,98 +265,15 @@ class Daemon:
                 "confidence": {s: round(float(c), 3) for s, c in zip(tr.segments, cal.confidence)},
                 "missing": r.missing if r is not None else []}
 
-    # --- health
-    def _isp_health(self, res=None) -> list[dict]:
-        out = []
-        tr = self.tracker
-        now = time.monotonic_ns()
-        for p, d in self.ports.device_stats():
-            i = self.seg_index[d.segment]
-            c = p.decoder.counters
-            flags = int(tr.filter.flags[i])
-            age = (now - tr.last_ns[i]) / 1e9 if tr.last_ns[i] >= 0 else None
-            ignoring = [n for b, n in ((FLAG_ACC, "accelerometer"), (FLAG_MAG, "magnetometer")) if flags & b]
-            out.append({
-                "segment": d.segment, "port": p.url, "device": d.device, "serial": d.serial,
-                "open": p.is_open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
-                "lost": c.lost_samples + c.dropped_no_info + int(self.ports.store.dropped[d.index]) +
-                        getattr(d, "dropped", 0),
-                "corrupt": c.crc_errors + c.malformed + c.bad_length,
-                "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
-                "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
-                "clock_converged": d.aligner.converged,
-                "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
-                "ignoring": ignoring, "last_error": p.last_error or None,
-                "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),
-                "mount_confidence": round(float(tr.calibration.confidence[i]), 3),
-                "saturated": int(tr.saturated[i]), "recoveries": int(tr.recoveries[i]),
-                "recovering": bool(res is not None and res.flags[i] & FLAG_RECOVERING),
-            })
-        return out
-
-    def _health(self, res=None) -> dict:
-        isp = self._isp_health(res)
-        z = self.cfg.zenoh
-        state = self.state
-        if state == "running" and any(not x["valid"] or "magnetometer" in x["ignoring"] for x in isp):
-            state = "degraded"
-        return {"v": 1, "subject": self.subject, "state": state, "version": isptrack.__version__,
-                "uptime_s": time.monotonic() - self.t_start, "isp": isp,
-                "loop": {**self.loop_stats.summary(self.cfg.loop.rate_hz), "kernels": kernels.status()},
-                "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
-                "io": ({"process": self.ports.pid, "restarts": self.ports.restarts}
-                       if isinstance(self.ports, IoProcess) else {"process": None}),
-                "calibration": {**self.last_calibration, "functional": self._functional_summary(),
-                                "procedure_running": self.functional_proc is not None},
-                "sensor_calibration": self.last_sensor_calibration,
-                "recording": (self.ports.recorder.status() if self.ports.recorder is not None
-                              else {"recording": False}),
-                "config": self.source}
-
-    # --- the loop
-    def _publish(self, res, t_wall_ns: int) -> None:
-        p = res.pose
-        jv = res.valid[self.tracker.body.joint_parent] & res.valid[self.tracker.body.joint_child]
-        st = self.frame_static
-        fr = msg.frame_dict(self.subject, res.tick, res.t_ns, t_wall_ns, st["segments"], st["joints"],
-                            st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
-                            p.joint_angle, p.joint_axis, jv, p.joint_limit)
-        data = msg.pack(fr)
-        self.pub_frame.put(data)
-        if self.frames_out is not None:
-            self.frames_out.write(data)
-        # per-key messages only where somebody subscribes (zenoh's matching status, 0.5 us a check): the
-        # packing is the cost, and most consumers take whole frames
-        if self.pub_joint:
-            for j, pub in enumerate(self.pub_joint.values()):
-                if not pub.matching_status.matching:
-                    continue
-                pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "parent": st["parent"][j],
-                                  "child": st["child"][j], "angle": fr["angle"][j], "axis": fr["axis"][j],
-                                  "valid": fr["joint_valid"][j], "limit": fr["limit"][j]}))
-        if self.pub_segment:
-            for i, pub in enumerate(self.pub_segment.values()):
-                if not pub.matching_status.matching:
-                    continue
-                pub.put(msg.pack({"v": 1, "tick": res.tick, "t_ns": res.t_ns, "q": fr["q"][i],
-                                  "p_prox": fr["p_prox"][i], "p_dist": fr["p_dist"][i],
-                                  "valid": fr["valid"][i], "flags": fr["flags"][i]}))
-
-    def _status(self, health: dict) -> None:
-        isp = [{"segment": x["segment"], "rate_hz": x["rate_hz"], "lost": x["lost"], "corrupt": x["corrupt"],
-                "offset_ms": x["clock_offset_ms"], "drift_ppm": x["clock_drift_ppm"], "valid": x["valid"]}
-               for x in health["isp"]]
-        lp = health["loop"]
-        self.pub_status.put(msg.pack({"v": 1, "subject": self.subject, "state": health["state"],
-                                      "t_wall_ns": time.time_ns(), "loop_hz": lp["measured_hz"],
-                                      "overruns": lp["overruns"], "skipped": lp["skipped"], "isp": isp}))
+    def health(self, res=None) -> dict:
+        return health_report(self, res)
 
     def run_loop(self) -> None:
         cfg = self.cfg
         period = int(round(1e9 / cfg.loop.rate_hz))
         delay = int(cfg.loop.delay_ms * 1e6)
         status_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.status_hz)))
-        raw_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.raw_hz))) if self.pub_raw else 0
+        raw_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.raw_hz))) if self.api.pub_raw else 0
         wd = systemd.watchdog_interval_s()
         next_wd = 0.0
         auto_cal = cfg.calibration.on_start and not self.tracker.calibrated
@@ -593,7 +308,9 @@ class Daemon:
             t_inst = deadline - delay
             res = self.tracker.tick(t_inst)
             try:
-                self._publish(res, t_inst + wall_off)
+                data = self.api.publish(res, t_inst + wall_off)
+                if self.frames_out is not None:
+                    self.frames_out.write(data)
             except Exception as e:  # zenoh refusing a put must not stop the loop
                 log.warning("publish failed: %s", e)
             if self.state == "starting" and res.valid.all():
@@ -605,14 +322,14 @@ class Daemon:
                 auto_cal = not self.tracker.calibrated
             if raw_every and k % raw_every == 0:
                 try:
-                    self._publish_raw()
+                    self.api.publish_raw()
                 except Exception as e:
                     log.warning("raw publish failed: %s", e)
             if k % status_every == 0:
-                health = self._health(res)
+                health = self.health(res)
                 self.health_snapshot = health
                 try:
-                    self._status(health)
+                    self.api.status(health, time.time_ns())
                 except Exception as e:
                     log.warning("status publish failed: %s", e)
                 systemd.notify(f"STATUS={health['state']}: {sum(x['valid'] for x in health['isp'])}/"
@@ -648,7 +365,7 @@ class Daemon:
               time.monotonic() - self._fn_saved > 30.0 and self.replay is None):
             self._fn_saved = time.monotonic()          # the online refinement, persisted every 30 s
             if self._save_calibration(self.tracker.calibration) is None:
-                self.last_calibration["functional"] = self._functional_summary()
+                self.last_calibration["functional"] = self.functional_summary()
         if auto and res.valid.all() and self.tracker.window.full():
             self._calibrate()      # refused quietly while the subject is not still; retried later
 
@@ -660,7 +377,7 @@ class Daemon:
                  f"numpy ({k['reason']})", time.monotonic() - t)
         with zenoh.open(self._zenoh_config()) as s:
             self.session = s
-            self._declare(s)
+            self.api = ZenohApi(self, s)
             try:
                 if self.replay is None:
                     self.ports.start()
@@ -679,7 +396,10 @@ class Daemon:
                     self.frames_out.close()
                 if self.replay is not None:
                     log.info("replayed %d samples", self.replay.samples)
-                self._undeclare()
+                if self.procedure is not None:
+                    self.procedure.stop_event.set()
+                    self.procedure.join(2.0)
+                self.api.close()
         log.info("stopped")
         return 0
 

@@ -33,11 +33,24 @@ from isptrack.fusion.zhu2004 import (
     Zhu2004Robust,
 )
 
-METHODS = ("zhu2004", "zhu2004_fading", "zhu2004_bias", "zhu2004_robust", "gyro", "accmag")
+# the one table from method to its tunables (None: nothing to tune); the configuration's choices follow it
+PARAMS = {"zhu2004_robust": RobustParams, "zhu2004_bias": BiasParams, "zhu2004": Zhu2004Params.plain,
+          "zhu2004_fading": Zhu2004Params, "gyro": None, "accmag": None}
+METHODS = tuple(PARAMS)
 DEFAULT = "zhu2004_robust"
 
-__all__ = ["METHODS", "DEFAULT", "make_filter", "estimate", "estimate_many", "Zhu2004", "Zhu2004Params", "Zhu2004Bias",
-           "BiasParams", "GyroIntegration", "AccMag", "FLAG_ACC", "FLAG_MAG", "FLAG_FADING"]
+__all__ = ["METHODS", "PARAMS", "DEFAULT", "make_params", "make_filter", "estimate", "estimate_many", "Zhu2004",
+           "Zhu2004Params", "Zhu2004Bias", "BiasParams", "GyroIntegration", "AccMag", "FLAG_ACC", "FLAG_MAG",
+           "FLAG_FADING"]
+
+
+def make_params(method: str, **overrides) -> Zhu2004Params | None:
+    """The method's tunables (:data:`PARAMS`) with ``overrides`` (noise densities from the configuration);
+    None for a method without any. ValueError for an unknown method."""
+    if method not in PARAMS:
+        raise ValueError(f"unknown fusion method {method!r} (known: {', '.join(METHODS)})")
+    factory = PARAMS[method]
+    return None if factory is None else factory(**overrides)
 
 
 def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_hz: float = 100.0):
@@ -50,14 +63,10 @@ def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_h
       low-passed in the gyro-stabilised frame, a heading-only magnetometer and rest-detected bias;
     - ``gyro``, ``accmag``: the paper's two comparison methods.
     """
-    if method == "zhu2004":
-        return Zhu2004(n, params or Zhu2004Params.plain(), rate_hz)
-    if method == "zhu2004_fading":
-        return Zhu2004(n, params or Zhu2004Params(), rate_hz)
-    if method == "zhu2004_bias":
-        return Zhu2004Bias(n, params or BiasParams(), rate_hz)
-    if method == "zhu2004_robust":
-        return Zhu2004Robust(n, params or RobustParams(), rate_hz)
+    cls = {"zhu2004": Zhu2004, "zhu2004_fading": Zhu2004, "zhu2004_bias": Zhu2004Bias,
+           "zhu2004_robust": Zhu2004Robust}.get(method)
+    if cls is not None:
+        return cls(n, params or make_params(method), rate_hz)
     if method == "gyro":
         return GyroIntegration(n)
     if method == "accmag":

@@ -1,0 +1,90 @@
+"""Health of the daemon: the loop's timing statistics and the health report (``body/<subject>/health``;
+its compact form goes out on ``status``; every field in docs/messages.md)."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+
+import isptrack
+from isptrack import kernels
+from isptrack.fusion import FLAG_ACC, FLAG_MAG
+from isptrack.tracker import FLAG_RECOVERING
+from service.ioproc import IoProcess
+
+
+class LoopStats:
+    """Timing of the fixed-rate loop, for health: lateness of each tick's start and its work time."""
+
+    def __init__(self, n: int = 2000):
+        self.late_us: deque[float] = deque(maxlen=n)
+        self.work_us: deque[float] = deque(maxlen=n)
+        self.ticks = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.t_first = 0
+        self.t_last = 0
+
+    def summary(self, rate_hz: float) -> dict:
+        late = np.array(self.late_us) if self.late_us else np.zeros(1)
+        work = np.array(self.work_us) if self.work_us else np.zeros(1)
+        span = (self.t_last - self.t_first) * 1e-9
+        return {"rate_hz": rate_hz, "measured_hz": (self.ticks - 1) / span if span > 0 else 0.0,
+                "ticks": self.ticks, "overruns": self.overruns, "skipped": self.skipped,
+                "jitter_us_p50": float(np.percentile(late, 50)), "jitter_us_p99": float(np.percentile(late, 99)),
+                "work_us_p50": float(np.percentile(work, 50)), "work_us_p99": float(np.percentile(work, 99))}
+
+
+def isp_health(daemon, res=None) -> list[dict]:
+    """Per-ISP health: its port, decoder counters, clock fit, validity in the tick result ``res`` (when
+    there is one), what its filter ignores, its calibrations and its track."""
+    out = []
+    tr = daemon.tracker
+    now = time.monotonic_ns()
+    for p, d in daemon.ports.device_stats():
+        i = daemon.seg_index[d.segment]
+        c = p.decoder.counters
+        flags = int(tr.filter.flags[i])
+        age = (now - tr.last_ns[i]) / 1e9 if tr.last_ns[i] >= 0 else None
+        ignoring = [n for b, n in ((FLAG_ACC, "accelerometer"), (FLAG_MAG, "magnetometer")) if flags & b]
+        out.append({
+            "segment": d.segment, "port": p.url, "device": d.device, "serial": d.serial,
+            "open": p.is_open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
+            "lost": c.lost_samples + c.dropped_no_info + int(daemon.ports.store.dropped[d.index]) +
+                    getattr(d, "dropped", 0),
+            "corrupt": c.crc_errors + c.malformed + c.bad_length,
+            "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
+            "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
+            "clock_converged": d.aligner.converged,
+            "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
+            "ignoring": ignoring, "last_error": p.last_error or None,
+            "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),
+            "mount_confidence": round(float(tr.calibration.confidence[i]), 3),
+            "saturated": int(tr.saturated[i]), "recoveries": int(tr.recoveries[i]),
+            "recovering": bool(res is not None and res.flags[i] & FLAG_RECOVERING),
+        })
+    return out
+
+
+def health(daemon, res=None) -> dict:
+    """The full report (``Health``): state (degraded while an ISP is invalid or its magnetometer ignored),
+    version, uptime, every ISP, the loop, zenoh, the I/O process, calibrations, recording."""
+    isp = isp_health(daemon, res)
+    z = daemon.cfg.zenoh
+    state = daemon.state
+    if state == "running" and any(not x["valid"] or "magnetometer" in x["ignoring"] for x in isp):
+        state = "degraded"
+    ports = daemon.ports
+    return {"v": 1, "subject": daemon.subject, "state": state, "version": isptrack.__version__,
+            "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
+            "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status()},
+            "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
+            "io": ({"process": ports.pid, "restarts": ports.restarts} if isinstance(ports, IoProcess)
+                   else {"process": None}),
+            "calibration": {**daemon.last_calibration, "functional": daemon.functional_summary(),
+                            "procedure_running": daemon.functional_proc is not None},
+            "sensor_calibration": daemon.last_sensor_calibration,
+            "recording": (ports.recorder.status() if ports.recorder is not None else {"recording": False}),
+            "config": daemon.source}

@@ -1,0 +1,190 @@
+"""The daemon's zenoh interface (DESIGN.md's contract, docs/messages.md): its publishers, queryables and
+liveliness token, the message builders' output put on them, and the query handlers, which parse their
+parameters one way (:func:`params_of`) and answer errors as error replies."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from urllib.parse import parse_qs
+
+import numpy as np
+import zenoh
+
+from isptrack import messages as msg
+from service import sensorcal
+
+log = logging.getLogger("isptrackd")
+
+
+def params_of(q: zenoh.Query, known: tuple[str, ...]) -> dict[str, str]:
+    """A query's selector parameters (the last value of each); ValueError naming any unknown one."""
+    params = {k: v[-1] for k, v in parse_qs(str(q.parameters), keep_blank_values=True).items()}
+    bad = set(params) - set(known)
+    if bad:
+        raise ValueError(f"unknown parameter(s) {sorted(bad)}; known: {sorted(known)}")
+    return params
+
+
+class ZenohApi:
+    """Everything the daemon ``d`` declares on session ``s``, for one subject. Streams use congestion
+    control DROP (a slow consumer never slows the loop); frames, joints and segments are express, frames
+    REAL_TIME. ``close`` undeclares it all (before the session closes: ZENOH-NOTES.md)."""
+
+    def __init__(self, d, s: zenoh.Session):
+        self.d = d
+        sub = d.subject
+        kw = dict(encoding=msg.MSGPACK, congestion_control=zenoh.CongestionControl.DROP)
+        st = d.frame_static
+        self.static = st
+        self.pub_frame = s.declare_publisher(msg.key(sub, "frame"), express=True,
+                                             priority=zenoh.Priority.REAL_TIME, **kw)
+        self.pub_status = s.declare_publisher(msg.key(sub, "status"), **kw)
+        self.pub_progress = s.declare_publisher(msg.key(sub, "calibration", "progress"), **kw)
+        self.pub_joint = ({j: s.declare_publisher(msg.key(sub, "joint", j), express=True, **kw)
+                           for j in st["joints"]} if d.cfg.publish.joints else {})
+        self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), express=True, **kw)
+                             for g in st["segments"]} if d.cfg.publish.segments else {})
+        self.q_health = s.declare_queryable(msg.key(sub, "health"), self.on_health)
+        self.q_calib = (s.declare_queryable(msg.key(sub, "calibrate"), self.on_calibrate)
+                        if d.cfg.calibration.queryable else None)
+        self.q_record = s.declare_queryable(msg.key(sub, "record"), self.on_record)
+        self.pub_raw = ({g: s.declare_publisher(msg.key(sub, "raw", g), **kw) for g in st["segments"]}
+                        if d.ports.raw_tap is not None else {})
+        self.token = s.liveliness().declare_token(msg.key(sub, "alive"))
+
+    def close(self) -> None:
+        for e in ([self.token, self.q_health, self.q_calib, self.q_record, self.pub_frame, self.pub_status,
+                   self.pub_progress] + list(self.pub_joint.values()) + list(self.pub_segment.values())
+                  + list(self.pub_raw.values())):
+            if e is None:
+                continue
+            try:
+                e.undeclare()
+            except Exception as ex:  # already gone with the session: nothing to do
+                log.debug("undeclare: %s", ex)
+
+    # --- streams
+    def publish(self, res, t_wall_ns: int) -> bytes:
+        """The tick's frame, and the per-joint and per-segment messages where somebody subscribes to them
+        (zenoh's matching status, 0.5 us a check: the packing is the cost, most consumers take frames).
+        Returns the packed frame."""
+        d, st, p = self.d, self.static, res.pose
+        body = d.tracker.body
+        jv = res.valid[body.joint_parent] & res.valid[body.joint_child]
+        fr = msg.frame_dict(d.subject, res.tick, res.t_ns, t_wall_ns, st["segments"], st["joints"],
+                            st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
+                            p.joint_angle, p.joint_axis, jv, p.joint_limit)
+        data = msg.pack(fr)
+        self.pub_frame.put(data)
+        for j, pub in enumerate(self.pub_joint.values()):
+            if pub.matching_status.matching:
+                pub.put(msg.pack(msg.joint_dict(fr, j)))
+        for i, pub in enumerate(self.pub_segment.values()):
+            if pub.matching_status.matching:
+                pub.put(msg.pack(msg.segment_dict(fr, i)))
+        return data
+
+    def status(self, health: dict, t_wall_ns: int) -> None:
+        self.pub_status.put(msg.pack(msg.status_dict(self.d.subject, health, t_wall_ns)))
+
+    def progress(self, m: dict) -> None:
+        """A calibration procedure's progress or result; a lost message must not stop the caller."""
+        try:
+            self.pub_progress.put(msg.pack(m))
+        except Exception as e:
+            log.warning("progress publish failed: %s", e)
+
+    def publish_raw(self) -> None:
+        """Everything the I/O thread decoded since the last call, one message per segment."""
+        tap = self.d.ports.raw_tap
+        by_seg: dict[str, list] = {}
+        for _ in range(len(tap)):
+            r = tap.popleft()
+            by_seg.setdefault(r["seg"], []).append(r)
+        for seg, recs in by_seg.items():
+            pub = self.pub_raw.get(seg)
+            if pub is not None:
+                pub.put(msg.pack({"v": 1, "seg": seg, "records": recs}))
+
+    # --- queries
+    def on_health(self, q: zenoh.Query) -> None:
+        try:
+            q.reply(q.key_expr, json.dumps(self.d.health_snapshot or self.d.health()), encoding=msg.JSON)
+        except Exception as e:
+            log.warning("health query failed: %s", e)
+
+    def on_calibrate(self, q: zenoh.Query) -> None:
+        """``body/<subject>/calibrate?procedure=...`` (docs/messages.md, docs/calibration.md)."""
+        d = self.d
+        try:
+            params = params_of(q, ("procedure", "heading_deg", "isp"))
+            proc = params.get("procedure", "npose")
+            if proc in sensorcal.PROCEDURES:
+                q.reply(q.key_expr, json.dumps(d.start_procedure(proc, params.get("isp", "all"))),
+                        encoding=msg.JSON)
+                return
+            if proc not in ("npose", "tpose", "functional"):
+                raise ValueError(f"unknown procedure {proc!r}: known are npose, tpose, functional, "
+                                 f"{', '.join(sensorcal.PROCEDURES)}")
+            heading = params.get("heading_deg")
+            heading_rad = None if heading in (None, "") else float(np.radians(float(heading)))
+            if heading_rad is not None and not np.isfinite(heading_rad):
+                raise ValueError("heading_deg must be a finite number")
+        except ValueError as e:
+            q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
+            return
+        done = threading.Event()
+        box: dict = {}
+        d.calib_requests.put((heading_rad, proc, done, box))
+        if not done.wait(5.0):
+            q.reply_err(json.dumps({"ok": False, "error": "daemon busy: calibration not run"}),
+                        encoding=msg.JSON)
+            return
+        if box.get("ok"):
+            q.reply(q.key_expr, json.dumps(box), encoding=msg.JSON)
+        else:
+            q.reply_err(json.dumps(box), encoding=msg.JSON)
+
+    def on_record(self, q: zenoh.Query) -> None:
+        """``body/<subject>/record?action=start|stop|status|header``: raw recording on the daemon's disk, or
+        the header a remote recorder of ``raw/**`` writes first (docs/recording.md)."""
+        d = self.d
+        try:
+            params = params_of(q, ("action",))
+            action = params.get("action", "status")
+            if action == "header":
+                q.reply(q.key_expr, msg.pack(d.record_header()), encoding=msg.MSGPACK)
+                return
+            if action not in ("start", "stop", "status"):
+                raise ValueError(f"unknown action {action!r}: known are start, stop, status, header")
+            if d.replay is not None and action == "start":
+                raise ValueError("replaying a recording: nothing to record")
+            with d.recorder_lock:
+                rec = d.ports.recorder
+                if action == "start":
+                    started = rec is None
+                    if started:
+                        rec = d.new_recorder()
+                        try:
+                            rec.open()
+                        except OSError as e:
+                            raise ValueError(f"cannot record: {e}") from e
+                        d.ports.recorder = rec
+                        log.info("recording started on request")
+                    out = {"ok": True, "started": started, **rec.status()}
+                elif action == "stop":
+                    d.ports.recorder = None
+                    if rec is not None:
+                        rec.close()
+                        log.info("recording stopped on request: %d records", rec.records)
+                    out = {"ok": True, "stopped": rec is not None,
+                           **(rec.status() if rec else {"recording": False})}
+                else:
+                    out = {"ok": True, **(rec.status() if rec else {"recording": False})}
+            q.reply(q.key_expr, json.dumps(out), encoding=msg.JSON)
+        except ValueError as e:
+            q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
+        except Exception as e:  # a failing query must not take zenoh's thread down
+            log.warning("record query failed: %s", e)
