@@ -144,6 +144,20 @@ class Bridge:
                     log.warning("send to the receiver failed (%d times): %s", self.errors, e)
 
 
+HELP = "frames to OSC over UDP: VMC for avatars (vmc) or plain OSC (osc)"
+
+
+def add_arguments(p) -> None:
+    from service.tools import common
+    p.add_argument("kind", choices=["vmc", "osc"])
+    p.add_argument("--target", default="127.0.0.1", help="receiver HOST[:PORT] (default port 39539 for vmc, "
+                   "9000 for osc)")
+    p.add_argument("--rate", type=float, default=60.0, help="bundles per second at most")
+    p.add_argument("--height", type=float, default=1.75, help="subject height for the bones' offsets, m")
+    p.add_argument("--duration", type=float, default=0, help="stop after S seconds")
+    common.add_common(p)
+
+
 def run(args) -> int:
     import sys
 

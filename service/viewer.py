@@ -201,19 +201,32 @@ def _poll_health(session, hub: Hub, stop: threading.Event, every_s: float = 2.0)
         stop.wait(every_s)
 
 
+HELP = "live view in the browser: the body in 3D, joint angles, health"
+DESCRIPTION = "Serves one web page (default http://127.0.0.1:8080/, --http HOST:PORT) fed from zenoh."
+
+
+def add_arguments(p) -> None:
+    from service.zsession import add_zenoh_args
+    p.add_argument("--http", default=None, metavar="HOST:PORT",
+                   help="the page's address (default 127.0.0.1:8080; 0.0.0.0:8080 for other machines)")
+    p.add_argument("--max-hz", type=float, default=30.0, help="frames per second to each browser at most")
+    add_zenoh_args(p)
+
+
 def run(args) -> int:
     from service.zsession import open_when_available, parse_hostport
-    # --listen HOST:PORT is the page's address; --listen PROTO/ADDR (tcp/..., a zenoh endpoint) is zenoh's
+    # earlier releases took the page's address as --listen HOST:PORT: still accepted, with a warning
     listen = args.listen or []
-    http = [x for x in listen if "/" not in x]
+    old = [x for x in listen if "/" not in x]
     args.listen = [x for x in listen if "/" in x] or None
-    if len(http) > 1:
-        print(f"isptrack view: one web address, not {http}", file=sys.stderr)
-        return 2
+    if old:
+        print(f"isptrack view: --listen {old[0]} is a web address: use --http {old[0]} (--listen is zenoh's)",
+              file=sys.stderr)
+    http = args.http or (old[0] if old else "127.0.0.1:8080")
     try:
-        host, port = parse_hostport(http[0] if http else "127.0.0.1:8080", 8080)
+        host, port = parse_hostport(http, 8080)
     except ValueError as e:
-        print(f"isptrack view: --listen {e} (or a zenoh endpoint tcp/HOST:PORT)", file=sys.stderr)
+        print(f"isptrack view: --http {e}", file=sys.stderr)
         return 2
     try:
         import websockets  # noqa: F401

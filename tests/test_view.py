@@ -44,7 +44,7 @@ def start_daemon(tmp, zport, unplug=True):
 
 
 def start_viewer(zport, hport):
-    return subprocess.Popen([tool("isptrack"), "view", "--listen", f"127.0.0.1:{hport}", "-e",
+    return subprocess.Popen([tool("isptrack"), "view", "--http", f"127.0.0.1:{hport}", "-e",
                              f"tcp/127.0.0.1:{zport}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

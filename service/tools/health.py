@@ -1,0 +1,43 @@
+"""``isptrack health``: query the daemon's health."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from service.tools import common
+
+HELP = "query the daemon's health"
+
+
+def add_arguments(p) -> None:
+    common.add_common(p, timeout=3.0, json_out=True)
+
+
+def run(args) -> int:
+    replies = common.query(args, f"body/{args.subject}/health", "health")
+    if replies is None:
+        return 69
+    ok = [r.ok for r in replies if r.ok is not None]
+    if not ok:
+        print(f"isptrack health: no daemon answered for subject {args.subject!r}", file=sys.stderr)
+        return 3
+    h = json.loads(ok[0].payload.to_bytes())
+    if args.json:
+        print(json.dumps(h, indent=2))
+    else:
+        lp = h["loop"]
+        print(f"{h['subject']}: {h['state']}  (isptrack {h['version']}, up {h['uptime_s']:.0f} s)")
+        print(f"loop {lp['measured_hz']:.1f}/{lp['rate_hz']:.0f} Hz  jitter p50 {lp['jitter_us_p50']:.0f} us "
+              f"p99 {lp['jitter_us_p99']:.0f} us  overruns {lp['overruns']}")
+        k = lp.get("kernels") or {}
+        print("kernels: " + (f"compiled (numba {k.get('numba')})" if k.get("compiled") else
+                             f"numpy ({k.get('reason') or 'unknown'})"))
+        print(f"calibration: {h['calibration'].get('state')}")
+        print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7}  ignoring")
+        for x in h["isp"]:
+            age = "-" if x["last_sample_age_s"] is None else f"{x['last_sample_age_s']:.3f}"
+            unit = "p" if x.get("clock_converged", True) else "?"      # ?: the clock fit is still young
+            print(f"{x['segment']:<12} {'yes' if x['valid'] else 'NO':<3} {x['rate_hz']:>7.1f} {x['lost']:>6} "
+                  f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}{unit} {age:>7}  {','.join(x['ignoring'])}")
+    return 0 if h["state"] == "running" else 1
