@@ -133,6 +133,19 @@ def run(tmp_path_factory):
         r.close()
 
 
+def joint_errors_deg(frames, motion, t0_ns):
+    """Per frame (decoded dicts), the angle between each published joint rotation and the truth, deg."""
+    t = np.array([(f["t_ns"] - t0_ns) / 1e9 for f in frames])
+    R_true, _ = motion.frames(t)
+    body = BodyModel(list(SEGMENTS))
+    errs = []
+    for k, f in enumerate(frames):
+        q_pc, _, _ = body.joint_angles(R_true[k])
+        R_pc = rot.rot_axis_angle(np.array(f["axis"]), np.array(f["angle"]))
+        errs.append(np.degrees(rot.axis_angle_from_matrix(np.swapaxes(R_pc, -1, -2) @ rot.matrix_from_quat(q_pc))[1]))
+    return np.array(errs)
+
+
 def decoded(run, t_from=None):
     with run.lock:
         fr = list(run.frames)
@@ -182,16 +195,7 @@ def test_joint_angles_match_truth_at_the_tick_instant(run):
     frames = [f for f in decoded(run) if (f["t_ns"] - header["t0_ns"]) / 1e9 > HOLD + 1.5]
     frames = [f for f in frames if (f["t_ns"] - header["t0_ns"]) / 1e9 < UNPLUG[1] - 0.5][-150:]
     assert len(frames) > 100
-    t = np.array([(f["t_ns"] - header["t0_ns"]) / 1e9 for f in frames])
-    R_true, _ = motion.frames(t)
-    body = BodyModel(list(SEGMENTS))
-    errs = []
-    for k, f in enumerate(frames):
-        q_pc, _, _ = body.joint_angles(R_true[k])
-        R_pc_true = rot.matrix_from_quat(q_pc)
-        R_pc = rot.rot_axis_angle(np.array(f["axis"]), np.array(f["angle"]))
-        errs.append(np.degrees(rot.axis_angle_from_matrix(np.swapaxes(R_pc, -1, -2) @ R_pc_true)[1]))
-    errs = np.array(errs)
+    errs = joint_errors_deg(frames, motion, header["t0_ns"])
     # at the arrival instant instead (delay_ms later), the error would be much larger at walking speed
     assert np.median(errs) < 2.0 and np.percentile(errs, 95) < 5.0, (np.median(errs), np.percentile(errs, 95))
 

@@ -11,12 +11,11 @@ import msgpack
 import numpy as np
 import zenoh
 
-from isptrack import rotations as rot
-from isptrack.body import SEGMENTS, BodyModel
+from isptrack.body import SEGMENTS
 from isptrack.sim.motion import make_motion
 from service.simpty import read_truth
 from tests.conftest import tool
-from tests.test_daemon import client, free_port
+from tests.test_daemon import client, free_port, joint_errors_deg
 
 HOLD = 8.0
 
@@ -85,16 +84,7 @@ def test_functional_procedure_over_zenoh(tmp_path):
         while sim_t() < t_done + 2.0:
             time.sleep(0.1)
         motion = make_motion("functional", hold_s=HOLD, heading_deg=123.0, seed=header["seed"])
-        fr = [msgpack.unpackb(b) for b in frames[-80:]]
-        t = np.array([(f["t_ns"] - header["t0_ns"]) / 1e9 for f in fr])
-        R_true, _ = motion.frames(t)
-        body = BodyModel(list(SEGMENTS))
-        errs = []
-        for k, f in enumerate(fr):
-            q_pc, _, _ = body.joint_angles(R_true[k])
-            R_pc = rot.rot_axis_angle(np.array(f["axis"]), np.array(f["angle"]))
-            d = np.swapaxes(R_pc, -1, -2) @ rot.matrix_from_quat(q_pc)
-            errs.append(np.degrees(rot.axis_angle_from_matrix(d)[1]))
+        errs = joint_errors_deg([msgpack.unpackb(b) for b in frames[-80:]], motion, header["t0_ns"])
         assert np.median(errs) < 1.5, np.median(errs)
 
         # standing still now: the N-pose succeeds, the movement never comes, refused with what was missing

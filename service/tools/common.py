@@ -67,14 +67,15 @@ def decode_payload(sample) -> object:
         return data.hex()
 
 
-def subscribe_until(args, keyexpr: str | list[str], callback, done: threading.Event, name: str) -> int:
-    """Subscribe ``callback`` to ``keyexpr`` (or several) until ``done`` is set, ``--duration`` passes or
-    Ctrl-C."""
+def with_subscribers(args, pairs: list[tuple[str, object]], body, name: str) -> int:
+    """Open a session, subscribe each (keyexpr, callback) of ``pairs``, run ``body()`` (it returns when
+    the tool is done; Ctrl-C ends it too), undeclare them before the session closes (ZENOH-NOTES.md).
+    Returns 0, or 69 after printing why zenoh failed."""
     try:
         with session(args) as s:
-            subs = [s.declare_subscriber(k, callback) for k in ([keyexpr] if isinstance(keyexpr, str) else keyexpr)]
+            subs = [s.declare_subscriber(k, cb) for k, cb in pairs]
             try:
-                done.wait(args.duration or None)
+                body()
             except KeyboardInterrupt:
                 pass
             for sub in subs:
@@ -83,6 +84,13 @@ def subscribe_until(args, keyexpr: str | list[str], callback, done: threading.Ev
         print(f"isptrack {name}: zenoh: {e}", file=sys.stderr)
         return 69
     return 0
+
+
+def subscribe_until(args, keyexpr: str | list[str], callback, done: threading.Event, name: str) -> int:
+    """Subscribe ``callback`` to ``keyexpr`` (or several) until ``done`` is set, ``--duration`` passes or
+    Ctrl-C."""
+    keys = [keyexpr] if isinstance(keyexpr, str) else keyexpr
+    return with_subscribers(args, [(k, callback) for k in keys], lambda: done.wait(args.duration or None), name)
 
 
 def names(v: str | None) -> list[str] | None:

@@ -7,7 +7,6 @@ import threading
 import time
 
 import numpy as np
-import zenoh
 
 from isptrack.messages import unpack
 from service.tools import common
@@ -34,33 +33,23 @@ def run(args) -> int:
     def on_status(sample):
         latest["status"] = unpack(sample.payload.to_bytes())
 
-    shown = 0
-    try:
-        with common.session(args) as s:
-            subs = [s.declare_subscriber(f"body/{args.subject}/frame", on_frame),
-                    s.declare_subscriber(f"body/{args.subject}/status", on_status)]
-            t_last, n_last = time.monotonic(), 0
-            try:
-                while not args.count or shown < args.count:
-                    with cond:
-                        cond.wait(1.0)
-                        fr = latest["frame"]
-                        n = latest["n"]
-                    now = time.monotonic()
-                    if fr is None or now - t_last < 1.0 / args.refresh:
-                        continue
-                    rate = (n - n_last) / (now - t_last)
-                    t_last, n_last = now, n
-                    shown += 1
-                    _draw(fr, latest["status"], rate, clear=not args.count)
-            except KeyboardInterrupt:
-                pass
-            for sub in subs:
-                sub.undeclare()
-    except zenoh.ZError as e:
-        print(f"isptrack watch: zenoh: {e}", file=sys.stderr)
-        return 69
-    return 0
+    def show():
+        shown = 0
+        t_last, n_last = time.monotonic(), 0
+        while not args.count or shown < args.count:
+            with cond:
+                cond.wait(1.0)
+                fr = latest["frame"]
+                n = latest["n"]
+            now = time.monotonic()
+            if fr is None or now - t_last < 1.0 / args.refresh:
+                continue
+            rate = (n - n_last) / (now - t_last)
+            t_last, n_last = now, n
+            shown += 1
+            _draw(fr, latest["status"], rate, clear=not args.count)
+    return common.with_subscribers(args, [(f"body/{args.subject}/frame", on_frame),
+                                          (f"body/{args.subject}/status", on_status)], show, "watch")
 
 
 def _draw(fr, status, rate, clear=True):
