@@ -350,7 +350,8 @@ class Tracker:
         its gravity) is compared with the one it learned over 30 s of undisturbed samples; a departure of
         more than 2 uT or 2.5 deg marks it disturbed (score 0..1, full at 6 uT or 6.5 deg, decaying over
         1 s). For a knee whose thigh or shank is disturbed more than the other, the disturbed one's heading
-        is turned towards the one that makes both segments' x axes (the hinge) coincide, with a 0.2 s time
+        is turned towards the one that makes both segments' x axes (the hinge) coincide (a field that
+        departs for all packs alike turns nobody), with a 0.2 s time
         constant, in the filter's own state, and flagged FLAG_HEADING_HELD. Returns the filter's
         orientations (S, 3, 3) as they were (turns about the vertical leave gravity as it was)."""
         f = self.filter
@@ -366,8 +367,10 @@ class Tracker:
         score = np.clip(np.maximum((dev_n - 2.0) / 4.0, (dev_d - 2.5) / 4.0), 0.0, 1.0)
         score = np.where(have & ~np.isnan(score), score, 0.0)
         self._mag_dist = np.maximum(score, self._mag_dist * np.exp(-span / 1.0))
-        learn = have & (self._mag_dist < 0.05) & ~new
-        k = np.minimum(1.0, span / 30.0)[:, None] * learn[:, None]
+        # learned over 30 s while undisturbed, over 10 min while not (a room whose field differs where the
+        # subject now stands is learned in the end; a magnet held for seconds is not)
+        tau = np.where(self._mag_dist < 0.05, 30.0, 600.0)
+        k = np.minimum(1.0, span / tau)[:, None] * (have & ~new)[:, None]
         self._field = np.where(np.isnan(self._field), self._field,
                                self._field + k * (np.stack([hn, dip], -1) - self._field))
         if not (self._mag_dist > 0.05).any():
