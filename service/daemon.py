@@ -90,9 +90,9 @@ class Daemon:
         self.frames_out = open(frames_out, "wb") if frames_out else None
         self.recorder_lock = threading.Lock()
         if cfg.record.enabled and replay is None:
-            self.ports.recorder = self.new_recorder()
+            self.ports.set_recorder(self.new_recorder())
         if cfg.publish.raw and replay is None:
-            self.ports.raw_tap = deque(maxlen=200_000)
+            self.ports.set_raw_tap(deque(maxlen=200_000))
         self.loop_stats = LoopStats()
         self.calib_requests: queue.Queue = queue.Queue()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
@@ -118,7 +118,7 @@ class Daemon:
 
     def record_header(self) -> dict:
         tr = self.tracker
-        sensors = {d.segment: d.cal.to_dict() for _, d in self.ports.device_stats() if d.cal is not None}
+        sensors = {d.segment: d.cal.to_dict() for d in self.ports.status() if d.cal is not None}
         return recording.header(self.cfg.model_dump(), tr.calibration.to_dict() if tr.calibrated else None,
                                 sensors, time.time_ns() - time.monotonic_ns(), time.monotonic_ns())
 
@@ -161,7 +161,7 @@ class Daemon:
         """Start a sensor calibration procedure (raises ValueError with the reason)."""
         if self.procedure is not None and self.procedure.is_alive():
             raise ValueError(f"a {self.procedure.procedure} calibration is running: wait for it to finish")
-        devs = {d.segment: d for _, d in self.ports.device_stats()}
+        devs = {d.segment: d for d in self.ports.status()}
         names = list(devs) if isp in ("", "all") else isp.split(",")
         unknown = [n for n in names if n not in devs]
         if unknown:
@@ -177,7 +177,7 @@ class Daemon:
                 log.warning("progress publish failed: %s", e)
             if obj.get("state") in ("done", "failed"):
                 self.last_sensor_calibration = obj
-        self.procedure = sensorcal.Procedure(proc, [devs[n] for n in names], self.calstore, publish,
+        self.procedure = sensorcal.Procedure(proc, self.ports, names, self.calstore, publish,
                                              {n: devs[n].rate_hz or 100.0 for n in names})
         self.procedure.start()
         log.info("%s calibration started for %s", proc, ", ".join(names))

@@ -38,28 +38,26 @@ class LoopStats:
 
 
 def isp_health(daemon, res=None) -> list[dict]:
-    """Per-ISP health: its port, decoder counters, clock fit, validity in the tick result ``res`` (when
-    there is one), what its filter ignores, its calibrations and its track."""
+    """Per-ISP health: its reader's DeviceStatus (service.reader), samples the daemon's own store dropped,
+    validity in the tick result ``res`` (when there is one), what its filter ignores, its track."""
     out = []
     tr = daemon.tracker
     now = time.monotonic_ns()
-    for p, d in daemon.ports.device_stats():
+    dropped = daemon.ports.store.dropped
+    for d in daemon.ports.status():
         i = daemon.seg_index[d.segment]
-        c = p.decoder.counters
         flags = int(tr.filter.flags[i])
         age = (now - tr.last_ns[i]) / 1e9 if tr.last_ns[i] >= 0 else None
         ignoring = [n for b, n in ((FLAG_ACC, "accelerometer"), (FLAG_MAG, "magnetometer")) if flags & b]
         out.append({
-            "segment": d.segment, "port": p.url, "device": d.device, "serial": d.serial,
-            "open": p.is_open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
-            "lost": c.lost_samples + c.dropped_no_info + int(daemon.ports.store.dropped[d.index]) +
-                    getattr(d, "dropped", 0),
-            "corrupt": c.crc_errors + c.malformed + c.bad_length,
-            "resyncs": c.resyncs, "restarts": c.restarts, "reconnects": p.reconnects,
-            "clock_offset_ms": d.aligner.offset_ns / 1e6, "clock_drift_ppm": d.aligner.drift_ppm,
-            "clock_converged": d.aligner.converged,
+            "segment": d.segment, "port": d.port, "device": d.device, "serial": d.serial,
+            "open": d.open, "rate_hz": round(d.rate_hz, 2), "samples": d.samples,
+            "lost": d.lost + int(dropped[d.index]), "corrupt": d.corrupt,
+            "resyncs": d.resyncs, "restarts": d.restarts, "reconnects": d.reconnects,
+            "clock_offset_ms": d.clock_offset_ms, "clock_drift_ppm": d.clock_drift_ppm,
+            "clock_converged": d.clock_converged,
             "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
-            "ignoring": ignoring, "last_error": p.last_error or None,
+            "ignoring": ignoring, "last_error": d.last_error,
             "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),
             "mount_confidence": round(float(tr.calibration.confidence[i]), 3),
             "saturated": int(tr.saturated[i]), "recoveries": int(tr.recoveries[i]),

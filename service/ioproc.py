@@ -8,11 +8,11 @@ per I/O cycle, everything it has decoded as one frame on its stdout; a thread of
 frames (blocking reads, which release the lock) and copies the samples into the daemon's
 :class:`SampleStore`, which the loop drains as before.
 
-:class:`IoProcess` is what the daemon uses in place of a PortManager: ``store``, ``device_stats()``
-(mirrors of the child's ports and devices, refreshed ten times a second), ``recorder`` and ``raw_tap``
-(raw records come over while either is set, and are written here), ``start()`` and ``stop()``. Setting a
-device mirror's ``capture`` or ``cal`` (a sensor-calibration procedure) is forwarded to the child. If the
-child dies it is started again; if the daemon dies, the child sees its stdin close and exits.
+:class:`IoProcess` is the :class:`service.reader.Reader` the daemon uses in place of a PortManager:
+``store``, ``status()`` (the child's devices, refreshed ten times a second), the recorder and the raw tap
+(raw records come over while either is set, and are written here), sensor calibrations and captures for
+calibration procedures (commands to the child), ``start()`` and ``stop()``. If the child dies it is
+started again; if the daemon dies, the child sees its stdin close and exits.
 
 Frames (child to daemon): 4-byte little-endian length, 1 byte kind, payload. ``S``: samples, int64 K and
 S counts then (S, K, 10) float64 rows; ``P``: a pickled dict (``state``, ``raw`` records, ``capture`` rows).
@@ -32,15 +32,15 @@ import subprocess
 import sys
 import threading
 import time
-from types import SimpleNamespace
 
 import numpy as np
 
 from isptrack import calib
 from isptrack.config import IspConfig
-from isptrack.protocol import Counters
 from isptrack.rows import WIDTH
+from isptrack.rows import empty as empty_rows
 from service.ports import PortManager, SampleStore, by_port
+from service.reader import DeviceStatus, Reader
 
 log = logging.getLogger("isptrack.ioproc")
 
@@ -117,18 +117,15 @@ class _RawBatch:
 
 
 def _state(pm: PortManager, store: _CycleStore) -> dict:
-    ports = [{"url": p.url, "open": p.is_open, "reconnects": p.reconnects, "errors": p.errors,
-              "opens": p.opens, "last_error": p.last_error, "bytes": p.bytes, "unknown_device": p.unknown_device,
-              "first_rx_after_open_ns": p.first_rx_after_open_ns, "counters": p.decoder.counters.as_dict(),
-              "devices": [{"segment": d.segment, "device": d.device, "serial": d.serial, "samples": d.samples,
-                           "rate_hz": d.rate_hz,
-                           "cal_key": d.cal_key, "cal": d.cal.to_dict() if d.cal is not None else None,
-                           "offset_ns": d.aligner.offset_ns, "drift_ppm": d.aligner.drift_ppm,
-                           "converged": d.aligner.converged, "epochs": d.aligner.epochs,
-                           "dropped": int(store.dropped[d.index])}
-                          for d in p.devices.values()]}
-             for p in pm.ports]
-    return {"kind": "state", "ports": ports}
+    """Every device's status as plain fields (its calibration as a dict), samples this process dropped
+    counted as lost."""
+    devices = []
+    for s in pm.status():
+        f = dict(s.__dict__)
+        f["lost"] += int(store.dropped[s.index])
+        f["cal"] = s.cal.to_dict() if s.cal is not None else None
+        devices.append(f)
+    return {"kind": "state", "devices": devices}
 
 
 def child_main() -> int:
@@ -177,13 +174,14 @@ def child_main() -> int:
                 if c["cmd"] == "stop":
                     return False
                 if c["cmd"] == "raw":
-                    pm.recorder = raw if c["on"] else None
+                    pm.set_recorder(raw if c["on"] else None)
                 elif c["cmd"] == "capture":
-                    devs[c["segment"]].capture = [] if c["on"] else None
+                    seg = devs[c["segment"]].segment
+                    pm.start_capture(seg) if c["on"] else pm.stop_capture(seg)
                 elif c["cmd"] == "cal":
-                    d = devs[c["segment"]]
-                    d.cal = calib.SensorCalibration.from_dict(c["cal"]) if c["cal"] else None
-                    d.cal_key = c.get("key") or d.cal_key
+                    pm.set_calibration(devs[c["segment"]].segment,
+                                       calib.SensorCalibration.from_dict(c["cal"]) if c["cal"] else None,
+                                       c.get("key"))
             except (ValueError, KeyError, TypeError) as e:   # a bad command is logged, not fatal
                 log.error("I/O process: bad command %r: %s", line[:200], e)
         return True
@@ -196,11 +194,10 @@ def child_main() -> int:
         if raw.records:
             out.put(b"P", pickle.dumps({"kind": "raw", "records": raw.records}, protocol=5))
             raw.records = []
-        for d in devs.values():
-            if d.capture:
-                out.put(b"P", pickle.dumps({"kind": "capture", "segment": d.segment,
-                                            "rows": np.concatenate(d.capture)}, protocol=5))
-                d.capture = []
+        for seg in pm.capturing:
+            rows = pm.captured(seg, clear=True)
+            if len(rows):
+                out.put(b"P", pickle.dumps({"kind": "capture", "segment": seg, "rows": rows}, protocol=5))
         now = time.monotonic()
         if now >= next_state:
             out.put(b"P", pickle.dumps(_state(pm, store), protocol=5))
@@ -227,68 +224,10 @@ def child_main() -> int:
 
 # --- the daemon's side
 
-class _PortMirror:
-    def __init__(self, url: str, devices: dict):
-        self.url = url
-        self.is_open = False
-        self.reconnects = self.errors = self.opens = self.bytes = self.unknown_device = 0
-        self.first_rx_after_open_ns = 0
-        self.last_error = ""
-        self.devices = devices
-        self.decoder = SimpleNamespace(counters=SimpleNamespace(**_zero_counters()))
-
-
-def _zero_counters() -> dict:
-    return Counters().as_dict()
-
-
-class _DeviceMirror:
-    """A device of the child, as health and the calibration procedures see it."""
-
-    def __init__(self, owner: "IoProcess", segment: str, device: int, index: int):
-        self._owner = owner
-        self.segment, self.device, self.index = segment, device, index
-        self.serial = None
-        self.samples = 0
-        self.rate_hz = 0.0
-        self.cal_key = ""
-        self._cal = None
-        self._cal_dict = None
-        self._capture = None
-        self.dropped = 0
-        self.aligner = SimpleNamespace(offset_ns=0.0, drift_ppm=0.0, converged=False, epochs=0)
-
-    @property
-    def cal(self):
-        return self._cal
-
-    @cal.setter
-    def cal(self, c) -> None:                   # a procedure's result: applied by the child from now on
-        self._cal = c
-        self._cal_dict = c.to_dict() if c is not None else None
-        self._owner._command({"cmd": "cal", "segment": self.segment, "cal": self._cal_dict, "key": self.cal_key})
-
-    @property
-    def capture(self):
-        return self._capture
-
-    @capture.setter
-    def capture(self, v) -> None:
-        self._capture = v
-        self._owner._command({"cmd": "capture", "segment": self.segment, "on": v is not None})
-
-    def _update(self, s: dict) -> None:
-        for k in ("serial", "samples", "rate_hz", "cal_key", "dropped"):
-            setattr(self, k, s[k])
-        self.aligner = SimpleNamespace(offset_ns=s["offset_ns"], drift_ppm=s["drift_ppm"],
-                                       converged=s["converged"], epochs=s["epochs"])
-        if s["cal"] != self._cal_dict:
-            self._cal_dict = s["cal"]
-            self._cal = calib.SensorCalibration.from_dict(s["cal"]) if s["cal"] else None
-
-
-class IoProcess:
-    """The daemon's handle on the I/O process (see the module's docstring)."""
+class IoProcess(Reader):
+    """The daemon's handle on the I/O process (see the module's docstring): the :class:`Reader` interface
+    over the child. ``status()`` is the child's last state (ten times a second); calibrations, captures,
+    the recorder and the raw tap are commands to it, sent again when a restarted child starts."""
 
     def __init__(self, isps: list[IspConfig], segments: list[str], io_period_s: float, calstore=None,
                  buffer_capacity: int = 8192):
@@ -296,14 +235,13 @@ class IoProcess:
         self._setup = {"isps": [i.model_dump() for i in isps], "segments": list(segments),
                        "io_period_s": io_period_s, "calstore": str(calstore.dir) if calstore is not None else None,
                        "log_level": logging.getLevelName(logging.getLogger().getEffectiveLevel())}
-        self.ports = []
-        self._devs: dict[str, _DeviceMirror] = {}
-        for url, g in by_port(isps).items():
-            devices = {}
-            for i in g:
-                d = _DeviceMirror(self, i.segment, i.device, self.store.index[i.segment])
-                devices[i.device] = self._devs[i.segment] = d
-            self.ports.append(_PortMirror(url, devices))
+        # until the child reports: every configured device, closed, nothing received
+        self._status = [DeviceStatus(i.segment, self.store.index[i.segment], url, i.device, None, False, 0.0, 0,
+                                     0, 0, 0, 0, 0, 0.0, 0.0, False, None, "", None)
+                        for url, g in by_port(isps).items() for i in g]
+        self._cal_dicts: dict[str, dict | None] = {}       # the child's calibrations, and their objects
+        self._cals: dict[str, object] = {}
+        self._captures: dict[str, list[np.ndarray]] = {}
         self._recorder = None
         self._raw_tap = None
         self.next_tick_ns = 0             # the PortManager's: the child's reads cannot hold up the loop
@@ -314,32 +252,44 @@ class IoProcess:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    # the attributes the daemon sets, forwarded to the child
+    # --- the Reader interface
+    def status(self) -> list[DeviceStatus]:
+        return list(self._status)
+
     @property
     def recorder(self):
         return self._recorder
 
-    @recorder.setter
-    def recorder(self, r) -> None:
-        self._recorder = r
+    def set_recorder(self, recorder) -> None:
+        self._recorder = recorder
         self._raw_wanted()
 
     @property
     def raw_tap(self):
         return self._raw_tap
 
-    @raw_tap.setter
-    def raw_tap(self, t) -> None:
-        self._raw_tap = t
+    def set_raw_tap(self, tap) -> None:
+        self._raw_tap = tap
         self._raw_wanted()
+
+    def set_calibration(self, segment: str, cal, key: str | None = None) -> None:
+        self._command({"cmd": "cal", "segment": segment, "cal": cal.to_dict() if cal is not None else None,
+                       "key": key or self.device(segment).cal_key})
+
+    def start_capture(self, segment: str) -> None:
+        self._captures[segment] = []
+        self._command({"cmd": "capture", "segment": segment, "on": True})
+
+    def captured(self, segment: str) -> np.ndarray:
+        cap = list(self._captures.get(segment) or ())
+        return np.concatenate(cap) if cap else empty_rows(0)
+
+    def stop_capture(self, segment: str) -> None:
+        self._captures.pop(segment, None)
+        self._command({"cmd": "capture", "segment": segment, "on": False})
 
     def _raw_wanted(self) -> None:
         self._command({"cmd": "raw", "on": self._recorder is not None or self._raw_tap is not None})
-
-    def device_stats(self):
-        for p in self.ports:
-            for d in p.devices.values():
-                yield p, d
 
     def _command(self, c: dict) -> None:
         with self._lock:
@@ -368,9 +318,8 @@ class IoProcess:
             self._proc.stdin.flush()
         # what the daemon has set since it started (a restarted child knows nothing)
         self._raw_wanted()
-        for d in self._devs.values():
-            if d._capture is not None:
-                self._command({"cmd": "capture", "segment": d.segment, "on": True})
+        for seg in list(self._captures):
+            self._command({"cmd": "capture", "segment": seg, "on": True})
         log.info("I/O process %d started", self.pid)
 
     def stop(self, timeout: float = 2.0) -> None:
@@ -444,13 +393,14 @@ class IoProcess:
     def _message(self, m: dict) -> None:
         kind = m.get("kind")
         if kind == "state":
-            for p, s in zip(self.ports, m["ports"]):
-                p.is_open, p.reconnects, p.errors, p.opens = s["open"], s["reconnects"], s["errors"], s["opens"]
-                p.last_error, p.bytes, p.unknown_device = s["last_error"], s["bytes"], s["unknown_device"]
-                p.first_rx_after_open_ns = s["first_rx_after_open_ns"]
-                p.decoder = SimpleNamespace(counters=SimpleNamespace(**s["counters"]))
-                for d, ds in zip(p.devices.values(), s["devices"]):
-                    d._update(ds)
+            out = []
+            for f in m["devices"]:
+                seg, cd = f["segment"], f["cal"]
+                if cd != self._cal_dicts.get(seg):
+                    self._cal_dicts[seg] = cd
+                    self._cals[seg] = calib.SensorCalibration.from_dict(cd) if cd else None
+                out.append(DeviceStatus(**{**f, "cal": self._cals.get(seg)}))
+            self._status = out
         elif kind == "raw":
             rec, tap = self._recorder, self._raw_tap
             for r in m["records"]:
@@ -459,10 +409,9 @@ class IoProcess:
                 if tap is not None:
                     tap.append(r)
         elif kind == "capture":
-            d = self._devs.get(m["segment"])
-            if d is not None and d._capture is not None:
-                d._capture.append(m["rows"])
-
+            cap = self._captures.get(m["segment"])
+            if cap is not None:
+                cap.append(m["rows"])
 
 if __name__ == "__main__":
     sys.exit(child_main())

@@ -24,7 +24,9 @@ from isptrack.align import ClockAligner
 from isptrack.config import IspConfig
 from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
+from isptrack.rows import empty as empty_rows
 from isptrack.rows import make as make_rows
+from service.reader import DeviceStatus, Reader
 
 log = logging.getLogger("isptrack.ports")
 
@@ -101,7 +103,6 @@ class DeviceStats:
     rate_hz: float = 0.0          # measured
     cal: object = None            # isptrack.calib.SensorCalibration applied to this device's samples
     cal_key: str = ""
-    capture: list | None = None   # raw rows recorded for a calibration procedure
     index: int = -1               # the segment's row in PortManager.store
     _rate_n: int = 0
     _rate_t: int = 0
@@ -144,7 +145,7 @@ def by_port(isps: list[IspConfig]) -> dict[str, list[IspConfig]]:
     return out
 
 
-class PortManager:
+class PortManager(Reader):
     """Owns the ports and the I/O thread. ``store`` is what the loop drains, its segments in the order
     ``segments`` gives (default: the order of ``isps``)."""
 
@@ -156,8 +157,10 @@ class PortManager:
             d.index = self.store.index[d.segment]
         self.io_period_s = io_period_s   # shortest I/O cycle: bytes of fast ISPs are read in batches
         self.calstore = calstore          # service.sensorcal.Store: per-serial sensor calibrations
-        self.recorder = None              # service.recorder.Recorder: raw samples to a file
-        self.raw_tap: deque | None = None  # raw sample records for publishing (the loop pops them)
+        self._recorder = None             # service.recorder.Recorder: raw samples to a file
+        self._raw_tap: deque | None = None  # raw sample records for publishing (the loop pops them)
+        self._captures: dict[str, list[np.ndarray]] = {}   # raw rows kept for calibration procedures
+        self._devs = {d.segment: d for _, d in self.device_stats()}
         self.next_tick_ns = 0              # the loop's next deadline (monotonic ns), set by the loop ...
         self.tick_guard_ns = 200_000       # ... which no read starts this close before
         self._sel = selectors.DefaultSelector()
@@ -189,9 +192,63 @@ class PortManager:
                 pass
 
     def device_stats(self):
+        """(Port, DeviceStats) of every device: the reader's own state (replay and the I/O process use it;
+        everyone else :meth:`status`)."""
         for p in self.ports:
             for d in p.devices.values():
                 yield p, d
+
+    # --- the Reader interface
+    def status(self) -> list[DeviceStatus]:
+        out = []
+        for p, d in self.device_stats():
+            c = p.decoder.counters
+            out.append(DeviceStatus(
+                d.segment, d.index, p.url, d.device, d.serial, p.is_open, d.rate_hz, d.samples,
+                c.lost_samples + c.dropped_no_info, c.crc_errors + c.malformed + c.bad_length, c.resyncs,
+                c.restarts, p.reconnects, d.aligner.offset_ns / 1e6, d.aligner.drift_ppm, d.aligner.converged,
+                p.last_error or None, d.cal_key, d.cal))
+        return out
+
+    @property
+    def recorder(self):
+        return self._recorder
+
+    def set_recorder(self, recorder) -> None:
+        self._recorder = recorder
+
+    @property
+    def raw_tap(self) -> deque | None:
+        return self._raw_tap
+
+    def set_raw_tap(self, tap: deque | None) -> None:
+        self._raw_tap = tap
+
+    def set_calibration(self, segment: str, cal, key: str | None = None) -> None:
+        d = self._devs[segment]
+        if key:
+            d.cal_key = key
+        d.cal = cal                       # one reference swapped: the I/O thread applies it from its next read
+
+    def start_capture(self, segment: str) -> None:
+        self._captures[segment] = []      # dict item assignment: atomic; ingest appends to whatever list it got
+
+    def captured(self, segment: str, clear: bool = False) -> np.ndarray:
+        cap = self._captures.get(segment)
+        if cap is None:
+            return empty_rows(0)
+        if clear:
+            self._captures[segment] = []
+        cap = list(cap)                   # a snapshot: the I/O thread may append meanwhile
+        return np.concatenate(cap) if cap else empty_rows(0)
+
+    @property
+    def capturing(self) -> list[str]:
+        """The segments whose rows are being captured."""
+        return list(self._captures)
+
+    def stop_capture(self, segment: str) -> None:
+        self._captures.pop(segment, None)
 
     # --- the I/O thread
     def _run(self) -> None:
@@ -331,7 +388,7 @@ class PortManager:
                 continue
             if not d.cal_key:
                 self._load_cal(p, d)
-            rec, tap = self.recorder, self.raw_tap
+            rec, tap = self._recorder, self._raw_tap
             if rec is not None or tap is not None:
                 r = recording.samples(d.segment, dev, t_rx, s.t_us[sel], s.restart[sel], s.gyr[sel], s.acc[sel],
                                       s.mag[sel])
@@ -346,10 +403,12 @@ class PortManager:
         Shared by the live I/O thread and replay. Returns the host times."""
         host = d.aligner.update(t_us, t_rx, restart)
         rows = make_rows(host, gyr, acc, mag)
-        if d.capture is not None:
-            d.capture.append(rows.copy())
-        if d.cal is not None:
-            rows = d.cal.apply_rows(rows)
+        cap = self._captures.get(d.segment)    # read once: a procedure may stop capturing meanwhile
+        if cap is not None:
+            cap.append(rows.copy())
+        cal = d.cal
+        if cal is not None:
+            rows = cal.apply_rows(rows)
         self.store.push(d.index, rows)
         d.samples += len(host)
         if d._rate_t == 0:

@@ -17,13 +17,13 @@ class ReplayFeeder:
         if self.header.get("k") != "header":
             raise ValueError(f"{path} is not an isptrack raw recording")
         self.fast = fast
-        self.devs = {d.segment: d for _, d in ports.device_stats()}
+        self.devs = {d.segment: d for _, d in ports.device_stats()}     # the thread reader's own devices
         self.ports = ports
-        for seg, c in (self.header.get("sensor_calibration") or {}).items():
-            if seg in self.devs and c:
-                self.devs[seg].cal = calib.SensorCalibration.from_dict(c)
-        for d in self.devs.values():
-            d.cal_key = d.cal_key or "replay"
+        cals = self.header.get("sensor_calibration") or {}
+        for seg in self.devs:
+            c = cals.get(seg)
+            ports.set_calibration(seg, calib.SensorCalibration.from_dict(c) if c else None,
+                                  self.devs[seg].cal_key or "replay")
         self.t0 = int(self.header["t0_mono_ns"])
         self.wall_off = int(self.header["wall_minus_mono_ns"])
         self.pending = None

@@ -16,11 +16,8 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from isptrack import calib
 from isptrack.rows import ACC, GYR, MAG
-from isptrack.rows import empty as empty_rows
 
 log = logging.getLogger("isptrack.calibration")
 
@@ -58,19 +55,22 @@ def _date() -> str:
 
 
 class Procedure(threading.Thread):
-    """One calibration procedure over some ISPs (``devices``: service.ports.DeviceStats with their ports)."""
+    """One calibration procedure over the ISPs of ``segments``, through the port reader (``reader``: a
+    service.reader.Reader): it captures their raw rows, fits, saves and hands the result to the reader."""
 
-    def __init__(self, procedure: str, devices: list, store: Store, publish, rate_hz: dict[str, float]):
+    def __init__(self, procedure: str, reader, segments: list[str], store: Store, publish,
+                 rate_hz: dict[str, float]):
         super().__init__(name=f"isptrack-calibrate-{procedure}", daemon=True)
         self.procedure = procedure
-        self.devices = devices
+        self.reader = reader
+        self.segments = list(segments)
         self.store = store
         self.publish = publish
         self.rate = rate_hz
         self.stop_event = threading.Event()
         self.result: dict | None = None
 
-    def _progress(self, d, rows) -> tuple[float, str]:
+    def _progress(self, seg: str, rows) -> tuple[float, str]:
         if self.procedure == "gyro":
             return 0.0, "keep the pack still"
         if len(rows) == 0:
@@ -78,37 +78,34 @@ class Procedure(threading.Thread):
         if self.procedure == "magnetometer":
             cov, missing = calib.coverage(rows[:, MAG] - rows[:, MAG].mean(axis=0))
             return cov, calib.hint_for(missing)
-        poses = calib.distinct_poses(calib.still_windows(rows[:, ACC], rows[:, GYR], self.rate.get(d.segment, 100.0)))
+        poses = calib.distinct_poses(calib.still_windows(rows[:, ACC], rows[:, GYR], self.rate.get(seg, 100.0)))
         return min(1.0, len(poses) / 6.0), f"{len(poses)} of 6 faces: rest the pack on another face for a second"
 
     def run(self):
         lo, hi = LIMITS_S[self.procedure]
-        for d in self.devices:
-            d.capture = []
+        for seg in self.segments:
+            self.reader.start_capture(seg)
         t0 = time.monotonic()
         state = {}
         try:
             while not self.stop_event.wait(0.5):
                 el = time.monotonic() - t0
                 done = True
-                for d in self.devices:
-                    rows = np.concatenate(d.capture) if d.capture else empty_rows(0)
-                    p, hint = self._progress(d, rows)
+                for seg in self.segments:
+                    rows = self.reader.captured(seg)
+                    p, hint = self._progress(seg, rows)
                     if self.procedure == "gyro":
                         p = min(1.0, el / lo)
-                    state[d.segment] = {"progress": round(p, 3), "hint": hint, "samples": len(rows)}
+                    state[seg] = {"progress": round(p, 3), "hint": hint, "samples": len(rows)}
                     done &= p >= (0.9 if self.procedure == "magnetometer" else 1.0)
                 self.publish({"v": 1, "procedure": self.procedure, "state": "running", "elapsed_s": round(el, 1),
                               "isp": state})
                 if (done and el >= lo) or el >= hi:
                     break
-            results = {}
-            for d in self.devices:
-                rows = np.concatenate(d.capture) if d.capture else empty_rows(0)
-                results[d.segment] = self._fit(d, rows)
+            results = {seg: self._fit(seg, self.reader.captured(seg)) for seg in self.segments}
         finally:
-            for d in self.devices:
-                d.capture = None
+            for seg in self.segments:
+                self.reader.stop_capture(seg)
         ok = all(r["ok"] for r in results.values())
         self.result = {"v": 1, "procedure": self.procedure, "state": "done" if ok else "failed", "ok": ok,
                        "isp": results}
@@ -116,7 +113,7 @@ class Procedure(threading.Thread):
         log.info("%s calibration %s: %s", self.procedure, "done" if ok else "failed",
                  {k: v.get("error", "ok") for k, v in results.items()})
 
-    def _fit(self, d, rows) -> dict:
+    def _fit(self, seg: str, rows) -> dict:
         try:
             if self.procedure == "gyro":
                 f = calib.fit_gyro_bias(rows[:, GYR], rows[:, ACC])
@@ -124,9 +121,10 @@ class Procedure(threading.Thread):
                 f = calib.fit_magnetometer(rows[:, MAG])
             else:
                 f = calib.fit_accelerometer(calib.still_windows(rows[:, ACC], rows[:, GYR],
-                                                                self.rate.get(d.segment, 100.0)))
+                                                                self.rate.get(seg, 100.0)))
         except calib.FitError as e:
             return {"ok": False, "error": str(e)}
+        d = self.reader.device(seg)
         key = d.cal_key
         cal = d.cal or calib.SensorCalibration(key)
         cal = calib.SensorCalibration.from_dict(cal.to_dict())        # a new object: the I/O thread swaps it in
@@ -138,5 +136,5 @@ class Procedure(threading.Thread):
         except OSError as e:
             log.error("cannot save the calibration of %s: %s", key, e)
             saved = False
-        d.cal = cal
+        self.reader.set_calibration(seg, cal, key)
         return {"ok": True, "serial": key, "saved": saved, **cal.quality[self.procedure]}

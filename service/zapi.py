@@ -171,11 +171,11 @@ class ZenohApi:
                             rec.open()
                         except OSError as e:
                             raise ValueError(f"cannot record: {e}") from e
-                        d.ports.recorder = rec
+                        d.ports.set_recorder(rec)
                         log.info("recording started on request")
                     out = {"ok": True, "started": started, **rec.status()}
                 elif action == "stop":
-                    d.ports.recorder = None
+                    d.ports.set_recorder(None)
                     if rec is not None:
                         rec.close()
                         log.info("recording stopped on request: %d records", rec.records)
