@@ -178,3 +178,57 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
     finally:
         kernels.ENABLED = True
     assert a.valid.all() and trackers[True].pending() == trackers[False].pending() > 0
+
+
+def _variants():
+    """Every field of the default filter's tunables changed in turn (flags flipped, numbers moved, zeros
+    switched on), so that no parameter's compiled handling goes unchecked."""
+    import dataclasses
+
+    from isptrack.fusion.zhu2004 import RobustParams
+    base = RobustParams()
+    out = []
+    for f in dataclasses.fields(base):
+        v = getattr(base, f.name)
+        if isinstance(v, bool):
+            new = not v
+        elif v == 0:
+            new = {"acc_lpf_s": 1.0}.get(f.name, 0.5)        # gyr_prev_weight 0.5: the trapezoid
+        else:
+            new = v * 1.7
+        out.append(pytest.param(dataclasses.replace(base, **{f.name: new}), id=f"{f.name}={new:g}"))
+    return out
+
+
+@pytest.mark.parametrize("params", _variants())
+def test_compiled_filter_equals_the_reference_for_every_parameter(params):
+    t, gyr, acc, mag, _ = record("walk", SensorParams(), rate=100, dur=6)
+    cls = fusion.Zhu2004Robust if params.estimate_bias else fusion.Zhu2004
+
+    def run():
+        f = cls(2, params, 100.0)
+        k = 0
+        while k < len(t) - 4:
+            n = 1 + k % 3
+            G, A, M = (np.stack([v[k:k + n]] * 2) for v in (gyr, acc, mag))
+            counts = np.array([n, max(n - 1, 0)])
+            if n == 1:
+                f.update(G[:, 0], A[:, 0], M[:, 0], np.full(2, 0.01), counts > 0)
+            else:
+                f.update_many(G, A, M, np.full((2, n), 0.01), counts)
+            k += n
+        return f
+    fa, fb = both(run)
+    np.testing.assert_allclose(fa.x, fb.x, atol=1e-9)
+    np.testing.assert_allclose(fa.P, fb.P, atol=1e-9)
+    np.testing.assert_array_equal(fa.flags, fb.flags)
+
+
+def test_the_clamped_pose_is_the_reference_on_both_paths():
+    # clamping runs the numpy code whatever ENABLED says (the compiled pose has no clamp): both agree
+    rng = np.random.default_rng(9)
+    R = _rotations(rng, 15)
+    a, b = both(lambda: BodyModel(clamp=True).pose(R))
+    for name in ("quat", "p_prox", "p_dist", "joint_angle", "joint_axis"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12, err_msg=name)
+    assert a.joint_limit.any()
