@@ -25,6 +25,7 @@ import numpy as np
 
 from isptrack import kernels
 from isptrack import rotations as rot
+from isptrack.kernels import zhu2004 as kernel_slots
 
 FLAG_ACC = 1      # accelerometer down-weighted (linear acceleration)
 FLAG_MAG = 2      # magnetometer down-weighted (magnetic disturbance)
@@ -455,7 +456,7 @@ class Zhu2004:
 
     def _kernel_params(self) -> np.ndarray:
         p = self.p
-        k = kernels
+        k = kernel_slots
         v = np.zeros(k.N_PARAMS)
         v[k.P_GYR2], v[k.P_BIAS2] = p.gyr_noise_rps_rthz**2, p.bias_rw_rps_rts**2
         v[k.P_ACCW2], v[k.P_ACCM2], v[k.P_MAGW2] = self._acc_w2, self._acc_m2, self._mag_w2

@@ -1,124 +1,15 @@
-"""Compiled per-tick kernels, with the numpy code they replace kept as their reference.
-
-At 15 segments every numpy call costs about a microsecond of interpreter overhead whatever it computes,
-and one tick of the daemon makes some 130 of them, a Kalman step another 100. The steps that make most
-of them are compiled here with numba (an optional dependency: ``pip install 'isptrack[jit]'``), one call each:
-
-- :func:`zhu_orientation`: the [g; H] filter's orientation propagated to the tick's instant
-  (``Zhu2004.matrix``: transitions, then TRIAD);
-- :func:`chain_transitions`: the gyro prediction over held samples (``Zhu2004.transition``);
-- :func:`pose`: quaternions, joint rotations, axis-angle pairs, swing/twist, limits and forward
-  kinematics of the body (``BodyModel.pose``);
-- :func:`zhu_step` and :func:`zhu_gather`: the Kalman step of every [g; H] filter variant
-  (``Zhu2004._step``) and the gathering of several samples into one step (``Zhu2004.update_many``).
-
-Each is the numpy reference's arithmetic written out per segment; the tests hold the two to 1e-12.
-``ENABLED`` says whether the compiled kernels are used: numba is installed, ``ISPTRACK_JIT`` is not
-``0``, memory may be made executable (not under systemd's ``MemoryDenyWriteExecute``: numba checks at
-import, see docs/deployment.md). :func:`status` says why not. Callers
-test it per call, so a test may switch it. Functions compile on first use (about a second each) and are
-cached on disk next to this file or in ``NUMBA_CACHE_DIR``.
-"""
+"""Compiled twins of isptrack.fusion.zhu2004: the orientation at an instant (``Zhu2004.matrix``), the gyro
+transitions (``transition``), the Kalman step of every [g; H] variant (``_step``) and the gathering of
+several samples into one step (``update_many``)."""
 
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-from isptrack.rows import GYR0, WIDTH, T
-
-REASON = ""
-numba = None
-if os.environ.get("ISPTRACK_JIT", "1").lower() in ("0", "no", "false", "off"):
-    REASON = "disabled by ISPTRACK_JIT"
-else:
-    try:
-        import numba
-    except ImportError:            # the numpy reference runs instead
-        REASON = "numba is not installed (pip install 'isptrack[jit]')"
-    except OSError as e:           # numba checks at import that it may make memory executable
-        REASON = f"no executable memory for compiled code (systemd's MemoryDenyWriteExecute?): {e.strerror or e}"
-
-ENABLED = numba is not None
-_EPS = 1e-12
-
-
-def status() -> dict:
-    """For health reports: whether the compiled kernels run, and why not."""
-    return {"compiled": ENABLED, "numba": getattr(numba, "__version__", None), "reason": REASON or None}
-
-
-def arg(a, dtype=np.float64) -> np.ndarray:
-    """An array argument for a kernel: C-contiguous, writeable, of ``dtype``. numba compiles one version
-    per layout, so a strided or read-only view would cost a compilation at its first use (seconds, in the
-    middle of the loop); this copies such views, which are small."""
-    return np.require(a, dtype, ["C", "W"])
-
-
-def _jit(f):
-    if numba is None:
-        return f
-    try:
-        return numba.njit(cache=True, nogil=True)(f)
-    except RuntimeError:           # no writable cache location: compile at every start instead
-        return numba.njit(cache=False, nogil=True)(f)
-
-
-@_jit
-def _rotvec(rx, ry, rz, out):
-    """Rodrigues' formula into out (3, 3), as rotations.rotvec_to_matrix."""
-    th = math.sqrt(rx * rx + ry * ry + rz * rz)
-    ths = max(th, 1e-30)
-    a = math.sin(th) / ths
-    h = math.sin(0.5 * th) / ths
-    b = 2.0 * h * h
-    c = math.cos(th)
-    out[0, 0] = b * rx * rx + c
-    out[0, 1] = b * rx * ry - a * rz
-    out[0, 2] = b * rx * rz + a * ry
-    out[1, 0] = b * ry * rx + a * rz
-    out[1, 1] = b * ry * ry + c
-    out[1, 2] = b * ry * rz - a * rx
-    out[2, 0] = b * rz * rx - a * ry
-    out[2, 1] = b * rz * ry + a * rx
-    out[2, 2] = b * rz * rz + c
-
-
-@_jit
-def _mul3(a, b, out):
-    for r in range(3):
-        for c in range(3):
-            out[r, c] = a[r, 0] * b[0, c] + a[r, 1] * b[1, c] + a[r, 2] * b[2, c]
-
-
-@_jit
-def _triad(g0, g1, g2, h0, h1, h2, out):
-    """rotations.triad for one pair of vectors into out (3, 3), edge cases included."""
-    gn2 = g0 * g0 + g1 * g1 + g2 * g2
-    if gn2 > _EPS:
-        n = math.sqrt(gn2)
-        u0, u1, u2 = g0 / n, g1 / n, g2 / n
-    else:                                                  # no g yet: level
-        u0, u1, u2 = 0.0, 0.0, 1.0
-    e0 = h1 * u2 - h2 * u1
-    e1 = h2 * u0 - h0 * u2
-    e2 = h0 * u1 - h1 * u0
-    n2 = e0 * e0 + e1 * e1 + e2 * e2
-    if n2 <= 1e-18 * max(h0 * h0 + h1 * h1 + h2 * h2, _EPS):   # field along gravity: any horizontal axis
-        if abs(u0) < 0.9:
-            e0, e1, e2 = 0.0, -u2, u1                      # (1, 0, 0) x up
-        else:
-            e0, e1, e2 = u2, 0.0, -u0                      # (0, 1, 0) x up
-        n2 = e0 * e0 + e1 * e1 + e2 * e2
-    n = math.sqrt(max(n2, _EPS))
-    e0, e1, e2 = e0 / n, e1 / n, e2 / n
-    out[0, 0], out[0, 1], out[0, 2] = e0, e1, e2
-    out[2, 0], out[2, 1], out[2, 2] = u0, u1, u2
-    out[1, 0] = u1 * e2 - u2 * e1
-    out[1, 1] = u2 * e0 - u0 * e2
-    out[1, 2] = u0 * e1 - u1 * e0
+from isptrack.kernels import _jit
+from isptrack.kernels.rotations import _mul3, _rotvec, _triad
 
 
 @_jit
@@ -160,81 +51,6 @@ def chain_transitions(w, dt, counts, out):
             _mul3(P, C, T)
             C[:, :] = T
 
-
-@_jit
-def _quat(R, q):
-    """rotations.quat_from_matrix for one matrix into q (4,): trace branch, Shepperd's below zero trace."""
-    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
-    tr = m00 + m11 + m22
-    k = 0
-    if tr < 0.0:
-        best = tr
-        if m00 > best:
-            k, best = 1, m00
-        if m11 > best:
-            k, best = 2, m11
-        if m22 > best:
-            k = 3
-    if k == 0:
-        s = math.sqrt(max(1.0 + tr, _EPS)) * 2
-        q[0], q[1], q[2], q[3] = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
-    elif k == 1:
-        s = math.sqrt(max(1.0 + m00 - m11 - m22, _EPS)) * 2
-        q[0], q[1], q[2], q[3] = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
-    elif k == 2:
-        s = math.sqrt(max(1.0 - m00 + m11 - m22, _EPS)) * 2
-        q[0], q[1], q[2], q[3] = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
-    else:
-        s = math.sqrt(max(1.0 - m00 - m11 + m22, _EPS)) * 2
-        q[0], q[1], q[2], q[3] = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    sg = -1.0 if q[0] < 0 else 1.0
-    for j in range(4):
-        q[j] = sg * q[j] / n
-
-
-@_jit
-def pose(R, jp, jc, order, parent, offset, distal, root, lim_swing, lim_lo, lim_hi,
-         q, q_pc, axis, theta, swing, twist, limit, prox, dist):
-    """BodyModel.pose without clamping or anchoring: from R (S, 3, 3), into q (S, 4), the joints' q_pc
-    (J, 4), axis (J, 3), theta, swing, twist (J,), limit (J,) bool, and prox, dist (S, 3). ``order`` lists
-    the segments parents first, the top one first (placed at ``root``)."""
-    for i in range(R.shape[0]):
-        _quat(R[i], q[i])
-    for j in range(jp.shape[0]):
-        a, b = q[jp[j]], q[jc[j]]
-        aw, ax, ay, az = a[0], -a[1], -a[2], -a[3]            # conj(parent) * child
-        w = aw * b[0] - ax * b[1] - ay * b[2] - az * b[3]
-        x = aw * b[1] + ax * b[0] + ay * b[3] - az * b[2]
-        y = aw * b[2] - ax * b[3] + ay * b[0] + az * b[1]
-        z = aw * b[3] + ax * b[2] - ay * b[1] + az * b[0]
-        q_pc[j, 0], q_pc[j, 1], q_pc[j, 2], q_pc[j, 3] = w, x, y, z
-        sg = -1.0 if w < 0 else 1.0
-        s = math.sqrt(x * x + y * y + z * z)
-        theta[j] = 2.0 * math.atan2(s, sg * w)
-        if s < 1e-15:
-            axis[j, 0], axis[j, 1], axis[j, 2] = 0.0, 0.0, 1.0
-        else:
-            axis[j, 0], axis[j, 1], axis[j, 2] = sg * x / s, sg * y / s, sg * z / s
-        tw = (2.0 * math.atan2(z, w) + math.pi) % (2 * math.pi) - math.pi
-        sw = 2.0 * math.acos(min(max(math.sqrt(w * w + z * z), 0.0), 1.0))
-        twist[j] = tw
-        swing[j] = sw
-        limit[j] = (sw > lim_swing[j]) or (tw < lim_lo[j]) or (tw > lim_hi[j])
-    for n in range(order.shape[0]):
-        i = order[n]
-        p = parent[i]
-        for c in range(3):
-            if p < 0:
-                prox[i, c] = root[c]
-            else:
-                prox[i, c] = prox[p, c] + R[p, c, 0] * offset[i, 0] + R[p, c, 1] * offset[i, 1] + \
-                    R[p, c, 2] * offset[i, 2]
-        for c in range(3):
-            dist[i, c] = prox[i, c] + R[i, c, 0] * distal[i, 0] + R[i, c, 1] * distal[i, 1] + R[i, c, 2] * distal[i, 2]
-
-
-# --- the Kalman filter of isptrack.fusion.zhu2004 (Zhu2004._step and the gathering of update_many)
 
 # indices into the parameter vector Zhu2004 builds (_kernel_params)
 P_GYR2, P_BIAS2, P_ACCW2, P_ACCM2, P_MAGW2, P_LEVER_TAU, P_LPF, P_K2, P_K1, P_REST, P_REST_G2, P_REST_A2, \
@@ -618,46 +434,3 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                     m = 0.5 * (Pi[r, c] + Pi[c, r])
                     Pi[r, c] = m
                     Pi[c, r] = m
-
-
-# --- the tracker's queue of samples (isptrack.tracker.Tracker)
-
-@_jit
-def queue_push(pend, p1, rows, counts):
-    """Append rows[i, :counts[i]] (S, K, WIDTH) to each segment's queue pend[i, :p1[i]], advancing p1 (S,)."""
-    for i in range(rows.shape[0]):
-        e = p1[i]
-        for k in range(counts[i]):
-            for c in range(WIDTH):
-                pend[i, e + k, c] = rows[i, k, c]
-        p1[i] = e + counts[i]
-
-
-@_jit
-def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr):
-    """From each segment's queue pend[i, start[i]:limit[i]], the rows up to the first later than t_ns,
-    into rows (S, K, WIDTH), their intervals since the previous sample into dt (S, K) (prev_ns (S,) for the
-    first; 1e-6 s without one; clipped to [1e-6, 1] s; both arrays left as they are past each count) and
-    counts (S,); the newest taken row's time and gyro into last_ns (S,) and gyr (S, 3). Returns the
-    largest count."""
-    K = 0
-    for i in range(pend.shape[0]):
-        prev = prev_ns[i]
-        n = 0
-        for idx in range(start[i], limit[i]):
-            t = pend[i, idx, T]
-            if t > t_ns:
-                break
-            for c in range(WIDTH):
-                rows[i, n, c] = pend[i, idx, c]
-            d = (t - prev) * 1e-9 if prev >= 0 else 0.0
-            dt[i, n] = min(max(d, 1e-6), 1.0)
-            prev = t
-            n += 1
-        counts[i] = n
-        if n:
-            last_ns[i] = np.int64(rows[i, n - 1, T])
-            for c in range(3):
-                gyr[i, c] = rows[i, n - 1, GYR0 + c]
-        K = max(K, n)
-    return K
