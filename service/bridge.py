@@ -144,8 +144,6 @@ class Bridge:
                     log.warning("send to the receiver failed (%d times): %s", self.errors, e)
 
 
-HELP = "frames to OSC over UDP: VMC for avatars (vmc) or plain OSC (osc)"
-
 
 def add_arguments(p) -> None:
     from service.tools import common

@@ -16,8 +16,8 @@
     isptrack view                   live view in the browser: the body in 3D, joint angles, health
     isptrack bridge vmc|osc         frames to OSC over UDP: avatars (VMC) or plain OSC
 
-Each tool is a module with ``HELP``, ``add_arguments(parser)`` and ``run(args)`` (service/tools/, and the
-bridge and the viewer); :data:`TOOLS` lists them in the order of the help. Zenoh tools take
+Each tool is a module with ``add_arguments(parser)`` and ``run(args)`` (service/tools/, and the bridge and
+the viewer); :data:`TOOLS` lists them, with their help, in the order of the help. Zenoh tools take
 ``--mode/--connect/--listen/--config`` like zenoh's own examples (service/tools/common.py).
 """
 
@@ -27,26 +27,41 @@ import argparse
 import importlib
 import sys
 
-TOOLS = {
-    "decode": "service.tools.decode", "list": "service.tools.ports", "sim": "service.tools.sim",
-    "record": "service.tools.record", "recording": "service.tools.recording", "export": "service.tools.export",
-    "plot": "service.tools.plot", "echo": "service.tools.echo", "health": "service.tools.health",
-    "calibrate": "service.tools.calibrate", "body": "service.tools.body", "watch": "service.tools.watch",
-    "view": "service.viewer", "bridge": "service.bridge",
+# tool -> (its module, its one-line help); only the module of the tool that runs is imported, so that
+# ``isptrack health`` does not pay for the bridge's body model (numba) or the viewer's web server
+TOOLS: dict[str, tuple[str, str]] = {
+    "decode": ("service.tools.decode", "decode a capture of ISP bytes (file or - for stdin)"),
+    "list": ("service.tools.ports", "list attached ISPs with their serial numbers (from INFO)"),
+    "sim": ("service.tools.sim", "simulated ISPs on pseudo-terminals"),
+    "record": ("service.tools.record", "record the frames published on zenoh to a file"),
+    "recording": ("service.tools.recording", "start, stop or inquire the daemon's own raw recording (on its disk)"),
+    "export": ("service.tools.export", "frames to BVH, CSV or OpenSim .sto"),
+    "plot": ("service.tools.plot", "frames to a picture: joint angles over time, paths of segment ends"),
+    "echo": ("service.tools.echo", "print every message under KEYEXPR as a JSON line"),
+    "health": ("service.tools.health", "query the daemon's health"),
+    "calibrate": ("service.tools.calibrate", "calibration: N-pose (mounting on the body) or per-ISP sensors"),
+    "body": ("service.tools.body", "print the body model a configuration makes: segments, joints, offsets"),
+    "watch": ("service.tools.watch", "live view of joint angles, rates and validity"),
+    "view": ("service.viewer", "live view in the browser: the body in 3D, joint angles, health"),
+    "bridge": ("service.bridge", "frames to OSC over UDP: VMC for avatars (vmc) or plain OSC (osc)"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     from service.systemd import setup_logging
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
     ap = argparse.ArgumentParser(prog="isptrack", description=__doc__.split("\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name, module in TOOLS.items():
-        m = importlib.import_module(module)
-        p = sub.add_parser(name, help=m.HELP, description=getattr(m, "DESCRIPTION", None))
-        m.add_arguments(p)
-        p.set_defaults(fn=m.run)
+    for name, (module, help_) in TOOLS.items():
+        p = sub.add_parser(name, help=help_)
+        if name == chosen:
+            m = importlib.import_module(module)
+            p.description = getattr(m, "DESCRIPTION", None)
+            m.add_arguments(p)
+            p.set_defaults(fn=m.run)
     args = ap.parse_args(argv)
     setup_logging("WARNING" if args.cmd != "sim" else "INFO")
     return args.fn(args)

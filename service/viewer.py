@@ -201,7 +201,6 @@ def _poll_health(session, hub: Hub, stop: threading.Event, every_s: float = 2.0)
         stop.wait(every_s)
 
 
-HELP = "live view in the browser: the body in 3D, joint angles, health"
 DESCRIPTION = "Serves one web page (default http://127.0.0.1:8080/, --http HOST:PORT) fed from zenoh."
 
 

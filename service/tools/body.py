@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import sys
 
-HELP = "print the body model a configuration makes: segments, joints, offsets"
-
 
 def add_arguments(p) -> None:
     p.add_argument("--config", default=None, help="configuration file (default: the embedded one)")

@@ -11,8 +11,6 @@ import zenoh
 from isptrack.messages import unpack
 from service.tools import common
 
-HELP = "calibration: N-pose (mounting on the body) or per-ISP sensors"
-
 
 def add_arguments(p) -> None:
     p.add_argument("--procedure", default="npose",

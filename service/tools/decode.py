@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import sys
 
-HELP = "decode a capture of ISP bytes (file or - for stdin)"
-
 
 def add_arguments(p) -> None:
     p.add_argument("file")

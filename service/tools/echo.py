@@ -8,8 +8,6 @@ import threading
 
 from service.tools import common
 
-HELP = "print every message under KEYEXPR as a JSON line"
-
 
 def add_arguments(p) -> None:
     p.add_argument("keyexpr", nargs="?", default="body/**")

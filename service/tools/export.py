@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 
-HELP = "frames to BVH, CSV or OpenSim .sto"
-
 
 def add_arguments(p) -> None:
     p.add_argument("input", help="a frames file (isptrackd --frames-out, isptrack record)")

@@ -7,8 +7,6 @@ import sys
 
 from service.tools import common
 
-HELP = "query the daemon's health"
-
 
 def add_arguments(p) -> None:
     common.add_common(p, timeout=3.0, json_out=True)

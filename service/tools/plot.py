@@ -6,8 +6,6 @@ import sys
 
 from service.tools import common
 
-HELP = "frames to a picture: joint angles over time, paths of segment ends"
-
 
 def add_arguments(p) -> None:
     p.add_argument("input", help="a frames file (isptrackd --frames-out, isptrack record)")

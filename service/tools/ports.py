@@ -6,8 +6,6 @@ import json
 import sys
 import time
 
-HELP = "list attached ISPs with their serial numbers (from INFO)"
-
 
 def add_arguments(p) -> None:
     p.add_argument("ports", nargs="*", help="ports to probe (default /dev/isp/*, /dev/ttyUSB*, /dev/ttyACM*)")

@@ -7,8 +7,6 @@ import threading
 
 from service.tools import common
 
-HELP = "record the frames published on zenoh to a file"
-
 
 def add_arguments(p) -> None:
     p.add_argument("out")

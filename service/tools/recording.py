@@ -7,8 +7,6 @@ import sys
 
 from service.tools import common
 
-HELP = "start, stop or inquire the daemon's own raw recording (on its disk)"
-
 
 def add_arguments(p) -> None:
     p.add_argument("action", choices=["start", "stop", "status"])

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 
-HELP = "simulated ISPs on pseudo-terminals"
-
 
 def add_arguments(p) -> None:
     p.add_argument("--dir", required=True, help="where the port links DIR/<segment> are made")

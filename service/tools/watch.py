@@ -11,8 +11,6 @@ import numpy as np
 from isptrack.messages import unpack
 from service.tools import common
 
-HELP = "live view of joint angles, rates and validity"
-
 
 def add_arguments(p) -> None:
     p.add_argument("--refresh", type=float, default=5.0, help="screen updates per second")
