@@ -65,15 +65,6 @@ def _jit(f):
         return numba.njit(cache=False, nogil=True)(f)
 
 
-def _jit(f):
-    if numba is None:
-        return f
-    try:
-        return numba.njit(cache=True, nogil=True)(f)
-    except RuntimeError:           # no writable cache location: compile at every start instead
-        return numba.njit(cache=False, nogil=True)(f)
-
-
 # the kernels, by the module they mirror (imported after _jit, which they use)
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.tracker import queue_push, queue_take  # noqa: E402
