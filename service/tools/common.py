@@ -6,11 +6,12 @@ from __future__ import annotations
 import json
 import sys
 import threading
+import time
 
 import zenoh
 
 from isptrack.messages import unpack
-from service.zsession import add_zenoh_args, config_from_args
+from service.zsession import add_zenoh_args, config_from_args, open_when_available
 
 
 def add_common(p, subject: bool = True, timeout: float | None = None, json_out: bool = False,
@@ -67,12 +68,29 @@ def decode_payload(sample) -> object:
         return data.hex()
 
 
-def with_subscribers(args, pairs: list[tuple[str, object]], body, name: str) -> int:
+def with_subscribers(args, pairs: list[tuple[str, object]], body, name: str,
+                     until: threading.Event | None = None) -> int:
     """Open a session, subscribe each (keyexpr, callback) of ``pairs``, run ``body()`` (it returns when
     the tool is done; Ctrl-C ends it too), undeclare them before the session closes (ZENOH-NOTES.md).
-    Returns 0, or 69 after printing why zenoh failed."""
+    With ``until`` the session is retried every second while nothing answers (a consumer started before
+    the daemon), until that event is set or ``--duration`` passes. Returns 0, or 69 after printing why
+    zenoh failed."""
     try:
-        with session(args) as s:
+        if until is None:
+            opened = session(args)
+        else:
+            duration = getattr(args, "duration", 0) or 0
+            deadline = time.monotonic() + duration if duration else None
+            try:
+                opened = open_when_available(args, until, name, deadline)
+            except KeyboardInterrupt:
+                return 0
+            if opened is None:
+                if until.is_set():
+                    return 0
+                print(f"isptrack {name}: nothing answered within --duration {duration:g} s", file=sys.stderr)
+                return 69
+        with opened as s:
             subs = [s.declare_subscriber(k, cb) for k, cb in pairs]
             try:
                 body()
@@ -87,10 +105,13 @@ def with_subscribers(args, pairs: list[tuple[str, object]], body, name: str) -> 
 
 
 def subscribe_until(args, keyexpr: str | list[str], callback, done: threading.Event, name: str) -> int:
-    """Subscribe ``callback`` to ``keyexpr`` (or several) until ``done`` is set, ``--duration`` passes or
-    Ctrl-C."""
+    """Subscribe ``callback`` to ``keyexpr`` (or several) until ``done`` is set, ``--duration`` (counted
+    from the start, waiting for the daemon included) passes or Ctrl-C; a daemon not up yet is waited for."""
     keys = [keyexpr] if isinstance(keyexpr, str) else keyexpr
-    return with_subscribers(args, [(k, callback) for k in keys], lambda: done.wait(args.duration or None), name)
+    t0 = time.monotonic()
+    return with_subscribers(args, [(k, callback) for k in keys],
+                            lambda: done.wait(max(0.0, t0 + args.duration - time.monotonic()) if args.duration
+                                              else None), name, until=done)
 
 
 def names(v: str | None) -> list[str] | None:

@@ -47,7 +47,8 @@ def run(args) -> int:
             shown += 1
             _draw(fr, latest["status"], rate, clear=not args.count)
     return common.with_subscribers(args, [(f"body/{args.subject}/frame", on_frame),
-                                          (f"body/{args.subject}/status", on_status)], show, "watch")
+                                          (f"body/{args.subject}/status", on_status)], show, "watch",
+                                   until=threading.Event())
 
 
 def _draw(fr, status, rate, clear=True):
