@@ -207,6 +207,7 @@ class AxisStats:
         n = len(self.joints)
         self.S = np.zeros((2, n, 3, 3))      # [parent side, child side]
         self.m = np.zeros((2, n, 3))
+        self.wj = np.zeros(n)                # each joint's own weight (instants with both segments valid)
         self.weight = 0.0
         self.seconds = 0.0
 
@@ -230,7 +231,8 @@ class AxisStats:
         self.S += uu * w[:, None, None]
         self.m *= lam
         self.m += zu * w[:, None]
-        self.wj = getattr(self, "wj", np.zeros(len(self.joints))) * lam + w
+        self.wj *= lam
+        self.wj += w
         self.weight = self.weight * lam + dt
         self.seconds += dt
 
@@ -243,15 +245,13 @@ class AxisStats:
         self.S += uu.sum(axis=1) * dt
         self.m += zu.sum(axis=1) * dt
         n = len(R_world_seg)
-        self.wj = getattr(self, "wj", np.zeros(len(self.joints))) + n * dt
+        self.wj += n * dt
         self.weight += n * dt
         self.seconds += n * dt
 
     def fits(self) -> list[AxisFit]:
         out = []
-        wj = getattr(self, "wj", None)
-        if wj is None:
-            return out
+        wj = self.wj
         for k, j in enumerate(self.joints):
             if wj[k] <= 0:
                 continue
