@@ -138,7 +138,10 @@ class Tracker:
         self._quiet = np.zeros(self.S)                     # s quasi-static without a break
         self._since = np.zeros(self.S)                     # s of samples since the last full watch
         self._loop_hz = loop_hz
-        self._recover_ticks = np.zeros(self.S, dtype=np.int64)   # ticks left flagged FLAG_RECOVERING
+        # flags raised for a number of ticks: rows FLAG_RECOVERING, FLAG_HEADING_HELD; ticks left per segment
+        self._timed_bits = np.array([FLAG_RECOVERING, FLAG_HEADING_HELD], dtype=np.uint8)[:, None]
+        self._timed = np.zeros((2, self.S), dtype=np.int64)
+        self._recover_ticks, self._held_ticks = self._timed      # views: each watch writes its own row
         self.recoveries = np.zeros(self.S, dtype=np.int64)
         # relative heading held by the knees: a pack whose field departs from the one it learned (a magnet
         # near the thigh) takes its heading from its hinge neighbour (their x axes coincide)
@@ -148,7 +151,6 @@ class Tracker:
                                dtype=int).reshape(-1, 2)
         self._field = np.full((self.S, 2), np.nan)           # learned field norm (uT) and dip (deg)
         self._mag_dist = np.zeros(self.S)                     # disturbance score, 0..1, low-passed
-        self._held_ticks = np.zeros(self.S, dtype=np.int64)
         self.heading_held = np.zeros(self.S)                  # s each segment's heading was held
         self.saturated = np.zeros(self.S, dtype=np.int64)  # saturated samples seen, per segment
 
@@ -287,12 +289,10 @@ class Tracker:
                 self.refine()
         pose = self.body.pose(R_seg)
         flags = f.flags | self._mount_flags
-        if self._recover_ticks.any():
-            flags = flags | np.where(self._recover_ticks > 0, FLAG_RECOVERING, 0).astype(np.uint8)
-            self._recover_ticks = np.maximum(self._recover_ticks - 1, 0)
-        if self._held_ticks.any():
-            flags = flags | np.where(self._held_ticks > 0, FLAG_HEADING_HELD, 0).astype(np.uint8)
-            self._held_ticks = np.maximum(self._held_ticks - 1, 0)
+        if self._timed.any():
+            on = np.where(self._timed > 0, self._timed_bits, 0).astype(np.uint8)
+            flags = flags | on[0] | on[1]
+            np.maximum(self._timed - 1, 0, out=self._timed)
         res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
         self.tick_no += 1
         return res
@@ -337,11 +337,11 @@ class Tracker:
         self._disagree = np.where(bad, self._disagree + span, np.where(quasi, 0.0, self._disagree))
         restart = (quasi & (self._quiet >= 0.1) & (self._lost | (self._disagree > self.recover_s))
                    & f.initialised)
-        self._recover_ticks = np.where(self._lost & ~restart, np.maximum(self._recover_ticks, 1), self._recover_ticks)
+        self._recover_ticks[self._lost & ~restart] = np.maximum(self._recover_ticks[self._lost & ~restart], 1)
         if restart.any() and hasattr(f, "reset"):
             f.reset(restart, acc, mag)
             self.recoveries += restart
-            self._recover_ticks = np.where(restart, int(round(self._loop_hz)) + 1, self._recover_ticks)  # 1 s
+            self._recover_ticks[restart] = int(round(self._loop_hz)) + 1                          # 1 s
         self._lost &= ~restart
         self._disagree[restart] = 0.0
 
@@ -391,7 +391,7 @@ class Tracker:
         if held.any():
             f.turn_heading(turn)
             self.heading_held += held * span
-            self._held_ticks = np.where(held, max(self.hold, 1) + 1, self._held_ticks)
+            self._held_ticks[held] = max(self.hold, 1) + 1
         return R_ws
 
     def warm_up(self) -> None:
