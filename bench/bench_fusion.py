@@ -93,8 +93,7 @@ def tick_cost():
     avail = kernels.ENABLED
     for method in fusion.METHODS:
         for compiled in ((True, False) if avail else (False,)):
-            kernels.ENABLED = compiled
-            f = fusion.make_filter(method, 15)
+            f = fusion.make_filter(method, 15, compiled=compiled)
             for _ in range(3):             # initialise, then compile (or load) the kernels
                 f.update(g, a, m, dt)
             n = 2000
@@ -102,7 +101,6 @@ def tick_cost():
             for _ in range(n):
                 f.update(g, a, m, dt)
             out[(method, "compiled" if compiled else "numpy")] = (time.perf_counter() - t0) / n * 1e6
-    kernels.ENABLED = avail
     # baseline in the same run: one numpy matmul of (15, 6, 6), the cheapest batched step there is
     A = rng.normal(size=(15, 6, 6))
     t0 = time.perf_counter()

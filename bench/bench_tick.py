@@ -19,8 +19,7 @@ from isptrack.tracker import Tracker
 
 
 def run(correct_hz, compiled, ticks=3000):
-    kernels.ENABLED = compiled
-    tr = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz)
+    tr = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz, compiled=compiled)
     tr.warm_up()
     rng = np.random.default_rng(0)
     rows = np.zeros((15, 1, WIDTH))
@@ -49,7 +48,6 @@ def main():
     for correct_hz, label in ((None, "every tick"), (100.0, "every 10th")):
         for compiled in ((False, True) if avail else (False,)):
             rows.append((label, "compiled" if compiled else "numpy", *run(correct_hz, compiled)))
-    kernels.ENABLED = avail
     base = rows[0][2]
     print(f"  {'correction':<11} {'kernels':<9} {'mean us':>8} {'p99 us':>8} {'vs first':>9}")
     for label, kind, mean, p99 in rows:

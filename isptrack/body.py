@@ -230,7 +230,8 @@ class BodyModel:
     """
 
     def __init__(self, segments: list[str] | tuple[str, ...] = SEGMENTS, geometry: Geometry | None = None,
-                 root: str = "lower_trunk", anchor: str = "fixed", clamp: bool = False):
+                 root: str = "lower_trunk", anchor: str = "fixed", clamp: bool = False,
+                 compiled: bool | None = None):
         segs = [s for s in SEGMENTS if s in set(segments)]
         unknown = set(segments) - set(SEGMENTS)
         if unknown:
@@ -245,6 +246,8 @@ class BodyModel:
         self.pin = root if root in ("foot_l", "foot_r") and root in segs else None
         self.anchor = anchor
         self.clamp = clamp
+        # the compiled pose (isptrack.kernels) or the numpy reference, chosen once (it has no clamp)
+        self.compiled = kernels.use(compiled) and not clamp
         self.parent_idx = np.array([self.index.get(PARENT[s], -1) for s in segs])
         self.joint_child = np.array([i for i, s in enumerate(segs) if s != self.top], dtype=int)
         self.joint_parent = self.parent_idx[self.joint_child]
@@ -346,7 +349,7 @@ class BodyModel:
     def pose(self, R_world_seg: np.ndarray) -> Pose:
         """Joint angles, limits and positions of every segment from their orientations (S, 3, 3).
         ``limit`` flags the joints past their limits as measured; with ``clamp`` the pose is clamped."""
-        if kernels.ENABLED and not self.clamp:
+        if self.compiled:
             return self._pose_compiled(R_world_seg)
         q = rot.quat_from_matrix(R_world_seg)
         q_pc, axis, theta = self.joint_angles(R_world_seg, q)

@@ -80,16 +80,18 @@ class Tracker:
                  still_s: float = 1.0, loop_hz: float = 100.0, reference: str = "lower_trunk",
                  batched: bool = True, correct_hz: float | None = None, functional: str = "online",
                  functional_params: FunctionalParams | None = None, gyr_range_rps=32.767,
-                 recover_deg: float = 10.0, recover_s: float = 0.5, hold_heading: bool = True):
+                 recover_deg: float = 10.0, recover_s: float = 0.5, hold_heading: bool = True,
+                 compiled: bool | None = None):
         self._args = dict(method=method, rate_hz=rate_hz, timeout_s=timeout_s, params=params, body=body,
                           still_s=still_s, loop_hz=loop_hz, reference=reference, batched=batched,
                           correct_hz=correct_hz, functional=functional, functional_params=functional_params,
                           gyr_range_rps=gyr_range_rps, recover_deg=recover_deg, recover_s=recover_s,
-                          hold_heading=hold_heading)
+                          hold_heading=hold_heading, compiled=compiled)
+        self.compiled = kernels.use(compiled)
         self.segments = list(segments)
         self.S = len(self.segments)
-        self.filter = fusion.make_filter(method, self.S, params, rate_hz)
-        self.body = body or BodyModel(self.segments)
+        self.filter = fusion.make_filter(method, self.S, params, rate_hz, self.compiled)
+        self.body = body or BodyModel(self.segments, compiled=self.compiled)
         self.calibration = calibration or MountCalibration.identity(self.segments)
         self.calibrated = calibration is not None
         self.timeout_ns = int(timeout_s * 1e9)
@@ -170,7 +172,7 @@ class Tracker:
         if K == 0:
             return
         self._room(K)
-        if kernels.ENABLED:
+        if self.compiled:
             kernels.queue_push(self._pend, self._p1, kernels.arg(rows), kernels.arg(counts, np.int64))
             return
         si, ki = np.nonzero(self._ar[:K] < counts[:, None])
@@ -208,7 +210,7 @@ class Tracker:
         rows, dt = np.zeros((self.S, Kmax, WIDTH)), np.full((self.S, Kmax), 1e-6)   # padding: 1e-6 s, as clipped
         if Kmax == 0:
             return rows, dt, self._zeros
-        if kernels.ENABLED:
+        if self.compiled:
             counts = np.empty(self.S, dtype=np.int64)
             K = kernels.queue_take(self._pend, kernels.arg(start, np.int64), self._p1, float(t_ns),
                                    kernels.arg(prev_ns, np.int64), rows, dt, counts, self.last_ns, self.gyr)

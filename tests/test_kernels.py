@@ -17,14 +17,9 @@ pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason=f"compiled kernels n
 
 
 def both(fn):
-    """fn() with the compiled kernels, then with the numpy reference."""
-    try:
-        a = fn()
-        kernels.ENABLED = False
-        b = fn()
-    finally:
-        kernels.ENABLED = True
-    return a, b
+    """fn(compiled) with the compiled kernels, then with the numpy reference: each object fn makes chooses
+    its path once, from its ``compiled`` argument."""
+    return fn(True), fn(False)
 
 
 def _rotations(rng, n):
@@ -44,16 +39,12 @@ def test_compiled_pose_equals_the_reference(segments, root, anchor):
     rng = np.random.default_rng(4)
     kw = {} if segments is None else {"segments": segments}
     for trial in range(20):
-        models = [BodyModel(root=root, anchor=anchor, **kw) for _ in range(2)]
+        models = [BodyModel(root=root, anchor=anchor, compiled=c, **kw) for c in (True, False)]
+        assert models[0].compiled and not models[1].compiled
         R = _rotations(rng, len(models[0].segments))
         if trial % 2:
             R[:, :, :] = R[0]                                   # every joint at zero
-        a = models[0].pose(R)
-        kernels.ENABLED = False
-        try:
-            b = models[1].pose(R)
-        finally:
-            kernels.ENABLED = True
+        a, b = models[0].pose(R), models[1].pose(R)
         for name in ("quat", "p_prox", "p_dist", "joint_angle", "joint_axis", "joint_swing", "joint_twist"):
             np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12, err_msg=name)
         np.testing.assert_array_equal(a.joint_limit, b.joint_limit)
@@ -61,23 +52,28 @@ def test_compiled_pose_equals_the_reference(segments, root, anchor):
 
 def test_compiled_orientation_and_transitions_equal_the_reference():
     rng = np.random.default_rng(5)
-    f = fusion.make_filter("zhu2004_robust", 8)
-    f.x[:, :6] = rng.normal(0, 10, (8, 6))
-    f.x[0, :3] = 0.0                                            # no gravity yet: level
-    f.x[1, 3:6] = f.x[1, :3] * 2.0                              # field along gravity: any heading
-    f.x[:, 6:] = rng.normal(0, 0.01, (8, 3))                    # a bias
-    f.last_gyr[:] = rng.normal(0, 2, (8, 3))
+    x = rng.normal(0, 10, (8, 9))
+    x[0, :3] = 0.0                                              # no gravity yet: level
+    x[1, 3:6] = x[1, :3] * 2.0                                  # field along gravity: any heading
+    x[:, 6:] = rng.normal(0, 0.01, (8, 3))                      # a bias
+    last = rng.normal(0, 2, (8, 3))
+    filters = {}
+    for c in (True, False):
+        filters[c] = fusion.make_filter("zhu2004_robust", 8, compiled=c)
+        filters[c].x[:] = x
+        filters[c].last_gyr[:] = last
+    assert filters[True].compiled and not filters[False].compiled
     pre = rot.rotvec_to_matrix(rng.normal(0, 0.2, (8, 3)))
     ahead = rng.uniform(0, 0.02, 8)
     gyr = rng.normal(0, 3, (8, 6, 3))
     new = rng.normal(0, 3, (8, 3))
     for args in ((ahead, pre, new), (ahead, None, None), (0.005, pre, None)):
-        a, b = both(lambda: f.matrix(*args))                    # noqa: B023
+        a, b = both(lambda c: filters[c].matrix(*args))         # noqa: B023
         np.testing.assert_allclose(a, b, atol=1e-12)
         assert np.allclose(a @ np.swapaxes(a, 1, 2), np.eye(3), atol=1e-12)
     counts = np.array([0, 1, 2, 3, 4, 5, 6, 6])
     dt = rng.uniform(0.001, 0.01, (8, 6))
-    a, b = both(lambda: f.transition(gyr, dt, counts))
+    a, b = both(lambda c: filters[c].transition(gyr, dt, counts))
     np.testing.assert_allclose(a, b, atol=1e-12)
     np.testing.assert_array_equal(a[0], np.eye(3))
 
@@ -88,8 +84,8 @@ def test_compiled_kalman_step_follows_the_reference_over_a_walk(method):
     # compiled step and gathering and the numpy reference stay within 1e-9 in state and covariance
     t, gyr, acc, mag, _ = record("walk", SensorParams(), rate=100, dur=20)
 
-    def run():
-        f = fusion.make_filter(method, 3)
+    def run(compiled):
+        f = fusion.make_filter(method, 3, compiled=compiled)
         rng = np.random.default_rng(0)
         k = 0
         flags = []
@@ -142,41 +138,36 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
     rng = np.random.default_rng(6)
     trackers = {}
     for compiled in (True, False):
-        kernels.ENABLED = compiled
-        trackers[compiled] = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz)
-    kernels.ENABLED = True
+        trackers[compiled] = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz,
+                                     compiled=compiled)
+    assert trackers[True].filter.compiled and not trackers[False].body.compiled
     next_t = np.full(15, 1_000_000.0)
-    try:
-        for k in range(700):
-            t_tick = (k + 1) * 1_000_000
-            n = rng.integers(0, 4, 15)
-            n[3] = 0 if 200 <= k < 500 else n[3]                 # segment 3 falls silent, then comes back
-            if k == 300:
-                n[5] = 400                                        # a burst: the queue must grow
-            K = int(n.max())
-            rows = np.zeros((15, K, 10))
-            for i in range(15):
-                next_t[i] = max(next_t[i], t_tick - 10e6)        # a silent ISP resumes in the present
-                ts = next_t[i] + np.arange(n[i]) * 1e6 / 1.5
-                next_t[i] = ts[-1] + 1e6 / 1.5 if n[i] else next_t[i]
-                rows[i, :n[i], 0] = ts
-                rows[i, :n[i], 1:4] = rng.normal(0, 1.0, (n[i], 3))
-                rows[i, :n[i], 4:7] = [0.0, 0.0, 9.81] + rng.normal(0, 0.3, (n[i], 3))
-                rows[i, :n[i], 7:10] = [0.0, 21.0, -45.0] + rng.normal(0, 0.5, (n[i], 3))
-            res = {}
-            for compiled in (True, False):
-                kernels.ENABLED = compiled
-                trackers[compiled].push_many(rows, n)
-                res[compiled] = trackers[compiled].tick(t_tick - 20_000_000)
-            kernels.ENABLED = True
-            a, b = res[True], res[False]
-            np.testing.assert_array_equal(a.valid, b.valid)
-            np.testing.assert_array_equal(a.consumed, b.consumed)
-            np.testing.assert_array_equal(a.last_ns, b.last_ns)
-            np.testing.assert_allclose(a.pose.quat, b.pose.quat, atol=1e-9)
-            np.testing.assert_allclose(a.pose.p_dist, b.pose.p_dist, atol=1e-9)
-    finally:
-        kernels.ENABLED = True
+    for k in range(700):
+        t_tick = (k + 1) * 1_000_000
+        n = rng.integers(0, 4, 15)
+        n[3] = 0 if 200 <= k < 500 else n[3]                 # segment 3 falls silent, then comes back
+        if k == 300:
+            n[5] = 400                                        # a burst: the queue must grow
+        K = int(n.max())
+        rows = np.zeros((15, K, 10))
+        for i in range(15):
+            next_t[i] = max(next_t[i], t_tick - 10e6)        # a silent ISP resumes in the present
+            ts = next_t[i] + np.arange(n[i]) * 1e6 / 1.5
+            next_t[i] = ts[-1] + 1e6 / 1.5 if n[i] else next_t[i]
+            rows[i, :n[i], 0] = ts
+            rows[i, :n[i], 1:4] = rng.normal(0, 1.0, (n[i], 3))
+            rows[i, :n[i], 4:7] = [0.0, 0.0, 9.81] + rng.normal(0, 0.3, (n[i], 3))
+            rows[i, :n[i], 7:10] = [0.0, 21.0, -45.0] + rng.normal(0, 0.5, (n[i], 3))
+        res = {}
+        for compiled in (True, False):
+            trackers[compiled].push_many(rows, n)
+            res[compiled] = trackers[compiled].tick(t_tick - 20_000_000)
+        a, b = res[True], res[False]
+        np.testing.assert_array_equal(a.valid, b.valid)
+        np.testing.assert_array_equal(a.consumed, b.consumed)
+        np.testing.assert_array_equal(a.last_ns, b.last_ns)
+        np.testing.assert_allclose(a.pose.quat, b.pose.quat, atol=1e-9)
+        np.testing.assert_allclose(a.pose.p_dist, b.pose.p_dist, atol=1e-9)
     assert a.valid.all() and trackers[True].pending() == trackers[False].pending() > 0
 
 
@@ -205,8 +196,8 @@ def test_compiled_filter_equals_the_reference_for_every_parameter(params):
     t, gyr, acc, mag, _ = record("walk", SensorParams(), rate=100, dur=6)
     cls = fusion.Zhu2004Robust if params.estimate_bias else fusion.Zhu2004
 
-    def run():
-        f = cls(2, params, 100.0)
+    def run(compiled):
+        f = cls(2, params, 100.0, compiled)
         k = 0
         while k < len(t) - 4:
             n = 1 + k % 3
@@ -224,11 +215,26 @@ def test_compiled_filter_equals_the_reference_for_every_parameter(params):
     np.testing.assert_array_equal(fa.flags, fb.flags)
 
 
+def test_the_filter_state_is_the_compiled_steps_arguments():
+    # the state dataclass's fields, in order, are what the compiled step takes after its inputs; the
+    # coefficients are one object both steps read by name, made from the tunables in one place
+    import dataclasses
+    import inspect
+
+    from isptrack.fusion.zhu2004 import RobustParams, Zhu2004Coefficients, Zhu2004State
+    from isptrack.kernels.zhu2004 import zhu_step
+    names = list(inspect.signature(getattr(zhu_step, "py_func", zhu_step)).parameters)
+    assert names[names.index("ridge") + 1:] == [f.name for f in dataclasses.fields(Zhu2004State)]
+    f = fusion.make_filter("zhu2004_robust", 3)
+    assert f.coef == Zhu2004Coefficients.from_params(RobustParams())
+    assert f.x is f.state.x and f.coef.lpf and f.coef.rest_bias
+
+
 def test_the_clamped_pose_is_the_reference_on_both_paths():
     # clamping runs the numpy code whatever ENABLED says (the compiled pose has no clamp): both agree
     rng = np.random.default_rng(9)
     R = _rotations(rng, 15)
-    a, b = both(lambda: BodyModel(clamp=True).pose(R))
+    a, b = both(lambda c: BodyModel(clamp=True, compiled=c).pose(R))
     for name in ("quat", "p_prox", "p_dist", "joint_angle", "joint_axis"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12, err_msg=name)
     assert a.joint_limit.any()

@@ -53,7 +53,8 @@ def make_params(method: str, **overrides) -> Zhu2004Params | None:
     return None if factory is None else factory(**overrides)
 
 
-def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_hz: float = 100.0):
+def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_hz: float = 100.0,
+                compiled: bool | None = None):
     """A filter for ``n`` segments. ``method``: one of :data:`METHODS`:
 
     - ``zhu2004``: the paper's linear Kalman filter as printed (fixed noises);
@@ -62,11 +63,13 @@ def make_filter(method: str, n: int, params: Zhu2004Params | None = None, rate_h
     - ``zhu2004_robust`` (default): ``zhu2004_bias`` with gravity measured from the accelerometer
       low-passed in the gyro-stabilised frame, a heading-only magnetometer and rest-detected bias;
     - ``gyro``, ``accmag``: the paper's two comparison methods.
+
+    ``compiled``: the compiled step or the numpy reference for this filter (default ``kernels.ENABLED``).
     """
     cls = {"zhu2004": Zhu2004, "zhu2004_fading": Zhu2004, "zhu2004_bias": Zhu2004Bias,
            "zhu2004_robust": Zhu2004Robust}.get(method)
     if cls is not None:
-        return cls(n, params or make_params(method), rate_hz)
+        return cls(n, params or make_params(method), rate_hz, compiled)
     if method == "gyro":
         return GyroIntegration(n)
     if method == "accmag":

@@ -19,13 +19,13 @@ the horizontal part of H.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
 from isptrack import kernels
 from isptrack import rotations as rot
-from isptrack.kernels import zhu2004 as kernel_slots
 
 FLAG_ACC = 1      # accelerometer down-weighted (linear acceleration)
 FLAG_MAG = 2      # magnetometer down-weighted (magnetic disturbance)
@@ -85,30 +85,137 @@ class Zhu2004Params:
         return cls(**base)
 
 
+class Zhu2004Coefficients(NamedTuple):
+    """What the step reads of :class:`Zhu2004Params`, derived once: the tunables it uses as they are, the
+    noises as variances. The compiled step takes it whole and reads it by name, as the numpy step does, so
+    a new tunable is added here and in the two steps, and nowhere else."""
+
+    gyr2: float                  # gyro noise density squared, rad^2/s
+    bias2: float                 # bias random walk squared, rad^2/s^3
+    acc_w2: float                # accelerometer noise density squared
+    acc_m2: float                # linear-acceleration allowance squared, (m/s^2)^2
+    mag_w2: float                # magnetometer noise density squared
+    lever_tau_s: float
+    lpf: bool                    # the accelerometer low-pass is on (acc_lpf_s > 0)
+    lpf_k2: float                # y'' = lpf_k2 (x - y) - lpf_k1 y'
+    lpf_k1: float
+    rest_bias: bool
+    rest_gyr2: float
+    rest_acc2: float
+    rest_s: float
+    rest_bias_var: float
+    mag_heading_only: bool
+    adaptive: bool
+    acc_reject_gain: float
+    mag_reject_gain: float
+    mag_dip_reject_gain: float
+    field_learn_s: float
+    flag_ratio: float
+    acc_flag2: float
+    fading: bool
+    fading_max: float
+    gyr_prev_weight: float
+
+    @classmethod
+    def from_params(cls, p: Zhu2004Params) -> "Zhu2004Coefficients":
+        wc = np.sqrt(2.0) / p.acc_lpf_s if p.acc_lpf_s > 0 else 0.0
+        return cls(
+            gyr2=p.gyr_noise_rps_rthz**2, bias2=p.bias_rw_rps_rts**2, acc_w2=p.acc_noise_mps2_rthz**2,
+            acc_m2=p.acc_motion_std_mps2**2, mag_w2=p.mag_noise_ut_rthz**2, lever_tau_s=float(p.lever_tau_s),
+            lpf=p.acc_lpf_s > 0, lpf_k2=float(wc * wc), lpf_k1=float(np.sqrt(2.0) * wc), rest_bias=bool(p.rest_bias),
+            rest_gyr2=p.rest_gyr_rps**2, rest_acc2=p.rest_acc_mps2**2, rest_s=float(p.rest_s),
+            rest_bias_var=p.rest_bias_std_rps**2, mag_heading_only=bool(p.mag_heading_only),
+            adaptive=bool(p.adaptive), acc_reject_gain=float(p.acc_reject_gain),
+            mag_reject_gain=float(p.mag_reject_gain), mag_dip_reject_gain=float(p.mag_dip_reject_gain),
+            field_learn_s=float(p.field_learn_s), flag_ratio=float(p.flag_ratio), acc_flag2=p.acc_flag_mps2**2,
+            fading=bool(p.fading), fading_max=float(p.fading_max), gyr_prev_weight=float(p.gyr_prev_weight))
+
+
+@dataclass
+class Zhu2004State:
+    """The evolving state of B segments; the compiled step takes these fields, in this order, and updates
+    them in place, as the numpy step does. Units: m/s^2 (gravity, accelerometer), uT (field), rad/s."""
+
+    x: np.ndarray              # (B, ns) [g; H] or [g; H; b]
+    P: np.ndarray              # (B, ns, ns) its covariance
+    acc_lpf: np.ndarray        # (B, 3) accelerometer low-passed in the gyro-stabilised frame
+    acc_lpf_rate: np.ndarray   # (B, 3) its rate of change, m/s^3 (the low-pass's second state)
+    lever: np.ndarray          # (B, 3) lever arm from the centre of rotation, m (sensor axes)
+    lever_A: np.ndarray        # (B, 3, 3) the lever fit's normal equations
+    lever_b: np.ndarray        # (B, 3)
+    rest_gyr: np.ndarray       # (B, 3) 0.5 s means for rest detection
+    rest_acc: np.ndarray       # (B, 3)
+    rest_time: np.ndarray      # (B,) how long the segment has been at rest, s
+    field_norm: np.ndarray     # (B,) learned undisturbed field norm, uT
+    field_dip: np.ndarray      # (B,) and dip, deg
+    r_acc: np.ndarray          # (B,) accelerometer std used by the last update
+    r_mag: np.ndarray          # (B,) magnetometer std used by the last update
+    lam: np.ndarray            # (B,) fading factor
+    flags: np.ndarray          # (B,) uint8 FLAG_* of the last update
+    last_gyr: np.ndarray       # (B, 3) the newest gyro sample consumed, rad/s
+    initialised: np.ndarray    # (B,) bool
+
+    @classmethod
+    def zeros(cls, n: int, ns: int, ridge: np.ndarray) -> "Zhu2004State":
+        z3 = lambda: np.zeros((n, 3))   # noqa: E731
+        z = lambda: np.zeros(n)         # noqa: E731
+        return cls(x=np.zeros((n, ns)), P=np.repeat(np.eye(ns)[None], n, axis=0), acc_lpf=z3(), acc_lpf_rate=z3(),
+                   lever=z3(), lever_A=np.repeat(ridge[None], n, axis=0), lever_b=z3(), rest_gyr=z3(),
+                   rest_acc=z3(), rest_time=z(), field_norm=z(), field_dip=z(), r_acc=z(), r_mag=z(),
+                   lam=np.ones(n), flags=np.zeros(n, dtype=np.uint8), last_gyr=z3(),
+                   initialised=np.zeros(n, dtype=bool))
+
+    def arrays(self) -> tuple:
+        """The fields in order: the compiled step's state arguments."""
+        return tuple(getattr(self, f.name) for f in fields(self))
+
+
+def _state(name: str, doc: str):
+    """The filter's view of one field of its :class:`Zhu2004State` (for diagnostics and tests); assigning
+    to it writes into the state's array, in place."""
+    def put(self, value):
+        getattr(self.state, name)[...] = value
+    return property(lambda self: getattr(self.state, name), put, doc=doc)
+
+
 class Zhu2004:
-    """Batched filter for B segments. State is exposed for diagnostics: ``x`` (B,6) or (B,9) with the
+    """Batched filter for B segments: tunables in ``p`` (:class:`Zhu2004Params`), what the step derives from
+    them in ``coef`` (:class:`Zhu2004Coefficients`), the evolving state in ``state``
+    (:class:`Zhu2004State`), whose fields are also exposed for diagnostics: ``x`` (B,6) or (B,9) with the
     bias, ``P`` (B,n,n), ``r_acc``/``r_mag`` (B,) the measurement stds used for the last update, ``lam``
     (B,) fading factor, ``field_norm``/``field_dip`` (B,) the learned undisturbed field, ``acc_lpf`` (B,3)
-    the low-passed accelerometer, m/s^2, and ``lever`` (B,3) the fitted lever arm, m."""
+    the low-passed accelerometer, m/s^2, and ``lever`` (B,3) the fitted lever arm, m.
 
-    def __init__(self, n: int, params: Zhu2004Params = Zhu2004Params(), rate_hz: float = 100.0):
+    ``compiled`` chooses the compiled step (isptrack.kernels) or the numpy reference once, for this object
+    (default: ``kernels.ENABLED`` at construction). Both update the state arrays in place."""
+
+    x = _state("x", "(B, ns) state [g; H(; b)]")
+    P = _state("P", "(B, ns, ns) covariance")
+    flags = _state("flags", "(B,) uint8 FLAG_* of the last update")
+    r_acc = _state("r_acc", "(B,) accelerometer std of the last update")
+    r_mag = _state("r_mag", "(B,) magnetometer std of the last update")
+    lam = _state("lam", "(B,) fading factor")
+    field_norm = _state("field_norm", "(B,) learned field norm, uT")
+    field_dip = _state("field_dip", "(B,) learned dip, deg")
+    acc_lpf = _state("acc_lpf", "(B, 3) low-passed accelerometer, m/s^2")
+    lever = _state("lever", "(B, 3) lever arm, m")
+    rest_time = _state("rest_time", "(B,) time at rest, s")
+    last_gyr = _state("last_gyr", "(B, 3) newest gyro sample consumed, rad/s")
+    initialised = _state("initialised", "(B,) bool")
+
+    def __init__(self, n: int, params: Zhu2004Params = Zhu2004Params(), rate_hz: float = 100.0,
+                 compiled: bool | None = None):
         self.n = n
         self.p = params
+        self.coef = Zhu2004Coefficients.from_params(params)
         self.rate = rate_hz
+        self.compiled = kernels.use(compiled)
         ns = 9 if params.estimate_bias else 6
         self.ns = ns
-        self.x = np.zeros((n, ns))
-        self.P = np.repeat(np.eye(ns)[None], n, axis=0)
-        self.initialised = np.zeros(n, dtype=bool)
+        self._ridge = np.eye(3) * params.lever_ridge_s4
+        self.state = Zhu2004State.zeros(n, ns, self._ridge)
         self._all = np.ones(n, dtype=bool)
         self._all_init = False
-        self.flags = np.zeros(n, dtype=np.uint8)
-        self.last_gyr = np.zeros((n, 3))
-        self.r_acc = np.zeros(n)
-        self.r_mag = np.zeros(n)
-        self.lam = np.ones(n)
-        self.field_norm = np.zeros(n)
-        self.field_dip = np.zeros(n)
         self._F = np.zeros((n, ns, ns))
         if ns == 9:
             self._F[:, 6:, 6:] = np.eye(3)
@@ -119,22 +226,7 @@ class Zhu2004:
         self._eye6 = np.eye(6)
         self._eye_b = np.repeat(np.eye(ns)[None], n, axis=0)
         self._eye3_b = np.repeat(np.eye(3)[None], n, axis=0)
-        self._acc_w2 = params.acc_noise_mps2_rthz**2
-        self._acc_m2 = params.acc_motion_std_mps2**2
-        self._mag_w2 = params.mag_noise_ut_rthz**2
-        self.acc_lpf = np.zeros((n, 3))     # accelerometer low-passed in the gyro-stabilised frame
-        self.acc_lpf_rate = np.zeros((n, 3))   # and its rate of change, m/s^3 (the low-pass's second state)
-        self.lever = np.zeros((n, 3))       # lever arm from the centre of rotation, m (sensor axes)
-        self._lever_A = np.repeat(np.eye(3)[None], n, axis=0) * params.lever_ridge_s4   # normal equations
-        self._lever_b = np.zeros((n, 3))
-        self._ridge = np.eye(3) * params.lever_ridge_s4
         self._eye3 = np.eye(3)
-        wc = np.sqrt(2.0) / params.acc_lpf_s if params.acc_lpf_s > 0 else 0.0
-        self._lpf_k = (wc * wc, np.sqrt(2.0) * wc)   # y'' = wc^2 (x - y) - sqrt(2) wc y'
-        self.rest_gyr = np.zeros((n, 3))    # 0.5 s means for rest detection
-        self.rest_acc = np.zeros((n, 3))
-        self.rest_time = np.zeros(n)        # how long the segment has been at rest, s
-        self._kprm = None                   # the parameters as isptrack.kernels takes them (built on first use)
 
     @property
     def bias(self) -> np.ndarray:
@@ -157,14 +249,15 @@ class Zhu2004:
         self.P[m, :6, :6] = np.diag(np.r_[np.full(3, max(a, 0.5) ** 2), np.full(3, max(mm, 1.0) ** 2)])
         if self.ns == 9:
             self.P[m, 6:, 6:] = np.eye(3) * self.p.bias0_rps**2
-        self.acc_lpf[m] = acc[m]
-        self.acc_lpf_rate[m] = 0.0
+        st = self.state
+        st.acc_lpf[m] = acc[m]
+        st.acc_lpf_rate[m] = 0.0
         self.lever[m] = 0.0
-        self._lever_A[m] = self._ridge
-        self._lever_b[m] = 0.0
-        self.rest_acc[m] = acc[m]
-        self.rest_gyr[m] = 0.0
-        self.rest_time[m] = 0.0
+        st.lever_A[m] = self._ridge
+        st.lever_b[m] = 0.0
+        st.rest_acc[m] = acc[m]
+        st.rest_gyr[m] = 0.0
+        st.rest_time[m] = 0.0
         g = np.linalg.norm(acc[m], axis=-1) + 1e-12
         h = np.linalg.norm(mag[m], axis=-1) + 1e-12
         self.field_norm[m] = h
@@ -195,11 +288,12 @@ class Zhu2004:
         self.x[:, 3:6] = (rot.rot_axis_angle(u, -a) @ self.x[:, 3:6, None])[:, :, 0]
 
     @staticmethod
-    def _keep(full, run, new, old):
-        """``new`` where the segment ran this step, ``old`` elsewhere (rows of (B, ...) arrays)."""
+    def _put(dst, new, run, full):
+        """Write ``new`` into the state array ``dst`` in place, in the rows of the segments that ran."""
         if full:
-            return new
-        return np.where(run.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+            dst[...] = new
+        else:
+            np.copyto(dst, new, where=run.reshape((-1,) + (1,) * (dst.ndim - 1)))
 
     def _lever_matrix(self, w, w_dot, n):
         """M (B, 3, 3) with M r = mean of w x (w x r) + w_dot x r: the acceleration of a sensor at r from a
@@ -230,7 +324,7 @@ class Zhu2004:
         dt = np.asarray(dt, dtype=float)
         if dt.shape != (self.n,):
             dt = np.full(self.n, dt)
-        if kernels.ENABLED:
+        if self.compiled:
             return self._update_compiled(gyr[:, None], acc[:, None], mag[:, None], dt[:, None], m, run)
         c = self.p.gyr_prev_weight                            # rate over the interval
         w = gyr - self.bias if c == 0 else (1.0 - c) * gyr + c * self.last_gyr - self.bias
@@ -258,7 +352,7 @@ class Zhu2004:
             return self.update(gyr[:, 0], acc[:, 0], mag[:, 0], dt[:, 0], counts > 0)
         have = counts > 0
         _, run = self._start(gyr[:, 0], acc[:, 0], mag[:, 0], have)
-        if kernels.ENABLED:
+        if self.compiled:
             return self._update_compiled(gyr, acc, mag, dt, counts, run)
         B = self.n
         on = np.arange(K)[None, :] < counts[:, None]                       # (B, K)
@@ -279,7 +373,7 @@ class Zhu2004:
         if self.p.lever_tau_s > 0:
             # the lever acceleration is linear in M: its mean over the samples uses the mean of M
             M = self._lever_matrix(w * on[:, :, None], (last - self.last_gyr) / T[:, None], nz)
-        self.last_gyr = last
+        self.last_gyr[:] = last
         z = zs / nz[:, None]
         gm = (gyr * on[:, :, None]).sum(1) / nz[:, None]
         self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M)
@@ -303,7 +397,7 @@ class Zhu2004:
         (B,)), so that ``matrix(dt_ahead, pre=C, gyr=newest)`` is the orientation after them. ``last_gyr``
         (B, 3): the sample before the first (for ``gyr_prev_weight``; default the filter's last)."""
         gyr = np.asarray(gyr, dtype=float)
-        if kernels.ENABLED and self.p.gyr_prev_weight == 0:
+        if self.compiled and self.p.gyr_prev_weight == 0:
             C = np.empty((self.n, 3, 3))
             a = kernels.arg
             kernels.chain_transitions(a(gyr - self.bias[:, None]), a(dt), a(counts, np.int64), C)
@@ -314,9 +408,9 @@ class Zhu2004:
     def _step(self, Phi, dt, acc, mag, run, navg, gyr, M=None):
         """Predict over ``dt`` (B,) with the transition ``Phi`` (B,3,3), then update with the (averaged over
         ``navg`` samples) measurement; ``M`` (B,3,3) maps the lever arm to its acceleration."""
-        if kernels.ENABLED:
+        if self.compiled:
             return self._step_compiled(Phi, dt, acc, mag, run, navg, gyr, M)
-        p = self.p
+        p, c, st, put = self.p, self.coef, self.state, self._put
         B, ns = self.n, self.ns
         full = bool(run.all())
         X = self.x[:, :6].reshape(B, 2, 3)
@@ -345,8 +439,8 @@ class Zhu2004:
             Pp[:, self._d3, self._d3] += (p.bias_rw_rps_rts**2 * dt)[:, None]
         # --- measurement noise: the per-sample white noise at the samples' own rate (dt / navg) shrinks
         # with the average of navg samples, and so does the linear-acceleration allowance
-        a_base = np.sqrt(self._acc_w2 / dt + self._acc_m2 / navg)
-        m_base = np.sqrt(self._mag_w2 / dt)
+        a_base = np.sqrt(c.acc_w2 / dt + c.acc_m2 / navg)
+        m_base = np.sqrt(c.mag_w2 / dt)
         acc_raw = acc
         if M is not None:
             # a sensor at r from a centre of rotation feels w x (w x r) + w_dot x r = M r on top of gravity:
@@ -356,30 +450,30 @@ class Zhu2004:
             if not full:
                 a = a * run
             Mt = np.swapaxes(M, 1, 2)
-            self._lever_A += a[:, None, None] * (Mt @ M + self._ridge - self._lever_A)
-            self._lever_b += a[:, None] * ((Mt @ (acc - x_pred[:, :3])[:, :, None])[:, :, 0] - self._lever_b)
-            self.lever = np.linalg.solve(self._lever_A, self._lever_b[:, :, None])[:, :, 0]
+            st.lever_A += a[:, None, None] * (Mt @ M + self._ridge - st.lever_A)
+            st.lever_b += a[:, None] * ((Mt @ (acc - x_pred[:, :3])[:, :, None])[:, :, 0] - st.lever_b)
+            st.lever[:] = np.linalg.solve(st.lever_A, st.lever_b[:, :, None])[:, :, 0]
             acc = acc - (M @ self.lever[:, :, None])[:, :, 0]
         if p.acc_lpf_s > 0:
             # gravity is constant in the gyro-stabilised frame, linear acceleration averages out there: a
             # second-order Butterworth low-pass, y'' = wc^2 (x - y) - sqrt(2) wc y', in state-space form so
             # that its two states (the output and its rate, both vectors that turn with the sensor) keep their
             # meaning when the step changes; semi-implicit Euler (wc dt < 0.03 at 20 Hz)
-            st = np.stack([self.acc_lpf, self.acc_lpf_rate], 1) @ np.swapaxes(Phi, 1, 2)
-            k2, k1 = self._lpf_k
+            turned = np.stack([st.acc_lpf, st.acc_lpf_rate], 1) @ np.swapaxes(Phi, 1, 2)
+            k2, k1 = c.lpf_k2, c.lpf_k1
             d = dt[:, None]
-            v = st[:, 1] + d * (k2 * (acc - st[:, 0]) - k1 * st[:, 1])
-            lp = st[:, 0] + d * v
-            self.acc_lpf_rate = self._keep(full, run, v, self.acc_lpf_rate)
-            self.acc_lpf = self._keep(full, run, lp, self.acc_lpf)
+            v = turned[:, 1] + d * (k2 * (acc - turned[:, 0]) - k1 * turned[:, 1])
+            lp = turned[:, 0] + d * v
+            put(st.acc_lpf_rate, v, run, full)
+            put(st.acc_lpf, lp, run, full)
             acc = lp
         if p.rest_bias:
             a = np.minimum(1.0, dt / 0.5)[:, None]
-            self.rest_gyr = self._keep(full, run, self.rest_gyr + a * (gyr - self.rest_gyr), self.rest_gyr)
-            self.rest_acc = self._keep(full, run, self.rest_acc + a * (acc - self.rest_acc), self.rest_acc)
-            dg, da = gyr - self.rest_gyr, acc - self.rest_acc
-            still = ((dg * dg).sum(-1) < p.rest_gyr_rps**2) & ((da * da).sum(-1) < p.rest_acc_mps2**2)
-            self.rest_time = self._keep(full, run, np.where(still, self.rest_time + dt, 0.0), self.rest_time)
+            put(st.rest_gyr, st.rest_gyr + a * (gyr - st.rest_gyr), run, full)
+            put(st.rest_acc, st.rest_acc + a * (acc - st.rest_acc), run, full)
+            dg, da = gyr - st.rest_gyr, acc - st.rest_acc
+            still = ((dg * dg).sum(-1) < c.rest_gyr2) & ((da * da).sum(-1) < c.rest_acc2)
+            put(st.rest_time, np.where(still, st.rest_time + dt, 0.0), run, full)
         z = np.concatenate([acc, mag], axis=1)
         nu = z - x_pred[:, :6]
         if p.mag_heading_only:
@@ -407,8 +501,8 @@ class Zhu2004:
             flags = (acc_bad * FLAG_ACC + mag_bad * FLAG_MAG).astype(np.uint8)
             # learn the undisturbed field slowly, only while it looks undisturbed and acc is quiet
             k = np.where(~mag_bad & (a_dev < 0.5), np.minimum(1.0, dt / p.field_learn_s), 0.0) * run
-            self.field_norm += k * (hn - self.field_norm)
-            self.field_dip += k * (dip - self.field_dip)
+            st.field_norm += k * (hn - st.field_norm)
+            st.field_dip += k * (dip - st.field_dip)
         else:
             a_std, m_std = a_base, m_base            # (B,): dt is (B,)
             flags = self._noflags
@@ -440,35 +534,18 @@ class Zhu2004:
         else:
             x_new = x_pred + (K @ nu[:, :, None])[:, :, 0]
             P_new = Pp - K @ Pp[:, :6, :]
-        if p.rest_bias and ns == 9 and (self.rest_time > p.rest_s).any():
+        if p.rest_bias and ns == 9 and (st.rest_time > p.rest_s).any():
             # at rest the mean gyro is the bias: a direct measurement of the bias states
-            rest = (self.rest_time > p.rest_s) & run
+            rest = (st.rest_time > p.rest_s) & run
             Sb = P_new[:, 6:, 6:] + self._eye3 * np.where(rest, p.rest_bias_std_rps**2, 1e12)[:, None, None]
             Kb = P_new[:, :, 6:] @ np.linalg.inv(Sb)                          # (B, 9, 3)
-            nb = np.where(rest[:, None], self.rest_gyr - x_new[:, 6:], 0.0)
+            nb = np.where(rest[:, None], st.rest_gyr - x_new[:, 6:], 0.0)
             x_new = x_new + (Kb @ nb[:, :, None])[:, :, 0]
             P_new = P_new - Kb @ P_new[:, 6:, :]
         P_new = 0.5 * (P_new + np.swapaxes(P_new, 1, 2))
-        keep = self._keep
-        self.x, self.P = keep(full, run, x_new, self.x), keep(full, run, P_new, self.P)
-        self.r_acc, self.r_mag = keep(full, run, a_std, self.r_acc), keep(full, run, m_std, self.r_mag)
-        self.lam, self.flags = keep(full, run, lam, self.lam), keep(full, run, flags, self.flags)
-
-    def _kernel_params(self) -> np.ndarray:
-        p = self.p
-        k = kernel_slots
-        v = np.zeros(k.N_PARAMS)
-        v[k.P_GYR2], v[k.P_BIAS2] = p.gyr_noise_rps_rthz**2, p.bias_rw_rps_rts**2
-        v[k.P_ACCW2], v[k.P_ACCM2], v[k.P_MAGW2] = self._acc_w2, self._acc_m2, self._mag_w2
-        v[k.P_LEVER_TAU] = p.lever_tau_s
-        v[k.P_LPF], (v[k.P_K2], v[k.P_K1]) = float(p.acc_lpf_s > 0), self._lpf_k
-        v[k.P_REST], v[k.P_REST_G2], v[k.P_REST_A2] = float(p.rest_bias), p.rest_gyr_rps**2, p.rest_acc_mps2**2
-        v[k.P_REST_S], v[k.P_REST_STD2] = p.rest_s, p.rest_bias_std_rps**2
-        v[k.P_HEADING], v[k.P_ADAPTIVE] = float(p.mag_heading_only), float(p.adaptive)
-        v[k.P_ACC_GAIN], v[k.P_MAG_GAIN], v[k.P_DIP_GAIN] = p.acc_reject_gain, p.mag_reject_gain, p.mag_dip_reject_gain
-        v[k.P_FIELD_S], v[k.P_FLAG_RATIO], v[k.P_ACC_FLAG2] = p.field_learn_s, p.flag_ratio, p.acc_flag_mps2**2
-        v[k.P_FADING], v[k.P_FADING_MAX] = float(p.fading), p.fading_max
-        return v
+        for dst, new in ((st.x, x_new), (st.P, P_new), (st.r_acc, a_std), (st.r_mag, m_std), (st.lam, lam),
+                         (st.flags, flags)):
+            put(dst, new, run, full)
 
     def _update_compiled(self, gyr, acc, mag, dt, counts, run):
         """:meth:`update_many` (and :meth:`update`, K = 1) in two compiled calls: gathering, then the step."""
@@ -477,24 +554,16 @@ class Zhu2004:
         last, nz, M = np.empty((B, 3)), np.empty(B), np.empty((B, 3, 3))
         a = kernels.arg
         kernels.zhu_gather(a(gyr), a(acc), a(mag), a(dt), a(counts, np.int64), a(self.bias), a(self.last_gyr),
-                           float(self.p.gyr_prev_weight), C, T, z, gm, last, nz, M)
-        self.last_gyr = last
+                           self.coef.gyr_prev_weight, C, T, z, gm, last, nz, M)
+        self.last_gyr[:] = last
         self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M if self.p.lever_tau_s > 0 else None)
 
     def _step_compiled(self, Phi, dt, acc, mag, run, navg, gyr, M):
         """:meth:`_step` in one compiled call (isptrack.kernels), the state updated in place."""
-        if self._kprm is None:
-            self._kprm = self._kernel_params()
-        for name in ("x", "P", "lam", "flags", "r_acc", "r_mag", "lever"):   # own the arrays written in place
-            a = getattr(self, name)
-            if not a.flags.writeable or not a.flags.c_contiguous or a is self._ones or a is self._noflags:
-                setattr(self, name, np.array(a, order="C"))
         a, n = kernels.arg, self.n
         kernels.zhu_step(a(Phi), a(np.broadcast_to(dt, (n,))), a(acc), a(mag), a(run, np.bool_),
                          a(np.broadcast_to(navg, (n,))), a(gyr), self._eye3_b if M is None else a(M), M is not None,
-                         self._kprm, self._ridge, self.x, self.P, self.acc_lpf, self.acc_lpf_rate, self.lever,
-                         self._lever_A, self._lever_b, self.rest_gyr, self.rest_acc, self.rest_time, self.field_norm,
-                         self.field_dip, self.r_acc, self.r_mag, self.lam, self.flags)
+                         self.coef, self._ridge, *self.state.arrays())
 
     def matrix(self, dt_ahead=None, pre=None, gyr=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro (or
@@ -503,7 +572,7 @@ class Zhu2004:
         if dt_ahead is None and pre is None:
             return rot.triad(self.x[:, :3], self.x[:, 3:6])
         w = (self.last_gyr if gyr is None else gyr) - self.bias
-        if kernels.ENABLED:
+        if self.compiled:
             out = np.empty((self.n, 3, 3))
             a = kernels.arg
             ahead = a(np.broadcast_to(np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float), (self.n,)))
@@ -539,8 +608,9 @@ class Zhu2004Bias(Zhu2004):
     variant. ``bias`` (B, 3) is the current estimate, rad/s.
     """
 
-    def __init__(self, n: int, params: BiasParams = BiasParams(), rate_hz: float = 100.0):
-        super().__init__(n, params, rate_hz)
+    def __init__(self, n: int, params: BiasParams = BiasParams(), rate_hz: float = 100.0,
+                 compiled: bool | None = None):
+        super().__init__(n, params, rate_hz, compiled)
 
 
 @dataclass(frozen=True)
@@ -574,5 +644,6 @@ class Zhu2004Robust(Zhu2004):
       ``rest_s``), the mean gyro measures the bias directly, which converges in seconds.
     """
 
-    def __init__(self, n: int, params: RobustParams = RobustParams(), rate_hz: float = 100.0):
-        super().__init__(n, params, rate_hz)
+    def __init__(self, n: int, params: RobustParams = RobustParams(), rate_hz: float = 100.0,
+                 compiled: bool | None = None):
+        super().__init__(n, params, rate_hz, compiled)

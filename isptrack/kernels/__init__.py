@@ -17,9 +17,10 @@ mirrors (``kernels.rotations``, ``kernels.zhu2004``, ``kernels.body``, ``kernels
 the two to 1e-12, over every tunable of the filter.
 ``ENABLED`` says whether the compiled kernels are used: numba is installed, ``ISPTRACK_JIT`` is not
 ``0``, memory may be made executable (not under systemd's ``MemoryDenyWriteExecute``: numba checks at
-import, see docs/deployment.md). :func:`status` says why not. Callers
-test it per call, so a test may switch it. Functions compile on first use (about a second each) and are
-cached on disk next to these files or in ``NUMBA_CACHE_DIR``.
+import, see docs/deployment.md). :func:`status` says why not. Each object (filter, body model,
+tracker) chooses once, when it is made: its ``compiled`` argument, by default ``ENABLED`` at that moment,
+so a test may build one of each. Functions compile on first use (about a second each) and are cached on
+disk next to these files or in ``NUMBA_CACHE_DIR``.
 """
 
 from __future__ import annotations
@@ -49,6 +50,12 @@ def status() -> dict:
     return {"compiled": ENABLED, "numba": getattr(numba, "__version__", None), "reason": REASON or None}
 
 
+def use(compiled: bool | None = None) -> bool:
+    """Whether an object being made runs the compiled kernels: ``compiled`` if given (never where numba
+    cannot run), else :data:`ENABLED` now."""
+    return ENABLED if compiled is None else bool(compiled) and numba is not None
+
+
 def arg(a, dtype=np.float64) -> np.ndarray:
     """An array argument for a kernel: C-contiguous, writeable, of ``dtype``. numba compiles one version
     per layout, so a strided or read-only view would cost a compilation at its first use (seconds, in the
@@ -68,7 +75,7 @@ def _jit(f):
 # the kernels, by the module they mirror (imported after _jit, which they use)
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.tracker import queue_push, queue_take  # noqa: E402
-from isptrack.kernels.zhu2004 import N_PARAMS, chain_transitions, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
+from isptrack.kernels.zhu2004 import chain_transitions, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
 
-__all__ = ["ENABLED", "REASON", "status", "arg", "pose", "queue_push", "queue_take", "chain_transitions",
-           "zhu_gather", "zhu_orientation", "zhu_step", "N_PARAMS"]
+__all__ = ["ENABLED", "REASON", "status", "use", "arg", "pose", "queue_push", "queue_take", "chain_transitions",
+           "zhu_gather", "zhu_orientation", "zhu_step"]

@@ -52,10 +52,6 @@ def chain_transitions(w, dt, counts, out):
             C[:, :] = T
 
 
-# indices into the parameter vector Zhu2004 builds (_kernel_params)
-P_GYR2, P_BIAS2, P_ACCW2, P_ACCM2, P_MAGW2, P_LEVER_TAU, P_LPF, P_K2, P_K1, P_REST, P_REST_G2, P_REST_A2, \
-    P_REST_S, P_REST_STD2, P_HEADING, P_ADAPTIVE, P_ACC_GAIN, P_MAG_GAIN, P_DIP_GAIN, P_FIELD_S, P_FLAG_RATIO, \
-    P_ACC_FLAG2, P_FADING, P_FADING_MAX, N_PARAMS = range(25)
 
 
 @_jit
@@ -174,12 +170,14 @@ def zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, 
 
 @_jit
 def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
-             x, Pc, acc_lpf, acc_lpf_rate, lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time,
-             field_norm, field_dip, r_acc, r_mag, lam, flags):
+             x, P, acc_lpf, acc_lpf_rate, lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time,
+             field_norm, field_dip, r_acc, r_mag, lam, flags, last_gyr, initialised):
     """Zhu2004._step for every segment where ``run``, the state arrays updated in place: predict over dt
     (B,) with the transitions Phi (B, 3, 3), then update with the measurement (acc, mag) averaged over navg
-    samples; M (B, 3, 3) maps the lever arm to its acceleration (if ``use_M``); ``prm`` the parameters
-    (P_* indices), ridge (3, 3) the lever fit's regularisation."""
+    samples; M (B, 3, 3) maps the lever arm to its acceleration (if ``use_M``); ``prm`` the filter's
+    coefficients (``Zhu2004Coefficients``, read by name), ridge (3, 3) the lever fit's regularisation. The
+    arguments from ``x`` on are the fields of ``Zhu2004State`` in their order (``last_gyr`` and
+    ``initialised`` are not touched here)."""
     B, ns = x.shape
     F = np.zeros((ns, ns))
     FP = np.empty((ns, ns))
@@ -200,7 +198,7 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
     ph = np.empty((3, 3))
     MtM = np.empty((3, 3))
     rhs = np.empty(3)
-    s2, bias2 = prm[P_GYR2], prm[P_BIAS2]
+    s2, bias2 = prm.gyr2, prm.bias2
     for i in range(B):
         if not run[i]:
             continue
@@ -228,7 +226,7 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                 for r in range(3):
                     for c in range(3):
                         F[3 * h + r, 6 + c] = -d * (ph[r, 0] * sk[0, c] + ph[r, 1] * sk[1, c] + ph[r, 2] * sk[2, c])
-        Pi = Pc[i]
+        Pi = P[i]
         _sandwich(F, Pi, ns, FP, FPF)
         # Q = s^2 dt V V^T, V = [[g]x; [H]x]: blocks (a.b) I - b a^T of the predicted vectors
         Pp[:, :] = 0.0
@@ -242,13 +240,13 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
         if ns == 9:
             for r in range(6, 9):
                 Pp[r, r] += bias2 * d
-        a_base = math.sqrt(prm[P_ACCW2] / d + prm[P_ACCM2] / navg[i])
-        m_base = math.sqrt(prm[P_MAGW2] / d)
+        a_base = math.sqrt(prm.acc_w2 / d + prm.acc_m2 / navg[i])
+        m_base = math.sqrt(prm.mag_w2 / d)
         for r in range(3):
             a[r] = acc[i, r]
         if use_M:
             # the lever arm: ridge regression with forgetting, then its acceleration removed
-            al = min(1.0, d / prm[P_LEVER_TAU])
+            al = min(1.0, d / prm.lever_tau_s)
             Mi = M[i]
             for r in range(3):
                 for c in range(3):
@@ -267,9 +265,9 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                 lever[i, r] = rhs[r]
             for r in range(3):
                 a[r] -= Mi[r, 0] * rhs[0] + Mi[r, 1] * rhs[1] + Mi[r, 2] * rhs[2]
-        if prm[P_LPF] > 0:
+        if prm.lpf:
             # second-order low-pass in the gyro-stabilised frame, semi-implicit Euler
-            k2, k1 = prm[P_K2], prm[P_K1]
+            k2, k1 = prm.lpf_k2, prm.lpf_k1
             for r in range(3):
                 s0 = ph[r, 0] * acc_lpf[i, 0] + ph[r, 1] * acc_lpf[i, 1] + ph[r, 2] * acc_lpf[i, 2]
                 s1 = ph[r, 0] * acc_lpf_rate[i, 0] + ph[r, 1] * acc_lpf_rate[i, 1] + ph[r, 2] * acc_lpf_rate[i, 2]
@@ -280,7 +278,7 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                 acc_lpf_rate[i, r] = v
                 acc_lpf[i, r] = col[r] + d * v
                 a[r] = acc_lpf[i, r]
-        if prm[P_REST] > 0:
+        if prm.rest_bias:
             ar = min(1.0, d / 0.5)
             dg2 = 0.0
             da2 = 0.0
@@ -289,12 +287,12 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                 rest_acc[i, r] += ar * (a[r] - rest_acc[i, r])
                 dg2 += (gyr[i, r] - rest_gyr[i, r]) ** 2
                 da2 += (a[r] - rest_acc[i, r]) ** 2
-            still = dg2 < prm[P_REST_G2] and da2 < prm[P_REST_A2]
+            still = dg2 < prm.rest_gyr2 and da2 < prm.rest_acc2
             rest_time[i] = rest_time[i] + d if still else 0.0
         for r in range(3):
             nu[r] = a[r] - xp[r]
             nu[3 + r] = mag[i, r] - xp[3 + r]
-        heading = prm[P_HEADING] > 0
+        heading = prm.mag_heading_only
         if heading:
             gn = max(math.sqrt(xp[0] * xp[0] + xp[1] * xp[1] + xp[2] * xp[2]), 1e-9)
             for r in range(3):
@@ -303,24 +301,25 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
             for r in range(3):
                 nu[3 + r] -= p_ * u[r]
         fl = 0
-        if prm[P_ADAPTIVE] > 0:
+        if prm.adaptive:
             a_dev = math.sqrt((a[0] - xp[0]) ** 2 + (a[1] - xp[1]) ** 2 + (a[2] - xp[2]) ** 2)
             ref = math.sqrt(0.01 / d)
-            a_std = math.sqrt(a_base ** 2 + (prm[P_ACC_GAIN] * a_dev * ref) ** 2)
+            a_std = math.sqrt(a_base ** 2 + (prm.acc_reject_gain * a_dev * ref) ** 2)
             hn = math.sqrt(mag[i, 0] ** 2 + mag[i, 1] ** 2 + mag[i, 2] ** 2)
             gn2 = math.sqrt(xp[0] ** 2 + xp[1] ** 2 + xp[2] ** 2)
             sd = -(xp[0] * mag[i, 0] + xp[1] * mag[i, 1] + xp[2] * mag[i, 2]) / (gn2 * hn + 1e-12)
             dip = math.degrees(math.asin(min(1.0, max(-1.0, sd))))
             n_dev = abs(hn - field_norm[i])
             d_dev = abs(dip - field_dip[i])
-            m_std = math.sqrt(m_base ** 2 + ((prm[P_MAG_GAIN] * n_dev) ** 2 + (prm[P_DIP_GAIN] * d_dev) ** 2)
+            m_std = math.sqrt(m_base ** 2 + ((prm.mag_reject_gain * n_dev) ** 2
+                                             + (prm.mag_dip_reject_gain * d_dev) ** 2)
                               * ref ** 2)
-            mag_bad = m_std > prm[P_FLAG_RATIO] * m_base
+            mag_bad = m_std > prm.flag_ratio * m_base
             raw2 = (acc[i, 0] - xp[0]) ** 2 + (acc[i, 1] - xp[1]) ** 2 + (acc[i, 2] - xp[2]) ** 2
-            acc_bad = a_std > prm[P_FLAG_RATIO] * a_base and raw2 > prm[P_ACC_FLAG2]
+            acc_bad = a_std > prm.flag_ratio * a_base and raw2 > prm.acc_flag2
             fl = (1 if acc_bad else 0) + (2 if mag_bad else 0)
             if not mag_bad and a_dev < 0.5:
-                kf = min(1.0, d / prm[P_FIELD_S])
+                kf = min(1.0, d / prm.field_learn_s)
                 field_norm[i] += kf * (hn - field_norm[i])
                 field_dip[i] += kf * (dip - field_dip[i])
         else:
@@ -329,13 +328,13 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
             r2[r] = a_std * a_std
             r2[3 + r] = m_std * m_std
         lm = 1.0
-        if prm[P_FADING] > 0:
+        if prm.fading:
             num = 0.0
             den = 0.0
             for r in range(6):
                 num += nu[r] * nu[r] - r2[r]
                 den += FPF[r, r] + Pp[r, r]
-            lm = min(max(num / max(den, 1e-12), 1.0), prm[P_FADING_MAX])
+            lm = min(max(num / max(den, 1e-12), 1.0), prm.fading_max)
             if lm > 1.0 + 1e-9:
                 fl |= 4
         for r in range(ns):
@@ -391,12 +390,12 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
             for c in range(ns):
                 Pi[r, c] = Pn[r, c]
         r_acc[i], r_mag[i], lam[i], flags[i] = a_std, m_std, lm, fl
-    if prm[P_REST] > 0 and ns == 9:
+    if prm.rest_bias and ns == 9:
         # at rest the mean gyro is the bias: a direct measurement of the bias states (every segment once one
         # rests, the others with a variance of 1e12, as the reference does)
         anyrest = False
         for i in range(B):
-            if rest_time[i] > prm[P_REST_S]:
+            if rest_time[i] > prm.rest_s:
                 anyrest = True
         if anyrest:
             Kb = np.empty((ns, 3))
@@ -405,9 +404,9 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
             for i in range(B):
                 if not run[i]:
                     continue
-                Pi = Pc[i]
-                rest = rest_time[i] > prm[P_REST_S]
-                var = prm[P_REST_STD2] if rest else 1e12
+                Pi = P[i]
+                rest = rest_time[i] > prm.rest_s
+                var = prm.rest_bias_var if rest else 1e12
                 for r in range(3):
                     for c in range(3):
                         Sb[r, c] = Pi[6 + r, 6 + c] + (var if r == c else 0.0)
@@ -428,7 +427,7 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                 Pi[:, :] = Tn
     for i in range(B):
         if run[i]:
-            Pi = Pc[i]
+            Pi = P[i]
             for r in range(ns):
                 for c in range(r + 1, ns):
                     m = 0.5 * (Pi[r, c] + Pi[c, r])
