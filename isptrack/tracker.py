@@ -167,8 +167,8 @@ class Tracker:
 
     def push_many(self, rows: np.ndarray, counts: np.ndarray) -> None:
         """Queue samples of every segment at once: rows (S, K, WIDTH) as :meth:`push`'s, of which the first
-        counts[i] (S,) of segment i are samples (the rest is padding)."""
-        K = rows.shape[1]
+        counts[i] (S,) of segment i are samples (the rest is padding, however long: only counts are read)."""
+        K = int(counts.max()) if len(counts) else 0
         if K == 0:
             return
         self._room(K)

@@ -304,7 +304,7 @@ class Daemon:
                 if wait > 0 and self.stop_event.wait(wait):
                     break
             start = time.monotonic_ns()
-            self.tracker.push_many(*store.drain())
+            store.drain_into(self.tracker.push_many)
             t_inst = deadline - delay
             res = self.tracker.tick(t_inst)
             try:

@@ -42,7 +42,8 @@ class SampleStore:
     acc3, mag3] (float64).
 
     The I/O thread pushes one segment's rows at a time; the loop drains every segment at once (one lock,
-    one copy) as a padded (S, K, 10) array and counts (S,). When a segment's FIFO is full its oldest rows
+    one copy) into the tracker's queue (:meth:`drain_into`), or as a padded (S, K, 10) array and counts
+    (S,) (:meth:`drain`). When a segment's FIFO is full its oldest rows
     are dropped and counted in ``dropped`` (S,).
     """
 
@@ -87,6 +88,15 @@ class SampleStore:
             out = self._a[:, :int(counts.max()) if len(counts) else 0].copy()
             self._n[:] = 0
         return out, counts
+
+    def drain_into(self, push_many) -> None:
+        """Hand everything buffered to ``push_many(rows, counts)`` (``Tracker.push_many``) under the lock,
+        straight from the FIFOs' array: the tracker's queue copies the valid rows once, and the FIFOs are
+        left empty. The tracker's queue stays a separate FIFO: it holds samples until their tick (the
+        loop's delay) and is the pure core's, with no lock; this is the thread boundary."""
+        with self._lock:
+            push_many(self._a, self._n)
+            self._n[:] = 0
 
     def __len__(self) -> int:
         """Rows buffered over all segments."""

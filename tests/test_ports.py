@@ -129,3 +129,18 @@ def test_the_sample_store_drains_every_segment_at_once_and_drops_the_oldest_when
     st.push(0, rows(0, 20))             # more than the capacity in one push
     out, n = st.drain()
     assert list(out[0, :, 0]) == list(range(12, 20)) and st.dropped[0] == 12
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_sample_store_hands_its_rows_straight_to_the_trackers_queue(compiled):
+    from isptrack.tracker import Tracker
+    st = SampleStore(["head", "upper_trunk"], capacity=64)
+    rows = lambda a, b: np.column_stack([np.arange(a, b, dtype=float), np.zeros((b - a, 9))])  # noqa: E731
+    st.push(0, rows(10, 15))
+    st.push(1, rows(20, 22))
+    tr = Tracker(["upper_trunk", "head"], compiled=compiled)
+    st.drain_into(tr.push_many)
+    assert len(st) == 0 and tr.pending() == 7
+    assert list(tr._pend[0, :5, 0]) == [10, 11, 12, 13, 14] and list(tr._pend[1, :2, 0]) == [20, 21]
+    st.drain_into(tr.push_many)        # nothing buffered: nothing queued
+    assert tr.pending() == 7
