@@ -1,12 +1,14 @@
 """The daemon under load: 15 simulated ISPs at 1 kHz on pseudo-terminals (a separate `isptrack sim`
-process), isptrackd at loop rates of 100, 240 and 1000 Hz, one client-mode subscriber in this process.
+process), isptrackd at loop rates of 100 and 240 Hz, consumers subscribed to `body/**` in their own processes
+(bench/subscriber.py), as users run them.
 
 Prints per case: the daemon's CPU (its loop and zenoh, and its I/O process or thread, % of one core, from
-/proc over 8 s), their RSS together, loop jitter p50/p99 and overruns from its health report, and
-end-to-end latency from the instant a frame describes (the newest samples in it) to its receipt here,
-p50/p99. Targets: 15 ISPs at 1 kHz with
-the loop at 240 Hz under half a core; latency p99 under 10 ms at 240 Hz; RSS under 150 MB. A baseline in
-the same run: the CPU of the simulator process that writes the bytes.
+/proc over 8 s), their RSS together, loop jitter p50/p99, overruns and skipped ticks from its health
+report, the share of frames the worst consumer received (counted by tick number), and end-to-end latency
+from the instant a frame describes to its receipt, p50/p99. Targets (#20): at 240 Hz, 0 skipped ticks,
+jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, latency p99 < 10 ms, CPU
+< 35 % (compiled), RSS < 150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR
+first: the same-run baseline.
 """
 
 from __future__ import annotations
@@ -18,11 +20,9 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import zenoh
 
@@ -51,13 +51,20 @@ def free_port():
         return s.getsockname()[1]
 
 
-def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float | None = None,
-         reader: str = "auto", seconds: float = 8.0):
+def daemon_cmd(base: Path | None):
+    """isptrackd of this tree, or of the release checked out at ``base`` (the same-run baseline)."""
+    if base is None:
+        return [str(BIN / "isptrackd")], None
+    return [sys.executable, "-c", "from service.daemon import main; main()"], str(base)
+
+
+def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto", subs: int = 1,
+         key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
-    lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}", f"delay_ms = {delay_ms}"]
-    if io_ms is not None:
-        lines.append(f"io_period_ms = {io_ms}")
+    lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}"]
+    if delay_ms != "auto" or base is None:   # older releases have no "auto": their default instead
+        lines.append(f'delay_ms = "{delay_ms}"' if isinstance(delay_ms, str) else f"delay_ms = {delay_ms}")
     if reader != "auto":                  # the default: left out, so that older releases read the file too
         lines.append(f'io_reader = "{reader}"')
     lines += ["[zenoh]",
@@ -67,55 +74,88 @@ def case(tmp: Path, loop_hz: float, delay_ms: float, per_key: bool, io_ms: float
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp}/ports/{s}"', "baud = 921600"]
     cfg.write_text("\n".join(lines) + "\n")
     env = dict(os.environ, STATE_DIRECTORY=str(tmp))
-    d = subprocess.Popen([str(BIN / "isptrackd"), "--config", str(cfg), "--log-level", "WARNING"], env=env,
+    cmd, cwd = daemon_cmd(base)
+    if cwd:
+        env["PYTHONPATH"] = cwd
+    d = subprocess.Popen(cmd + ["--config", str(cfg), "--log-level", "WARNING"], env=env, cwd=cwd,
                          stderr=subprocess.DEVNULL)
-    lat = []
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("client"))
     conf.insert_json5("connect/endpoints", json.dumps([ep]))
     sess = None
-    for _ in range(100):
+    for _ in range(600):           # a first start compiles the kernels: up to some 15 s
         try:
             sess = zenoh.open(conf)
             break
         except zenoh.ZError:
             time.sleep(0.1)
-    lock = threading.Lock()
-
-    def on(sample):
-        now = time.monotonic_ns()
-        t = msgpack.unpackb(sample.payload.to_bytes())["t_ns"]
-        with lock:
-            lat.append((now - t) / 1e6)
+    if sess is None:
+        d.kill()
+        raise SystemExit(f"the daemon never listened on {ep}")
+    procs = []
     try:
-        sub = sess.declare_subscriber("body/b/frame", on)
-        time.sleep(3.0)           # settle: ports open, INFO seen, clocks fitted
-        with lock:
-            lat.clear()
+        for _ in range(300):       # up: it answers health
+            try:
+                if list(sess.get("body/b/health", timeout=1)):
+                    break
+            except zenoh.ZError:
+                pass
+            time.sleep(0.1)
+        # the consumers, each its own process subscribed to `key`, counting for `seconds` after settling
+        settle = 3.0              # ports open, INFO seen, clocks fitted
+        procs = [subprocess.Popen([sys.executable, str(Path(__file__).parent / "subscriber.py"), "--connect", ep,
+                                   "--key", key, "--seconds", str(seconds), "--settle", str(settle),
+                                   "--slow-ms", str(slow_ms if k == 0 else 0.0)],
+                                  stdout=subprocess.PIPE, text=True) for k in range(subs)]
+        time.sleep(settle)
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         pids = [d.pid] + ([h["io"]["process"]] if h.get("io", {}).get("process") else [])   # and the I/O process
         c0, t0 = sum(cpu_s(p) for p in pids), time.monotonic()
+        s0 = h["loop"]["skipped"]
         time.sleep(seconds)
         c1, t1 = sum(cpu_s(p) for p in pids), time.monotonic()
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         rss = sum(rss_mb(p) for p in pids)
-        sub.undeclare()
+        res = [json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1]) for p in procs]
     finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
         if sess is not None:
             sess.close()
         d.send_signal(signal.SIGTERM)
         d.wait(10)
-    with lock:
-        x = np.array(lat)
     lp = h["loop"]
+    got = [r["frames"] / max(r["span"], 1) for r in res]
+    fast = res[1:] if slow_ms else res
     return dict(cpu=100 * (c1 - c0) / (t1 - t0), rss=rss, jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
-                over=lp["overruns"], ticks=lp["ticks"], hz=lp["measured_hz"],
-                lat50=np.percentile(x, 50) if len(x) else np.nan, lat99=np.percentile(x, 99) if len(x) else np.nan,
-                rate=min(i["rate_hz"] for i in h["isp"]))
+                over=lp["overruns"], ticks=lp["ticks"], skipped=lp["skipped"] - s0, hz=lp["measured_hz"],
+                got_min=min(got[1:] if slow_ms else got), got_slow=got[0] if slow_ms else None,
+                lat50=float(np.median([r["lat50"] for r in fast])), lat99=max(r["lat99"] for r in fast),
+                delay=h["loop"].get("delay_ms"), rate=min(i["rate_hz"] for i in h["isp"]))
+
+
+CASES = [  # loop Hz, delay ms, per-key messages, reader, subscribers, key, slow ms, label
+    (100, "auto", True, "auto", 1, "body/**", 0, "default rate"),
+    (240, "auto", True, "auto", 1, "body/b/frame", 0, "frame key only"),
+    (240, "auto", True, "auto", 1, "body/**", 0, "body/**"),
+    (240, 10, True, "auto", 1, "body/**", 0, "body/** 10 ms"),
+    (240, "auto", True, "process", 1, "body/**", 0, "process reader"),
+    (240, "auto", False, "auto", 1, "body/**", 0, "frames only"),
+    (240, "auto", True, "auto", 10, "body/**", 0, "10 consumers"),
+    (240, "auto", True, "auto", 2, "body/**", 20, "one slow (20 ms)"),
+]
 
 
 def main():
+    import argparse
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    ap.add_argument("--base", type=Path, help="a checkout of the previous release: the same cases on it first")
+    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--only", help="run only the cases whose label contains this")
+    a = ap.parse_args()
     print(__doc__.strip().splitlines()[0])
+    cases = [c for c in CASES if a.only is None or a.only in c[-1]]
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         sim = subprocess.Popen([str(BIN / "isptrack"), "sim", "--dir", str(tmp / "ports"), "--rate", "1000",
@@ -123,31 +163,24 @@ def main():
         while not all((tmp / "ports" / s).exists() for s in SEGMENTS):
             time.sleep(0.05)
         try:
-            print(f"{'loop':>6} {'delay':>6} {'io':>5} {'reader':>7} {'per-key':>7} | {'cpu %':>6} {'rss MB':>7} | "
-                  f"{'jit p50':>8} {'jit p99':>8} {'overrun':>10} | {'lat p50':>8} {'lat p99':>8} | min ISP rate")
-            # reader "auto" is the default (a thread up to 250 Hz, a process above); the other rows are
-            # baselines in the same run for it
-            for loop_hz, delay, per_key, io, proc in ((100, 10, True, None, "auto"), (240, 10, True, None, "auto"),
-                                                      (240, 10, True, None, "process"), (240, 2, False, None, "auto"),
-                                                      (240, 2, True, None, "auto"), (1000, 10, True, None, "auto"),
-                                                      (1000, 10, True, None, "thread"),
-                                                      (1000, 2, False, None, "auto")):
-                s0 = cpu_s(sim.pid)
-                t0 = time.monotonic()
-                r = case(tmp, loop_hz, delay, per_key, io, proc)
-                sim_cpu = 100 * (cpu_s(sim.pid) - s0) / (time.monotonic() - t0)
-                io_kw = {} if io is None else {"io_period_ms": io}
-                io_s = config.LoopConfig(delay_ms=delay, **io_kw).io_period_s
-                where = config.LoopConfig(rate_hz=loop_hz, io_reader=proc).io_in_process
-                print(f"{loop_hz:6.0f} {delay:5.0f}ms {io_s * 1e3:3.1f}ms {'process' if where else 'thread':>7} "
-                      f"{str(per_key):>7} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
-                      f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:5d}/{r['ticks']:<5d}| "
-                      f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['rate']:.0f} Hz   (simulator {sim_cpu:.0f} %)",
-                      flush=True)
+            print(f"{'tree':>5} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
+                  f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'overrun':>10} {'skip':>4} | {'frames':>7} "
+                  f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
+            for tree in (("base", a.base), ("this", None)) if a.base else (("this", None),):
+                for loop_hz, delay, per_key, reader, subs, key, slow, label in cases:
+                    r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow)
+                    where = config.LoopConfig(rate_hz=loop_hz, io_reader=reader).io_in_process
+                    slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
+                    print(f"{tree[0]:>5} {label:<17} {loop_hz:5.0f} {str(r['delay'] or delay):>6} "
+                          f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
+                          f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:5d}/{r['ticks']:<5d}"
+                          f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {slow_s} | "
+                          f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms", flush=True)
         finally:
             sim.send_signal(signal.SIGTERM)
             sim.wait(10)
-    print("latency includes loop.delay_ms: a frame describes the instant delay_ms before its tick")
+    print("frames: the share of ticks the worst consumer received (by tick number); lat: from the instant a")
+    print("frame describes to its receipt, so it includes the loop's delay")
 
 
 if __name__ == "__main__":

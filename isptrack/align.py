@@ -24,6 +24,7 @@ class ClockParams:
     min_points: int = 3         # below this, drift is taken as 0
     max_drift_ppm: float = 150.0  # fitted drift is clipped to this (PROTOCOL.md: crystals within 100 ppm)
     converged_s: float = 30.0   # the fit spans this much device time: its drift is trustworthy
+    arrival_reads: int = 2048   # reads whose arrival delay is kept for its quantiles (about 10-30 s)
 
 
 class ClockAligner:
@@ -33,12 +34,23 @@ class ClockAligner:
     ``epochs`` (restarts seen), ``points`` (envelope points in the fit), ``span_s`` (device time they
     cover) and ``converged`` (span of at least ``converged_s``: before that the drift may be far off when
     delivery is periodic, see docs/daemon.md).
+
+    Arrival delay: for each read, how long after its oldest sample's host instant it was received (ms),
+    over the last ``arrival_reads`` reads (:meth:`arrival_ms`): what a loop describing the past must wait
+    for (``loop.delay_ms = "auto"``). It is kept across epochs: delivery does not change with the device.
     """
 
     def __init__(self, params: ClockParams = ClockParams()):
         self.p = params
         self.epochs = 0
+        self._arrival = np.full(params.arrival_reads, np.nan)
+        self._arrival_i = 0
         self._reset()
+
+    def arrival_ms(self, q: float) -> float | None:
+        """The ``q`` quantile (0-100) of the reads' arrival delays, ms; None before any read."""
+        a = self._arrival if self._arrival_i >= len(self._arrival) else self._arrival[:self._arrival_i]
+        return float(np.percentile(a, q)) if len(a) else None
 
     def _reset(self):
         self._last_raw: int | None = None
@@ -123,6 +135,7 @@ class ClockAligner:
             self._fit()
         a, d, tref, last = self._a, self._d, self._t_ref, self._last_host
         host = np.empty(n)
+        late = 0.0
         for i in range(n):
             h = tdev[i] + a + d * (tdev[i] - tref)
             if h > rl[i]:       # a sample cannot be taken after it was received
@@ -130,7 +143,11 @@ class ClockAligner:
             if h < last:
                 h = last
             host[i] = last = h
+            if rl[i] - h > late:
+                late = rl[i] - h
         self._last_host = last
+        self._arrival[self._arrival_i % len(self._arrival)] = late / 1e6
+        self._arrival_i += 1
         self.offset_ns = last - tdev[-1]
         return host
 
@@ -189,3 +206,57 @@ def lower_envelope_line(t: np.ndarray, y: np.ndarray) -> tuple[float, float, flo
             break
     d = (y[b] - y[a]) / (tt[b] - tt[a]) if tt[b] != tt[a] else 0.0
     return float(y[a] - d * tt[a]), float(d), t_ref
+
+
+@dataclass
+class AutoDelayParams:
+    """Tunables of :class:`AutoDelay` (``loop.delay_ms = "auto"``)."""
+
+    quantile: float = 99.9       # of each ISP's arrival delays the delay covers, %
+    margin_ms: float = 0.5       # on top: the reader's own hand-over and the tick's wake-up
+    min_ms: float = 1.0
+    max_ms: float = 6.0          # beyond it the gyro predicts (loop.delay_max_ms; bench/bench_latency.py)
+    start_ms: float = 6.0        # until every ISP has been measured
+    up_per_tick: float = 0.5     # the delay grows by at most this share of a period per tick, and ...
+    down_per_tick: float = 0.02  # ... shrinks by at most this: the instants ticks describe still advance
+
+
+class AutoDelay:
+    """The loop's delay from what the clock aligners measure: the smallest that covers every ISP's arrival
+    delays at ``quantile`` (plus the reader's hand-over ``extra_ms``), but at most ``max_ms``, followed as
+    it changes. Samples later than the delay are not waited for: the tracker propagates each segment from
+    its newest sample to the instant with its gyro, and consumes the late ones at the next tick. The delay
+    moves towards its target by a bounded step per tick, so that the instants successive ticks describe
+    (deadline - delay) always advance: a delay that has to grow grows within a few ticks, one that may
+    shrink shrinks over a second or so. Times in ns unless named otherwise; pure (the loop calls it)."""
+
+    def __init__(self, period_ns: int, params: AutoDelayParams = AutoDelayParams()):
+        self.p = params
+        self.period_ns = period_ns
+        self.delay_ns = int(params.start_ms * 1e6)
+        self.target_ns = self.delay_ns
+        self.measured = False
+
+    def set_target(self, arrivals_ms, extra_ms: float = 0.0) -> int:
+        """``arrivals_ms``: each ISP's arrival delay at ``quantile`` (None where not measured yet; those
+        wait for the start value unless every ISP is measured). Returns the target, ns."""
+        known = [a for a in arrivals_ms if a is not None and np.isfinite(a)]
+        p = self.p
+        if not known or len(known) < len(arrivals_ms):
+            ms = max([p.start_ms] + known)
+        else:
+            ms = max(known)
+            self.measured = True
+        ms = min(max(ms + p.margin_ms + extra_ms, p.min_ms), p.max_ms)
+        self.target_ns = int(ms * 1e6)
+        return self.target_ns
+
+    def step(self) -> int:
+        """One tick: the delay moved towards the target; returns it, ns."""
+        d, t = self.delay_ns, self.target_ns
+        if t > d:
+            d = min(t, d + int(self.p.up_per_tick * self.period_ns))
+        elif t < d:
+            d = max(t, d - int(self.p.down_per_tick * self.period_ns))
+        self.delay_ns = d
+        return d

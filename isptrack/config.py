@@ -39,13 +39,17 @@ class _Model(BaseModel):
 
 class LoopConfig(_Model):
     rate_hz: float = Field(100.0, ge=20.0, le=2000.0, description="fusion loop rate, Hz (>= 20)")
-    delay_ms: float = Field(10.0, ge=0.0, le=1000.0,
-                            description="each tick describes the instant this long before it, ms")
+    delay_ms: float | Literal["auto"] = Field(
+        "auto", description="each tick describes the instant this long before it, ms; auto: the smallest "
+                            "delay that covers every ISP's arrival delays at p99.9, followed as they change")
+    delay_max_ms: float = Field(6.0, ge=0.0, le=1000.0,
+                                description="an automatic delay never exceeds this, ms: beyond it each "
+                                            "segment is predicted forward with its gyro")
     timeout_ms: float = Field(250.0, gt=0.0, le=60000.0,
                               description="a segment with no sample for this long is invalid, ms")
     io_period_ms: float = Field(8.0, ge=0.0, le=50.0,
                                 description="shortest cycle of the I/O thread: reads come in batches, ms "
-                                            "(at most 0.8 delay_ms is used)")
+                                            "(with a fixed delay_ms, at most 0.8 of it is used)")
 
     io_reader: Literal["auto", "process", "thread"] = Field(
         "auto", description="read the ports in a process of their own or in a thread of the daemon (which "
@@ -59,9 +63,21 @@ class LoopConfig(_Model):
 
     @property
     def io_period_s(self) -> float:
-        """The I/O cycle used, s: ``io_period_ms``, but at most 0.8 ``delay_ms`` so that a batch of samples
-        is read before the instant its tick describes."""
+        """The I/O cycle used, s: ``io_period_ms``, but with a fixed ``delay_ms`` at most 0.8 of it, so that
+        a batch of samples is read before the instant its tick describes (an automatic delay covers the
+        cycle by measuring it)."""
+        if self.delay_ms == "auto":
+            return self.io_period_ms / 1e3
         return min(self.io_period_ms, 0.8 * self.delay_ms) / 1e3
+
+    @field_validator("delay_ms", mode="before")
+    @classmethod
+    def _delay(cls, v):
+        if v == "auto":
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1000.0:
+            raise ValueError(f'must be "auto" or a number of ms from 0 to 1000, not {v!r}')
+        return float(v)
 
 
 class ZenohConfig(_Model):

@@ -26,6 +26,7 @@ import isptrack
 from isptrack import config as cfgmod
 from isptrack import fusion, kernels, recording
 from isptrack import messages as msg
+from isptrack.align import AutoDelay, AutoDelayParams
 from isptrack.body import BodyModel, CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
 from isptrack.protocol import REFERENCE_LSB
@@ -94,6 +95,8 @@ class Daemon:
         if cfg.publish.raw and replay is None:
             self.ports.set_raw_tap(deque(maxlen=200_000))
         self.loop_stats = LoopStats()
+        self.auto_delay: AutoDelay | None = None       # loop.delay_ms = "auto" (set by run_loop)
+        self.delay_ns = int(self._fixed_delay_ms() * 1e6)
         self.calib_requests: queue.Queue = queue.Queue()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
                                        {"state": "none"})
@@ -265,13 +268,25 @@ class Daemon:
                 "confidence": {s: round(float(c), 3) for s, c in zip(tr.segments, cal.confidence)},
                 "missing": r.missing if r is not None else []}
 
+    def _fixed_delay_ms(self) -> float:
+        """The delay when it is not automatic; replay runs an automatic one at its start value, so that
+        it stays exact whatever the machine measures."""
+        d = self.cfg.loop.delay_ms
+        return self.cfg.loop.delay_max_ms if d == "auto" else float(d)
+
     def health(self, res=None) -> dict:
         return health_report(self, res)
 
     def run_loop(self) -> None:
         cfg = self.cfg
         period = int(round(1e9 / cfg.loop.rate_hz))
-        delay = int(cfg.loop.delay_ms * 1e6)
+        mx = cfg.loop.delay_max_ms
+        auto = self.auto_delay = (AutoDelay(period, AutoDelayParams(max_ms=mx, start_ms=mx))
+                                  if cfg.loop.delay_ms == "auto" and self.replay is None else None)
+        delay = self.delay_ns = auto.delay_ns if auto is not None else int(self._fixed_delay_ms() * 1e6)
+        # the reader's hand-over on top of the arrival delays its aligners measure: the I/O process sends
+        # a cycle's samples once it has read them all
+        extra_ms = 1.0 if isinstance(self.ports, IoProcess) else 0.0
         status_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.status_hz)))
         raw_every = max(1, int(round(cfg.loop.rate_hz / cfg.publish.raw_hz))) if self.api.pub_raw else 0
         wd = systemd.watchdog_interval_s()
@@ -305,6 +320,8 @@ class Daemon:
                     break
             start = time.monotonic_ns()
             store.drain_into(self.tracker.push_many)
+            if auto is not None:
+                delay = self.delay_ns = auto.step()
             t_inst = deadline - delay
             res = self.tracker.tick(t_inst)
             try:
@@ -326,6 +343,8 @@ class Daemon:
                 except Exception as e:
                     log.warning("raw publish failed: %s", e)
             if k % status_every == 0:
+                if auto is not None:
+                    auto.set_target([d.arrival_ms_p999 for d in self.ports.status()], extra_ms)
                 health = self.health(res)
                 self.health_snapshot = health
                 try:

@@ -37,6 +37,10 @@ class LoopStats:
                 "work_us_p50": float(np.percentile(work, 50)), "work_us_p99": float(np.percentile(work, 99))}
 
 
+def _ms(v):
+    return None if v is None else round(float(v), 3)
+
+
 def isp_health(daemon, res=None) -> list[dict]:
     """Per-ISP health: its reader's DeviceStatus (service.reader), samples the daemon's own store dropped,
     validity in the tick result ``res`` (when there is one), what its filter ignores, its track."""
@@ -56,6 +60,7 @@ def isp_health(daemon, res=None) -> list[dict]:
             "resyncs": d.resyncs, "restarts": d.restarts, "reconnects": d.reconnects,
             "clock_offset_ms": d.clock_offset_ms, "clock_drift_ppm": d.clock_drift_ppm,
             "clock_converged": d.clock_converged,
+            "arrival_ms_p50": _ms(d.arrival_ms_p50), "arrival_ms_p999": _ms(d.arrival_ms_p999),
             "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
             "ignoring": ignoring, "last_error": d.last_error,
             "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),
@@ -77,7 +82,10 @@ def health(daemon, res=None) -> dict:
     ports = daemon.ports
     return {"v": 1, "subject": daemon.subject, "state": state, "version": isptrack.__version__,
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
-            "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status()},
+            "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
+                     "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
+                     "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
+                                         if daemon.auto_delay is not None else None)},
             "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
             "io": ({"process": ports.pid, "restarts": ports.restarts} if isinstance(ports, IoProcess)
                    else {"process": None}),

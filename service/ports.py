@@ -217,7 +217,7 @@ class PortManager(Reader):
                 d.segment, d.index, p.url, d.device, d.serial, p.is_open, d.rate_hz, d.samples,
                 c.lost_samples + c.dropped_no_info, c.crc_errors + c.malformed + c.bad_length, c.resyncs,
                 c.restarts, p.reconnects, d.aligner.offset_ns / 1e6, d.aligner.drift_ppm, d.aligner.converged,
-                p.last_error or None, d.cal_key, d.cal))
+                p.last_error or None, d.cal_key, d.cal, d.aligner.arrival_ms(50.0), d.aligner.arrival_ms(99.9)))
         return out
 
     @property

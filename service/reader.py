@@ -42,6 +42,8 @@ class DeviceStatus:
     last_error: str | None
     cal_key: str
     cal: object                 # isptrack.calib.SensorCalibration or None
+    arrival_ms_p50: float | None = None    # reads' arrival delay after their oldest sample's instant, ms
+    arrival_ms_p999: float | None = None   # (isptrack.align.ClockAligner.arrival_ms; None before a read)
 
 
 class Reader(ABC):

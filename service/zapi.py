@@ -29,8 +29,8 @@ def params_of(q: zenoh.Query, known: tuple[str, ...]) -> dict[str, str]:
 
 class ZenohApi:
     """Everything the daemon ``d`` declares on session ``s``, for one subject. Streams use congestion
-    control DROP (a slow consumer never slows the loop); frames, joints and segments are express, frames
-    REAL_TIME. ``close`` undeclares it all (before the session closes: ZENOH-NOTES.md)."""
+    control DROP (a slow consumer never slows the loop); frames are express and REAL_TIME, the per-key
+    joint and segment messages batched. ``close`` undeclares it all (before the session closes: ZENOH-NOTES.md)."""
 
     def __init__(self, d, s: zenoh.Session):
         self.d = d
@@ -42,9 +42,12 @@ class ZenohApi:
                                              priority=zenoh.Priority.REAL_TIME, **kw)
         self.pub_status = s.declare_publisher(msg.key(sub, "status"), **kw)
         self.pub_progress = s.declare_publisher(msg.key(sub, "calibration", "progress"), **kw)
-        self.pub_joint = ({j: s.declare_publisher(msg.key(sub, "joint", j), express=True, **kw)
+        # the per-key messages are not express: zenoh batches a tick's 29 of them into few network writes
+        # (a put costs 6 us instead of 45 here, and a body/** consumer gets 30 messages in a few reads), and
+        # the frame, express on its own REAL_TIME queue, is never held behind them (docs/daemon.md)
+        self.pub_joint = ({j: s.declare_publisher(msg.key(sub, "joint", j), **kw)
                            for j in st["joints"]} if d.cfg.publish.joints else {})
-        self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), express=True, **kw)
+        self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), **kw)
                              for g in st["segments"]} if d.cfg.publish.segments else {})
         self.q_health = s.declare_queryable(msg.key(sub, "health"), self.on_health)
         self.q_calib = (s.declare_queryable(msg.key(sub, "calibrate"), self.on_calibrate)

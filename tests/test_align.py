@@ -50,3 +50,43 @@ def test_converged_only_after_the_fit_spans_thirty_seconds():
     assert a.converged and a.span_s >= 30
     a.restart()
     assert not a.converged
+
+
+def _bursty(a: ClockAligner, t0_s: float, seconds: float, burst_ms: float, rate_hz: float = 1000.0):
+    """Feed ``a`` samples taken from t0_s (s) at rate_hz, delivered in chunks every burst_ms."""
+    s = t0_s + np.arange(int(seconds * rate_hz)) / rate_hz
+    t_us = (5_000_000 + s * 1e6).astype(np.int64)
+    release = (np.floor(s / (burst_ms * 1e-3)) + 1) * burst_ms * 1e-3
+    edges = np.flatnonzero(np.diff(release) > 0) + 1
+    for lo, hi in zip(np.r_[0, edges], np.r_[edges, len(s)]):
+        a.update(t_us[lo:hi], int(1e12 + (release[hi - 1] + 1e-4) * 1e9))
+
+
+def test_arrival_delays_follow_the_delivery_and_the_automatic_delay_follows_them():
+    from isptrack.align import AutoDelay, AutoDelayParams
+    a = ClockAligner()
+    assert a.arrival_ms(99.9) is None
+    _bursty(a, 0.0, 20.0, 2.0)
+    calm = a.arrival_ms(99.9)
+    assert 1.0 < calm < 3.0               # a 2 ms timer: the oldest sample of a chunk waited up to 2 ms
+    period = int(1e9 / 240)
+    auto = AutoDelay(period, AutoDelayParams(max_ms=60.0, start_ms=50.0))
+    auto.set_target([calm, None])         # one ISP not measured yet: the start value
+    assert auto.target_ns == int(50.5e6)
+    auto.set_target([calm, 0.5], extra_ms=1.0)
+    assert abs(auto.target_ns / 1e6 - (calm + 1.5)) < 1e-6
+    inst = []
+    for k in range(2000):                 # shrinks slowly, the instants still advance
+        inst.append(k * period - auto.step())
+    assert auto.delay_ns == auto.target_ns and (np.diff(inst) > 0).all()
+    _bursty(a, 20.0, 5.0, 16.0)           # the adapter's latency timer goes to 16 ms
+    bursty = a.arrival_ms(99.9)
+    assert bursty > 14.0
+    auto.set_target([bursty, calm])
+    inst = [0 - auto.delay_ns]
+    for k in range(1, 50):                # grows within a few ticks, the instants still advance
+        inst.append(k * period - auto.step())
+    assert auto.delay_ns == auto.target_ns > int(14.5e6) and (np.diff(inst) > 0).all()
+    capped = AutoDelay(period)            # the default cap: beyond it the gyro predicts
+    capped.set_target([bursty])
+    assert capped.target_ns == int(AutoDelayParams().max_ms * 1e6)

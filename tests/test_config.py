@@ -36,7 +36,13 @@ def test_minimal_config_gets_defaults():
 
 
 def test_io_cycle_stays_below_the_loop_delay():
-    assert config.loads(BASE).loop.io_period_s == pytest.approx(0.008)        # defaults: 8 ms, delay 10 ms
+    assert config.loads(BASE).loop.io_period_s == pytest.approx(0.008)        # defaults: 8 ms, delay auto
+    assert config.loads(BASE).loop.delay_ms == "auto"
+    cfg = config.loads(BASE.replace("rate_hz = 100", "rate_hz = 100\ndelay_ms = 10"))
+    assert cfg.loop.delay_ms == 10.0 and cfg.loop.io_period_s == pytest.approx(0.008)
+    for bad in ('"soon"', "-3", "5000"):
+        p = problems(BASE.replace("rate_hz = 100", f"rate_hz = 100\ndelay_ms = {bad}"))
+        assert list(p) == ["loop.delay_ms"], p
     cfg = config.loads(BASE.replace("rate_hz = 100", "rate_hz = 100\ndelay_ms = 2"))
     assert cfg.loop.io_period_s == pytest.approx(0.0016)                      # a short delay shortens it
     cfg = config.loads(BASE.replace("rate_hz = 100", "rate_hz = 100\nio_period_ms = 3"))

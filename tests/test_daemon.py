@@ -232,9 +232,12 @@ def test_calibrate_queryable_errors(run):
 
 
 def test_many_consumers_and_a_stalled_one(run):
+    # ten consumers of everything (body/**: frames, joints, segments, status), as users subscribe, and one
+    # that stops reading: every frame reaches the ten, the per-key messages do not crowd one out
     run.wait_sim(HOLD + 1.0)
-    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "zclient.py"), run.endpoint, "--seconds", "6"]
-                              + (["--stall"] if k == 0 else []), stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "zclient.py"), run.endpoint, "--seconds", "6",
+                               "--key", "body/**", "--frames"] + (["--stall"] if k == 0 else []),
+                              stdout=subprocess.PIPE, text=True, cwd=ROOT)
              for k in range(11)]
     for p in procs:
         assert p.stdout.readline().strip() == "ready"
@@ -243,7 +246,7 @@ def test_many_consumers_and_a_stalled_one(run):
     h1 = run.health()["loop"]
     for o in outs[1:]:
         ticks = o["ticks"]
-        assert len(ticks) > 4 * LOOP_HZ
+        assert len(ticks) > 4 * LOOP_HZ and o["other"] > 20 * len(ticks)    # the 29 per-key messages too
         assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a consumer missed frames"
     # the stalled consumer did not slow the daemon
     assert h1["ticks"] - h0["ticks"] > 5 * LOOP_HZ
@@ -299,3 +302,52 @@ def test_zz_sigterm_stops_cleanly_and_liveliness_goes(run):
     time.sleep(0.5)
     with pytest.raises(ProcessLookupError):                 # the I/O process went with it
         os.kill(io_pid, 0)
+
+
+def test_the_automatic_delay_covers_what_a_bursty_adapter_delivers(tmp_path):
+    # packs behind a USB adapter whose latency timer releases bytes every 12 ms: the daemon measures each
+    # ISP's arrival delays and delays its ticks to cover them (up to loop.delay_max_ms), and says so
+    segs = ["lower_trunk", "upper_trunk", "head"]
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path / "state"))
+    env.pop("NOTIFY_SOCKET", None)
+    sim = subprocess.Popen([tool("isptrack"), "sim", "--dir", str(tmp_path / "ports"), "--motion", "walk",
+                            "--segments", ",".join(segs), "--rate", "200", "--burst-ms", "12"],
+                           env=env, stderr=subprocess.DEVNULL)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 100", 'delay_ms = "auto"', "delay_max_ms = 40",
+             "[zenoh]", 'mode = "router"', f'listen = ["{ep}"]', "[calibration]", "on_start = false"]
+    for s in segs:
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp_path}/ports/{s}"']
+    (tmp_path / "config.toml").write_text("\n".join(lines) + "\n")
+    deadline = time.monotonic() + 20
+    while not all((tmp_path / "ports" / s).exists() for s in segs):
+        assert time.monotonic() < deadline, "simulator did not start"
+        time.sleep(0.05)
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")], env=env,
+                         stderr=open(tmp_path / "daemon.log", "wb"))
+    sess = None
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert time.monotonic() < deadline and d.poll() is None, (tmp_path / "daemon.log").read_text()[-2000:]
+            try:
+                sess = sess or client(ep)
+                r = list(sess.get("body/s1/health", timeout=3.0))
+                h = json.loads(r[0].ok.payload.to_bytes()) if r and r[0].ok is not None else None
+            except zenoh.ZError:
+                h = None
+            if h and all(x["arrival_ms_p999"] for x in h["isp"]) and h["uptime_s"] > 6:
+                break
+            time.sleep(0.5)
+        lp = h["loop"]
+        arrivals = [x["arrival_ms_p999"] for x in h["isp"]]
+        # a chunk's oldest sample waited up to 12 ms (without the timer: 1-4 ms, the reader's own cycle)
+        assert lp["delay_auto"] and all(6.0 <= a <= 30.0 for a in arrivals), arrivals
+        assert max(arrivals) <= lp["delay_target_ms"] <= 40.0 and lp["delay_ms"] >= 6.0, lp
+    finally:
+        if sess is not None:
+            sess.close()
+        d.send_signal(signal.SIGTERM)
+        d.wait(15)
+        sim.send_signal(signal.SIGTERM)
+        sim.wait(10)

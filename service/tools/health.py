@@ -28,14 +28,20 @@ def run(args) -> int:
         print(f"{h['subject']}: {h['state']}  (isptrack {h['version']}, up {h['uptime_s']:.0f} s)")
         print(f"loop {lp['measured_hz']:.1f}/{lp['rate_hz']:.0f} Hz  jitter p50 {lp['jitter_us_p50']:.0f} us "
               f"p99 {lp['jitter_us_p99']:.0f} us  overruns {lp['overruns']}")
+        if "delay_ms" in lp:
+            print(f"delay {lp['delay_ms']:.1f} ms" + (f" (auto, target {lp['delay_target_ms']:.1f} ms)"
+                                                      if lp.get("delay_auto") else " (fixed)"))
         k = lp.get("kernels") or {}
         print("kernels: " + (f"compiled (numba {k.get('numba')})" if k.get("compiled") else
                              f"numpy ({k.get('reason') or 'unknown'})"))
         print(f"calibration: {h['calibration'].get('state')}")
-        print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7}  ignoring")
+        print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7} {'arrive':>7}"
+              f"  ignoring")
         for x in h["isp"]:
             age = "-" if x["last_sample_age_s"] is None else f"{x['last_sample_age_s']:.3f}"
             unit = "p" if x.get("clock_converged", True) else "?"      # ?: the clock fit is still young
+            arrive = "-" if x.get("arrival_ms_p999") is None else f"{x['arrival_ms_p999']:.1f}"   # ms, p99.9
             print(f"{x['segment']:<12} {'yes' if x['valid'] else 'NO':<3} {x['rate_hz']:>7.1f} {x['lost']:>6} "
-                  f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}{unit} {age:>7}  {','.join(x['ignoring'])}")
+                  f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}{unit} {age:>7} {arrive:>7}  "
+                  f"{','.join(x['ignoring'])}")
     return 0 if h["state"] == "running" else 1
