@@ -186,6 +186,7 @@ class _Dev:
     info: Info | None = None
     seq: int | None = None
     t_us: int | None = None
+    restart_next: bool = False   # INFO changed: the next sample begins a new epoch (a pack swapped)
     scale: object = None         # (9,) counts -> SI, cached for ``scale_of`` (the lsb tuple it was built from)
     scale_of: object = None
 
@@ -212,6 +213,7 @@ class _Tracker:
             self.c.restarts += 1
             out.restarts.append(info.dev)
             st.seq = st.t_us = None
+            st.restart_next = True      # its clock is another pack's: the aligner starts a new epoch
         st.info = info
         if not st.fixed:
             st.lsb = info.sensitivities()
@@ -235,7 +237,8 @@ class _Tracker:
                 c.dropped_no_info += 1
                 continue
             seq, t = row[1], row[2]
-            rs = False
+            rs = st.restart_next
+            st.restart_next = False
             if st.seq is not None:
                 dseq = ((seq - st.seq + 0x8000) & 0xFFFF) - 0x8000
                 dt = ((t - st.t_us + 0x80000000) & 0xFFFFFFFF) - 0x80000000

@@ -33,6 +33,8 @@ def main():
     ap.add_argument("--rate", type=float, default=1000)
     ap.add_argument("--seconds", type=float, default=10)
     ap.add_argument("--unplug", default=None)
+    ap.add_argument("--swap", default=None, help="NAME:AT: another pack on that port from AT s (new INFO, its "
+                                                 "clock 30 s ahead, seq going on)")
     a = ap.parse_args()
     names = a.names.split(",")
     fds = {n: make(os.path.join(a.dir, n)) for n in names}
@@ -47,6 +49,11 @@ def main():
     counts = np.zeros((n_total, 9), dtype=np.int64)
     counts[:, 2] = 1000
     frames = P.encode_samples(0, np.arange(n_total), np.arange(n_total) * int(1e6 / a.rate), counts)
+    swap = None
+    if a.swap:
+        sn, sat = a.swap.split(":")
+        swap = (sn, float(sat), P.encode_samples(0, np.arange(n_total), 30_000_000 + np.arange(n_total)
+                                                 * int(1e6 / a.rate), counts))
     sent = {n: 0 for n in names}
     pending = {n: bytearray(info[n]) for n in names}
     state = {n: "up" for n in names}
@@ -75,8 +82,16 @@ def main():
                 if state[n] == "down":
                     sent[n] = k
                     continue
+            src = frames
+            if swap and n == swap[0] and t >= swap[1]:
+                if state[n] == "up":
+                    state[n] = "swapped"
+                    info[n] = P.encode_info(P.Info(0, "SWAP", 1, 0, int(a.rate), *P.REFERENCE_LSB))
+                    pending[n] += info[n]
+                    print("swapped", time.monotonic_ns(), flush=True)
+                src = swap[2]
             if k > sent[n]:
-                pending[n] += frames[31 * sent[n]:31 * k]
+                pending[n] += src[31 * sent[n]:31 * k]
                 sent[n] = k
             if pending[n]:
                 try:

@@ -31,13 +31,15 @@ def wait_open(pm, timeout=10.0):
     raise AssertionError("ports did not open")
 
 
-def drain_counts(pm, counts):
-    _, n = pm.store.drain()
-    for s, k in zip(pm.store.segments, n):
+def drain_counts(pm, counts, keep=None):
+    rows, n = pm.store.drain()
+    for i, (s, k) in enumerate(zip(pm.store.segments, n)):
         counts[s] = counts.get(s, 0) + int(k)
+        if keep is not None and s in keep and k:
+            keep[s].append((time.monotonic_ns(), rows[i, :k].copy()))
 
 
-def run(tmp_path, seconds, extra=()):
+def run(tmp_path, seconds, extra=(), keep=None):
     w = start_writer(tmp_path, "--seconds", str(seconds), *extra)
     pm = PortManager([IspConfig(segment=s, port=str(tmp_path / s)) for s in SEGMENTS])
     pm.start()
@@ -47,7 +49,7 @@ def run(tmp_path, seconds, extra=()):
 
     def drainer():          # the fusion loop's part: drain every 10 ms
         while not stop.wait(0.01):
-            drain_counts(pm, counts)
+            drain_counts(pm, counts, keep)
     th = threading.Thread(target=drainer)
     try:
         wait_open(pm)
@@ -63,7 +65,7 @@ def run(tmp_path, seconds, extra=()):
         stop.set()
         if th.is_alive():
             th.join()
-        drain_counts(pm, counts)
+        drain_counts(pm, counts, keep)
         pm.stop()
         w.wait(10)
     return pm, counts, lines
@@ -97,6 +99,23 @@ def test_unplug_and_replug_recovers_one_port_only(tmp_path):
     thigh = [p for p in pm.ports if p.url.endswith("thigh_l")][0]
     assert thigh.first_rx_after_open_ns - replug_ns < 1_000_000_000
     assert counts["thigh_l"] > 3000 * 0.3
+
+
+def test_a_pack_swapped_on_its_port_starts_a_new_clock_epoch(tmp_path):
+    # another pack on the same port: a new INFO (serial), its clock 30 s ahead, its seq going on (no jump
+    # backwards to give it away): its samples must not be mapped with the old pack's clock fit
+    keep = {"head": []}
+    pm, counts, lines = run(tmp_path, 6, ("--rate", "200", "--swap", "head:3"), keep)
+    swapped_ns = int([x for x in lines if x[0] == "swapped"][0][1])
+    d = pm.device("head")
+    assert d.serial == "SWAP" and d.restarts >= 1
+    head = [p for p in pm.ports if p.url.endswith("/head")][0].devices[0]
+    assert head.aligner.epochs == 2                  # one when the port opened, one at the swap
+    # after the swap, sample instants follow the new pack's clock at the rate it samples: 5 ms apart,
+    # within a few ms of their arrival (the old fit would pile them up at their receive times)
+    after = np.concatenate([r for t, r in keep["head"] if t > swapped_ns + 1e9])[:, 0]
+    assert np.allclose(np.diff(after), 5e6, atol=0.5e6)
+    assert abs(d.clock_drift_ppm) < 100.0
 
 
 @pytest.mark.parametrize("url", ["/nonexistent/isp0", "sim://no_such_segment"])
