@@ -446,14 +446,15 @@ class MountCalibration:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "MountCalibration":
-        base = d.get("npose_R_sensor_seg")
-        conf = d.get("confidence")
-        return cls(list(d["segments"]), np.asarray(d["R_sensor_seg"], dtype=float),
-                   float(d["heading_rad"]), dict(d.get("residual_deg", {})),
-                   None if base is None else np.asarray(base, dtype=float),
-                   None if base is None else float(d["npose_heading_rad"]), d.get("functional"),
-                   None if conf is None else np.asarray(conf, dtype=float))
+    def from_dict(cls, d) -> "MountCalibration":
+        """From its file's JSON, checked whole first (isptrack.calfiles: CalibrationFileError naming the
+        field, a ValueError)."""
+        from isptrack.calfiles import MountCalibrationFile, check
+        f = check(MountCalibrationFile, d)
+        base, conf = f.npose_R_sensor_seg, f.confidence
+        return cls(list(f.segments), np.asarray(f.R_sensor_seg, dtype=float), float(f.heading_rad),
+                   dict(f.residual_deg), None if base is None else np.asarray(base, dtype=float),
+                   f.npose_heading_rad, f.functional, None if conf is None else np.asarray(conf, dtype=float))
 
     @classmethod
     def identity(cls, segments: list[str]) -> "MountCalibration":

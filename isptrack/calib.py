@@ -214,8 +214,11 @@ class SensorCalibration:
                 "mag_soft": self.mag_soft.tolist(), "quality": self.quality}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SensorCalibration":
-        a = lambda k, default: np.asarray(d.get(k, default), dtype=float)  # noqa: E731
-        return cls(str(d["serial"]), a("acc_offset", np.zeros(3)), a("acc_scale", np.ones(3)),
-                   a("gyr_bias", np.zeros(3)), a("mag_offset", np.zeros(3)), a("mag_soft", np.eye(3)),
-                   dict(d.get("quality", {})))
+    def from_dict(cls, d) -> "SensorCalibration":
+        """From its file's JSON, checked whole first (isptrack.calfiles: CalibrationFileError naming the
+        field, a ValueError)."""
+        from isptrack.calfiles import SensorCalibrationFile, check
+        f = check(SensorCalibrationFile, d)
+        a = lambda v: np.asarray(v, dtype=float)  # noqa: E731
+        return cls(f.serial, a(f.acc_offset), a(f.acc_scale), a(f.gyr_bias), a(f.mag_offset), a(f.mag_soft),
+                   dict(f.quality))

@@ -32,6 +32,7 @@ from isptrack.functional import ADVICE, HINGES, JOINTS
 from isptrack.protocol import REFERENCE_LSB
 from isptrack.tracker import Tracker
 from service import sensorcal, systemd
+from service.fsutil import atomic_write_text
 from service.health import LoopStats
 from service.health import health as health_report
 from service.ioproc import IoProcess
@@ -133,7 +134,7 @@ class Daemon:
         except FileNotFoundError:
             return None
         except (OSError, ValueError, KeyError) as e:
-            log.warning("ignoring unreadable calibration %s: %s", self.cal_path, e)
+            log.warning("ignoring the calibration file %s: %s", self.cal_path, e)
             return None
         if cal.segments != self.segments:
             log.warning("calibration %s is for segments %s, not the configured ones: ignored", self.cal_path,
@@ -147,9 +148,7 @@ class Daemon:
             return "not saved: replaying a recording"
         try:
             self.cal_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.cal_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cal.to_dict(), indent=1))
-            os.replace(tmp, self.cal_path)
+            atomic_write_text(self.cal_path, json.dumps(cal.to_dict(), indent=1))
             return None
         except OSError as e:
             log.error("cannot save calibration to %s: %s", self.cal_path, e)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import threading
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 
 from isptrack import calib
 from isptrack.rows import ACC, GYR, MAG
+from service.fsutil import atomic_write_text
 
 log = logging.getLogger("isptrack.calibration")
 
@@ -40,14 +40,12 @@ class Store:
         except FileNotFoundError:
             return None
         except (OSError, ValueError, KeyError) as e:
-            log.warning("ignoring unreadable sensor calibration %s: %s", key, e)
+            log.warning("ignoring the sensor calibration file %s: %s", self.dir / f"{key}.json", e)
             return None
 
     def save(self, key: str, cal: calib.SensorCalibration) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.dir / f".{key}.tmp"
-        tmp.write_text(json.dumps(cal.to_dict(), indent=1))
-        os.replace(tmp, self.dir / f"{key}.json")
+        atomic_write_text(self.dir / f"{key}.json", json.dumps(cal.to_dict(), indent=1))
 
 
 def _date() -> str:

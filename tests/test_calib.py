@@ -202,3 +202,79 @@ def test_accelerometer_procedure_over_zenoh(tmp_path):
     # the fit absorbs the cross-axis terms the model has no room for: offsets within 0.05 m/s^2
     np.testing.assert_allclose(c.acc_offset, e.model.b_acc, atol=0.05)
     np.testing.assert_allclose(c.acc_scale * np.diag(e.model.M_acc), 1.0, atol=0.01)
+
+
+@pytest.mark.parametrize("text,field", [("null", "JSON object"), ("[]", "JSON object"),
+                                        ('{"serial": "A", "mag_soft": [[1, 2], [3]]}', "mag_soft"),
+                                        ('{"serial": "A", "mag_soft": [[1, 0, 0], [0, 1, 0], [0, 0, 0]]}',
+                                         "invertible"),
+                                        ('{"serial": "A", "gyr_bias": [0, "x", 0]}', "gyr_bias"),
+                                        ('{"acc_offset": [0, 0, 0]}', "serial")])
+def test_a_bad_sensor_calibration_file_is_refused_naming_what_is_wrong(tmp_path, text, field):
+    import json
+
+    from isptrack.calfiles import CalibrationFileError
+    from service.sensorcal import Store
+    with pytest.raises(CalibrationFileError, match=field):
+        calib.SensorCalibration.from_dict(json.loads(text))
+    (tmp_path / "A.json").write_text(text)
+    assert Store(tmp_path).load("A") is None                  # ignored, with a warning naming the file
+
+
+@pytest.mark.parametrize("bad,field", [({"R_sensor_seg": [[[1, 0, 0], [0, 1, 0], [0, 0, 2]]]}, "rotation"),
+                                       ({"segments": ["head", "head"]}, "segment"),
+                                       ({"heading_rad": float("nan")}, "heading_rad"),
+                                       ({"confidence": [0.5, 0.5]}, "confidence")])
+def test_a_bad_mount_calibration_is_refused_naming_what_is_wrong(bad, field):
+    from isptrack.body import MountCalibration
+    from isptrack.calfiles import CalibrationFileError
+    good = MountCalibration.identity(["head"]).to_dict()
+    assert MountCalibration.from_dict(good).segments == ["head"]
+    with pytest.raises(CalibrationFileError, match=field):
+        MountCalibration.from_dict({**good, **bad})
+
+
+def test_the_daemon_runs_past_broken_calibration_files_and_names_them(tmp_path):
+    # calibration.json holding null and a sensor calibration with a wrongly shaped soft-iron matrix: the
+    # service must not crash-loop, nor fail every read; it ignores both and says which files
+    import json
+    import os
+    import socket
+    import subprocess
+    import time
+
+    from isptrack.body import SEGMENTS
+    from tests.conftest import tool
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    (tmp_path / "calibration.json").write_text("null")
+    (tmp_path / "sensors").mkdir()
+    head_key = f"SIM00{SEGMENTS.index('head'):02d}000"
+    (tmp_path / "sensors" / f"{head_key}.json").write_text('{"serial": "x", "mag_soft": [[1, 2], [3]]}')
+    lines = ['subject = "s1"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]", "on_start = false"]
+    for seg in ("upper_trunk", "head"):
+        lines += ["[[isp]]", f'segment = "{seg}"', f'port = "sim://{seg}?rate=100"']
+    (tmp_path / "config.toml").write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    log = tmp_path / "daemon.log"
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")], env=env,
+                         stderr=open(log, "wb"))
+    try:
+        deadline = time.monotonic() + 40
+        while True:
+            assert d.poll() is None, log.read_text()[-2000:]
+            r = subprocess.run([tool("isptrack"), "health", "--json", "-e", f"tcp/127.0.0.1:{port}"],
+                               capture_output=True, text=True, timeout=60)
+            h = json.loads(r.stdout) if r.stdout.strip() else None
+            if h and all(x["samples"] > 100 and x["valid"] for x in h["isp"]):
+                break
+            assert time.monotonic() < deadline, (r.stderr, log.read_text()[-2000:])
+            time.sleep(0.5)
+        assert [x["sensor_calibration"] for x in h["isp"]] == [None, None]
+    finally:
+        d.send_signal(2)
+        d.wait(15)
+    text = log.read_text()
+    assert "ignoring the calibration file" in text and "calibration.json" in text and "JSON object" in text
+    assert "ignoring the sensor calibration file" in text and f"{head_key}.json" in text and "mag_soft" in text
