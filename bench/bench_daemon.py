@@ -59,7 +59,8 @@ def daemon_cmd(base: Path | None):
 
 
 def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto", subs: int = 1,
-         key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0):
+         key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0,
+         nice: int = 0):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}"]
@@ -77,7 +78,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     cmd, cwd = daemon_cmd(base)
     if cwd:
         env["PYTHONPATH"] = cwd
-    d = subprocess.Popen(cmd + ["--config", str(cfg), "--log-level", "WARNING"], env=env, cwd=cwd,
+    pre = ["nice", "-n", str(nice)] if nice else []      # as the unit's Nice= (deploy/isptrackd.service)
+    d = subprocess.Popen(pre + cmd + ["--config", str(cfg), "--log-level", "WARNING"], env=env, cwd=cwd,
                          stderr=subprocess.DEVNULL)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("client"))
@@ -129,6 +131,7 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     got = [r["frames"] / max(r["span"], 1) for r in res]
     fast = res[1:] if slow_ms else res
     return dict(cpu=100 * (c1 - c0) / (t1 - t0), rss=rss, jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
+                work50=lp["work_us_p50"], work99=lp["work_us_p99"],
                 over=lp["overruns"], ticks=lp["ticks"], skipped=lp["skipped"] - s0, hz=lp["measured_hz"],
                 got_min=min(got[1:] if slow_ms else got), got_slow=got[0] if slow_ms else None,
                 lat50=float(np.median([r["lat50"] for r in fast])), lat99=max(r["lat99"] for r in fast),
@@ -153,6 +156,7 @@ def main():
     ap.add_argument("--base", type=Path, help="a checkout of the previous release: the same cases on it first")
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--only", help="run only the cases whose label contains this")
+    ap.add_argument("--nice", type=int, default=0, help="run the daemon at this niceness (-10: the unit's)")
     a = ap.parse_args()
     print(__doc__.strip().splitlines()[0])
     cases = [c for c in CASES if a.only is None or a.only in c[-1]]
@@ -164,16 +168,18 @@ def main():
             time.sleep(0.05)
         try:
             print(f"{'tree':>5} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
-                  f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'overrun':>10} {'skip':>4} | {'frames':>7} "
+                  f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} {'overrun':>10} "
+                  f"{'skip':>4} | {'frames':>7} "
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
             for tree in (("base", a.base), ("this", None)) if a.base else (("this", None),):
                 for loop_hz, delay, per_key, reader, subs, key, slow, label in cases:
-                    r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow)
+                    r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow, a.nice)
                     where = config.LoopConfig(rate_hz=loop_hz, io_reader=reader).io_in_process
                     slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
                     print(f"{tree[0]:>5} {label:<17} {loop_hz:5.0f} {str(r['delay'] or delay):>6} "
                           f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
-                          f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['over']:5d}/{r['ticks']:<5d}"
+                          f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
+                          f"{r['over']:5d}/{r['ticks']:<5d}"
                           f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {slow_s} | "
                           f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms", flush=True)
         finally:
