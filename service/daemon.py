@@ -43,6 +43,7 @@ from service.zapi import ZenohApi
 from service.zsession import make_config
 
 log = logging.getLogger("isptrackd")
+READER_STALL_S = 5.0      # a reader that shows no progress this long has stalled (health; the watchdog)
 
 
 def state_dir() -> Path:
@@ -358,7 +359,9 @@ class Daemon:
             ls.ticks += 1
             ls.t_first = ls.t_first or start
             ls.t_last = start
-            if wd and time.monotonic() >= next_wd:
+            # the watchdog proves that the loop and the reader run: a stalled reader gets no ping, and
+            # systemd restarts the service (health says "degraded: reader stalled" meanwhile)
+            if wd and time.monotonic() >= next_wd and (rp is not None or self.ports.progress_age_s() < READER_STALL_S):
                 systemd.notify("WATCHDOG=1")
                 next_wd = time.monotonic() + wd
             k += 1

@@ -77,18 +77,29 @@ def health(daemon, res=None) -> dict:
     isp = isp_health(daemon, res)
     z = daemon.cfg.zenoh
     state = daemon.state
-    if state == "running" and any(not x["valid"] or "magnetometer" in x["ignoring"] for x in isp):
-        state = "degraded"
     ports = daemon.ports
-    return {"v": 1, "subject": daemon.subject, "state": state, "version": isptrack.__version__,
+    reasons = []
+    age = ports.progress_age_s() if daemon.replay is None else 0.0   # replay reads in the loop
+    if age > 2.0:
+        reasons.append(f"reader stalled for {age:.1f} s")
+    bad = [x["segment"] for x in isp if not x["valid"]]
+    if bad:
+        reasons.append(f"no valid samples from {', '.join(bad)}")
+    mag = [x["segment"] for x in isp if "magnetometer" in x["ignoring"]]
+    if mag:
+        reasons.append(f"magnetometer ignored on {', '.join(mag)}")
+    if state == "running" and reasons:
+        state = "degraded"
+    return {"v": 1, "subject": daemon.subject, "state": state, "reasons": reasons, "version": isptrack.__version__,
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
                      "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},
             "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
-            "io": ({"process": ports.pid, "restarts": ports.restarts} if isinstance(ports, IoProcess)
-                   else {"process": None}),
+            "io": ({"process": ports.pid, "restarts": ports.restarts, "bad_frames": ports.bad_frames,
+                    "last_error": ports.last_error, "progress_age_s": round(age, 3)} if isinstance(ports, IoProcess)
+                   else {"process": None, "progress_age_s": round(age, 3)}),
             "calibration": {**daemon.last_calibration, "functional": daemon.functional_summary(),
                             "procedure_running": daemon.functional_proc is not None},
             "sensor_calibration": daemon.last_sensor_calibration,

@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import pickle
+import select
 import signal
 import struct
 import subprocess
@@ -47,6 +48,14 @@ log = logging.getLogger("isptrack.ioproc")
 STATE_EVERY_S = 0.1
 OUTBOX_MAX = 8 << 20          # bytes waiting for the daemon to read; beyond this, frames are dropped
 _HDR = struct.Struct("<IB")
+MAX_FRAME = 256 << 20         # no frame is larger: a header saying so means the stream is broken
+HANG_S = 3.0                  # a child silent this long hangs (it reports its state every STATE_EVERY_S)
+RESTART_MIN_S, RESTART_MAX_S = 0.5, 30.0   # restarts of a child that keeps crashing back off up to this
+RESTART_RESET_S = 60.0        # a child that ran this long before ending is restarted at once again
+
+
+class _Hung(Exception):
+    """The child sent nothing for ``hang_s``."""
 
 
 # --- the child
@@ -246,6 +255,10 @@ class IoProcess(Reader):
         self._raw_tap = None
         self.next_tick_ns = 0             # the PortManager's: the child's reads cannot hold up the loop
         self.restarts = 0
+        self.bad_frames = 0               # frames from the child that could not be used (counted, skipped)
+        self.last_error: str | None = None
+        self.last_rx = time.monotonic()   # when the child last sent anything (health, the watchdog)
+        self.hang_s = HANG_S
         self.pid = None
         self._proc: subprocess.Popen | None = None
         self._lock = threading.Lock()
@@ -253,6 +266,10 @@ class IoProcess(Reader):
         self._thread: threading.Thread | None = None
 
     # --- the Reader interface
+    def progress_age_s(self) -> float:
+        """Seconds since the child last sent anything (ten times a second while it runs)."""
+        return time.monotonic() - self.last_rx
+
     def status(self) -> list[DeviceStatus]:
         return list(self._status)
 
@@ -343,44 +360,71 @@ class IoProcess(Reader):
 
     # --- the receiving thread
     def _run(self) -> None:
+        backoff = RESTART_MIN_S
         while not self._stop.is_set():
+            started = time.monotonic()
+            why = "ended"
             try:
-                self._receive(self._proc.stdout)
-            except Exception:
+                why = self._receive(self._proc.stdout)
+            except Exception as e:                # a framing error: the stream cannot be trusted any more
                 log.exception("reading the I/O process")
+                why = f"sent a broken stream ({e})"
             if self._stop.is_set():
                 break
-            code = self._proc.wait()
-            log.error("I/O process %d ended (status %s): starting it again", self.pid, code)
+            proc = self._proc
+            if proc.poll() is None:               # alive but hung or garbling: it must go before we wait
+                proc.kill()
+            code = proc.wait()
             self.restarts += 1
-            if self._stop.wait(0.5):
+            self.last_error = f"I/O process {self.pid} {why} (status {code})"
+            # a child that crashes at once again and again is restarted ever more slowly (up to 30 s)
+            backoff = RESTART_MIN_S if time.monotonic() - started > RESTART_RESET_S else min(RESTART_MAX_S,
+                                                                                            backoff * 2)
+            log.error("%s: starting it again in %.1f s", self.last_error, backoff)
+            if self._stop.wait(backoff):
                 break
             self._spawn()
 
-    @staticmethod
-    def _read_exact(f, n: int) -> bytes | None:
-        """n bytes from the pipe (reads may return less), or None at its end."""
+    def _read_exact(self, f, n: int) -> bytes | None:
+        """n bytes from the pipe (reads may return less), or None at its end; :class:`_Hung` when nothing
+        came for ``hang_s`` (the child reports its state ten times a second, so silence means it hangs)."""
         buf = bytearray()
         while len(buf) < n:
+            if not select.select([f], [], [], self.hang_s)[0]:
+                raise _Hung()
             chunk = f.read(n - len(buf))
             if not chunk:
                 return None
             buf += chunk
         return bytes(buf)
 
-    def _receive(self, f) -> None:
+    def _receive(self, f) -> str:
+        """Frames from the child until its end; one that cannot be used is counted and skipped. Returns
+        why it stopped."""
         while True:
-            hdr = self._read_exact(f, _HDR.size)
-            if hdr is None:
-                return                                        # end of file: the child is gone
-            n, kind = _HDR.unpack(hdr)
-            body = self._read_exact(f, n - 1)
+            try:
+                hdr = self._read_exact(f, _HDR.size)
+                if hdr is None:
+                    return "ended"                            # end of file: the child is gone
+                n, kind = _HDR.unpack(hdr)
+                if not 1 <= n <= MAX_FRAME:
+                    raise ValueError(f"a frame of {n} bytes")
+                body = self._read_exact(f, n - 1)
+            except _Hung:
+                return f"sent nothing for {self.hang_s:.0f} s (hung)"
             if body is None:
-                return
-            if kind == ord("S"):
-                self._samples(body)
-            else:
-                self._message(pickle.loads(body))
+                return "ended"
+            self.last_rx = time.monotonic()
+            try:
+                if kind == ord("S"):
+                    self._samples(body)
+                else:
+                    self._message(pickle.loads(body))
+            except Exception as e:                # one bad frame: counted, the stream goes on
+                self.bad_frames += 1
+                if self.bad_frames <= 10 or self.bad_frames % 1000 == 0:
+                    log.warning("I/O process frame %d unusable (%s: %s): skipped", self.bad_frames,
+                                type(e).__name__, e)
 
     def _samples(self, body: bytes) -> None:
         S = len(self.store.segments)

@@ -176,6 +176,7 @@ class PortManager(Reader):
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.last_cycle = time.monotonic()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
@@ -261,9 +262,13 @@ class PortManager(Reader):
         self._captures.pop(segment, None)
 
     # --- the I/O thread
+    def progress_age_s(self) -> float:
+        """Seconds since the I/O thread last went round its cycle (its select waits 0.2 s at most)."""
+        return time.monotonic() - self.last_cycle
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            t0 = time.monotonic()
+            t0 = self.last_cycle = time.monotonic()
             try:
                 self._iterate()
             except Exception:  # never let the I/O thread die

@@ -62,6 +62,11 @@ class Reader(ABC):
         """Stop reading and close the ports."""
 
     @abstractmethod
+    def progress_age_s(self) -> float:
+        """Seconds since the reader last showed it runs (went round its cycle, or its process sent
+        anything): the watchdog and health check it."""
+
+    @abstractmethod
     def status(self) -> list[DeviceStatus]:
         """Every configured device, in configuration order."""
 

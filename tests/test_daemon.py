@@ -285,6 +285,29 @@ def test_io_process_killed_is_started_again_and_streams(run):
     assert recent and all(all(f["valid"]) for f in recent[-10:])
 
 
+def test_io_process_that_hangs_is_killed_and_started_again(run):
+    # a child that stops answering (SIGSTOP: alive, silent) is found out within seconds, killed, and
+    # replaced; meanwhile health says the reader stalled, rather than only "no samples"
+    run.wait_sim(UNPLUG[1] + UNPLUG[2] + 2.0)
+    h = run.health()
+    pid, restarts = h["io"]["process"], h["io"]["restarts"]
+    os.kill(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + 25
+    saw_stall = False
+    while True:
+        time.sleep(0.5)
+        h = run.health()
+        saw_stall |= any("reader stalled" in r for r in h.get("reasons", []))
+        if h["io"]["restarts"] == restarts + 1 and h["io"]["process"] != pid and all(x["valid"] for x in h["isp"]):
+            break
+        assert time.monotonic() < deadline and run.daemon.poll() is None, (h["io"], run.log())
+    assert saw_stall and "hung" in h["io"]["last_error"], h["io"]
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+    if h["state"] == "running":
+        assert h["reasons"] == []
+
+
 def test_zz_sigterm_stops_cleanly_and_liveliness_goes(run):
     run.wait_sim(UNPLUG[1] + UNPLUG[2] + 3.0)
     io_pid = run.health()["io"]["process"]
