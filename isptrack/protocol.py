@@ -191,6 +191,12 @@ class _Dev:
     scale_of: object = None
 
 
+def printable_serial(raw: bytes) -> str:
+    """INFO's serial (ASCII, NUL-padded) as text that is safe to print, log and show: bytes outside
+    printable ASCII (control characters, terminal escapes, anything non-ASCII) become ``\\xNN``."""
+    return "".join(chr(b) if 0x20 <= b < 0x7F and b != 0x5C else f"\\x{b:02x}" for b in raw.rstrip(b"\0"))
+
+
 class _Tracker:
     """Per-device state shared by both decoders: sensitivities, seq gaps, restarts, SI conversion."""
 
@@ -387,7 +393,7 @@ class BinaryDecoder(_Decoder):
     def _info(self, payload, out: Decoded) -> None:
         _, dev, serial, fmaj, fmin, rate, a, g, m = _INFO.unpack(payload)
         self.counters.infos += 1
-        info = Info(dev, serial.rstrip(b"\0").decode("ascii", "replace"), fmaj, fmin, rate, a, g, m)
+        info = Info(dev, printable_serial(serial), fmaj, fmin, rate, a, g, m)
         self._t.info(info, out)
 
 

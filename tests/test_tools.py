@@ -32,3 +32,35 @@ def test_a_subscriber_started_before_the_daemon_waits_for_it(tmp_path):
     r = subprocess.run([tool("isptrack"), "echo", "--duration", "2", "-e", f"tcp/127.0.0.1:{free_port()}"],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 69 and "nothing answered within --duration 2 s" in r.stderr
+
+
+def test_isptrack_list_shows_a_hostile_serial_escaped(tmp_path):
+    # a device whose INFO serial carries a terminal escape (set the window title, ring the bell): the
+    # operator's terminal must get it as text, not as a command
+    import threading
+    import tty
+
+    from isptrack import protocol as P
+    m, s = os.openpty()
+    tty.setraw(s)
+    link = tmp_path / "isp0"
+    os.symlink(os.ttyname(s), link)
+    info = P.encode_info(P.Info(0, "AB\x1b]0;x\x07Z", 1, 0, 100, *P.REFERENCE_LSB))
+    stop = threading.Event()
+
+    def feed():
+        while not stop.wait(0.1):
+            os.write(m, info)
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    try:
+        r = subprocess.run([tool("isptrack"), "list", str(link), "--seconds", "1.5"], capture_output=True,
+                           text=True, timeout=60)
+    finally:
+        stop.set()
+        th.join()
+        os.close(m)
+        os.close(s)
+    assert r.returncode == 0, r.stderr
+    assert "\x1b" not in r.stdout and "\x07" not in r.stdout
+    assert "AB\\x1b]0;x\\x07Z" in r.stdout
