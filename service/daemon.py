@@ -99,7 +99,8 @@ class Daemon:
         self.loop_stats = LoopStats()
         self.auto_delay: AutoDelay | None = None       # loop.delay_ms = "auto" (set by run_loop)
         self.delay_ns = int(self._fixed_delay_ms() * 1e6)
-        self.calib_requests: queue.Queue = queue.Queue()
+        self.calib_requests: queue.Queue = queue.Queue()   # of zapi.CalibrationRequest, run by the loop
+        self._procedure_lock = threading.Lock()
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
                                        {"state": "none"})
         self.health_snapshot: dict = {}
@@ -161,7 +162,14 @@ class Daemon:
         return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
 
     def start_procedure(self, proc: str, isp: str) -> dict:
-        """Start a sensor calibration procedure (raises ValueError with the reason)."""
+        """Start a sensor calibration procedure (raises ValueError with the reason). Zenoh's threads call
+        this: the check that none runs and the start are one step under a lock."""
+        with self._procedure_lock:
+            return self._start_procedure(proc, isp)
+
+    def _start_procedure(self, proc: str, isp: str) -> dict:
+        if self.state == "stopping":
+            raise ValueError("the daemon is stopping")
         if self.procedure is not None and self.procedure.is_alive():
             raise ValueError(f"a {self.procedure.procedure} calibration is running: wait for it to finish")
         devs = {d.segment: d for d in self.ports.status()}
@@ -375,11 +383,13 @@ class Daemon:
     def _handle_calibration(self, res, auto: bool) -> None:
         while True:
             try:
-                heading, pose, done, box = self.calib_requests.get_nowait()
+                req = self.calib_requests.get_nowait()
             except queue.Empty:
                 break
-            box.update(self._start_functional(heading) if pose == "functional" else self._calibrate(heading, pose))
-            done.set()
+            if not req.claim():          # its query timed out and was answered: it must not run late
+                continue
+            h, pose = req.heading_rad, req.pose
+            req.finish(self._start_functional(h) if pose == "functional" else self._calibrate(h, pose))
         if self.functional_proc is not None:
             self._functional_step()
         elif (self.tracker.calibration.functional is not None and self.tracker.calibrated and

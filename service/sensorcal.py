@@ -100,10 +100,19 @@ class Procedure(threading.Thread):
                               "isp": state})
                 if (done and el >= lo) or el >= hi:
                     break
-            results = {seg: self._fit(seg, self.reader.captured(seg)) for seg in self.segments}
+            if self.stop_event.is_set():             # the daemon is stopping: a partial capture is no result
+                results = None
+            else:
+                results = {seg: self._fit(seg, self.reader.captured(seg)) for seg in self.segments}
         finally:
             for seg in self.segments:
                 self.reader.stop_capture(seg)
+        if results is None:
+            self.result = {"v": 1, "procedure": self.procedure, "state": "cancelled", "ok": False,
+                           "error": "the daemon stopped before the procedure ended: nothing fitted or saved"}
+            self.publish(self.result)
+            log.info("%s calibration cancelled: the daemon is stopping", self.procedure)
+            return
         ok = all(r["ok"] for r in results.values())
         self.result = {"v": 1, "procedure": self.procedure, "state": "done" if ok else "failed", "ok": ok,
                        "isp": results}

@@ -27,6 +27,45 @@ def params_of(q: zenoh.Query, known: tuple[str, ...]) -> dict[str, str]:
     return params
 
 
+CALIBRATE_TIMEOUT_S = 5.0
+
+
+class CalibrationRequest:
+    """A pose calibration asked for over zenoh, run by the loop. Whoever comes first decides: the loop
+    claims it (then it runs, and the query gets its result), or the query gives up waiting (then it is
+    answered "busy" and the loop drops it: a late calibration must not overwrite the file unasked)."""
+
+    def __init__(self, heading_rad, pose: str):
+        self.heading_rad, self.pose = heading_rad, pose
+        self._lock = threading.Lock()
+        self._state = "queued"            # queued -> claimed -> done, or queued -> cancelled
+        self._done = threading.Event()
+        self.result: dict = {}
+
+    def claim(self) -> bool:
+        with self._lock:
+            if self._state != "queued":
+                return False
+            self._state = "claimed"
+            return True
+
+    def finish(self, result: dict) -> None:
+        self.result = result
+        self._state = "done"
+        self._done.set()
+
+    def wait(self, timeout: float) -> dict | None:
+        """The result, or None if the loop did not claim it in time (it never will now)."""
+        if self._done.wait(timeout):
+            return self.result
+        with self._lock:
+            if self._state == "queued":
+                self._state = "cancelled"
+                return None
+        self._done.wait()                 # claimed meanwhile: it runs within a tick
+        return self.result
+
+
 class ZenohApi:
     """Everything the daemon ``d`` declares on session ``s``, for one subject. Streams use congestion
     control DROP (a slow consumer never slows the loop); frames are express and REAL_TIME, the per-key
@@ -138,10 +177,10 @@ class ZenohApi:
         except ValueError as e:
             q.reply_err(json.dumps({"ok": False, "error": str(e)}), encoding=msg.JSON)
             return
-        done = threading.Event()
-        box: dict = {}
-        d.calib_requests.put((heading_rad, proc, done, box))
-        if not done.wait(5.0):
+        req = CalibrationRequest(heading_rad, proc)
+        d.calib_requests.put(req)
+        box = req.wait(CALIBRATE_TIMEOUT_S)
+        if box is None:
             q.reply_err(json.dumps({"ok": False, "error": "daemon busy: calibration not run"}),
                         encoding=msg.JSON)
             return

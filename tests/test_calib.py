@@ -278,3 +278,82 @@ def test_the_daemon_runs_past_broken_calibration_files_and_names_them(tmp_path):
     text = log.read_text()
     assert "ignoring the calibration file" in text and "calibration.json" in text and "JSON object" in text
     assert "ignoring the sensor calibration file" in text and f"{head_key}.json" in text and "mag_soft" in text
+
+
+def test_a_calibration_query_that_timed_out_never_runs_late():
+    import threading
+
+    from service.zapi import CalibrationRequest
+    late = CalibrationRequest(None, "npose")
+    assert late.wait(0.05) is None            # the loop was busy: answered "busy" ...
+    assert not late.claim()                   # ... and the loop, coming to it later, drops it
+    ok = CalibrationRequest(None, "npose")
+    box = {}
+    t = threading.Thread(target=lambda: box.update(r=ok.wait(5.0)))
+    t.start()
+    assert ok.claim()
+    ok.finish({"ok": True})
+    t.join()
+    assert box["r"] == {"ok": True}
+
+
+def test_concurrent_procedure_queries_start_one_and_a_stop_midway_saves_nothing(tmp_path):
+    import json
+    import os
+    import signal
+    import socket
+    import subprocess
+    import threading
+    import time
+
+    import zenoh
+
+    from tests.conftest import tool
+    from tests.test_daemon import client
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    lines = ['subject = "s1"', "[zenoh]", f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]", "on_start = false"]
+    for seg in ("upper_trunk", "head"):
+        lines += ["[[isp]]", f'segment = "{seg}"', f'port = "sim://{seg}?rate=100&motion=npose"']
+    (tmp_path / "config.toml").write_text("\n".join(lines) + "\n")
+    log = tmp_path / "daemon.log"
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")],
+                         env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)), stderr=open(log, "wb"))
+    sess = None
+    try:
+        deadline = time.monotonic() + 40
+        while True:
+            assert d.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+            try:
+                sess = sess or client(f"tcp/127.0.0.1:{port}")
+                r = list(sess.get("body/s1/health", timeout=3.0))
+                if r and r[0].ok is not None and all(x["samples"] > 50
+                                                     for x in json.loads(r[0].ok.payload.to_bytes())["isp"]):
+                    break
+            except zenoh.ZError:
+                pass
+            time.sleep(0.3)
+        replies = []
+        go = threading.Barrier(4)
+
+        def ask():
+            go.wait()
+            r = list(sess.get("body/s1/calibrate?procedure=gyro&isp=head", timeout=5.0))
+            replies.append("ok" if r[0].ok is not None else json.loads(r[0].err.payload.to_bytes())["error"])
+        ts = [threading.Thread(target=ask) for _ in range(4)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        assert replies.count("ok") == 1 and all("running" in r for r in replies if r != "ok"), replies
+        time.sleep(1.5)                       # the gyro procedure wants 10 s: stop the daemon in the middle
+        d.send_signal(signal.SIGTERM)
+        assert d.wait(15) == 0
+    finally:
+        if sess is not None:
+            sess.close()
+        if d.poll() is None:
+            d.kill()
+    assert not list((tmp_path / "sensors").glob("*.json")), "a partial capture was fitted and saved"
+    assert "gyro calibration cancelled" in log.read_text()
