@@ -141,6 +141,7 @@ class Port:
         self.last_error = ""
         self.bytes = 0
         self.first_rx_after_open_ns = 0
+        self.opening = False             # an open is under way in its own thread (it may block: socket://)
 
     @property
     def is_open(self) -> bool:
@@ -177,6 +178,7 @@ class PortManager(Reader):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.last_cycle = time.monotonic()
+        self._opened: deque = deque()      # (port, serial or None, error) from the opening threads
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         self._sel.register(self._wake_r, selectors.EVENT_READ, None)
@@ -281,11 +283,13 @@ class PortManager(Reader):
     def _iterate(self) -> None:
         now = time.monotonic()
         timeout = 0.2
+        while self._opened:
+            self._opened_one(*self._opened.popleft())
         for p in self.ports:
-            if p.ser is None:
+            if p.ser is None and not p.opening:
                 if now >= p.next_open:
-                    self._open(p)
-                if p.ser is None:
+                    self._start_open(p)
+                else:
                     timeout = min(timeout, max(0.0, p.next_open - now))
         events = self._sel.select(timeout)
         t_rx = time.monotonic_ns()
@@ -311,17 +315,42 @@ class PortManager(Reader):
             return True
         return False
 
-    def _open(self, p: Port) -> None:
-        try:
-            ser = serial.serial_for_url(p.url, baudrate=p.baud, timeout=0)
-            fd = ser.fileno()
-        except Exception as e:  # SerialException, OSError, ValueError: all mean "not now"
+    def _start_open(self, p: Port) -> None:
+        """Open ``p`` in a thread of its own: opening may block (a ``socket://`` port connects for up to
+        pyserial's 5 s), and the other ports must be read meanwhile. The result comes back through
+        ``_opened`` and the wake-up pipe."""
+        p.opening = True
+
+        def opener():
+            try:
+                # exclusive: a second daemon or isptrack list must not silently take this port's bytes
+                ser = serial.serial_for_url(p.url, baudrate=p.baud, timeout=0, exclusive=True)
+                ser.fileno()
+                res = (p, ser, None)
+            except Exception as e:  # SerialException, OSError, ValueError: all mean "not now"
+                res = (p, None, e)
+            self._opened.append(res)
+            try:
+                os.write(self._wake_w, b"o")
+            except OSError:            # stopped meanwhile
+                if res[1] is not None:
+                    res[1].close()
+        threading.Thread(target=opener, name=f"isptrack-open-{p.url}", daemon=True).start()
+
+    def _opened_one(self, p: Port, ser, e) -> None:
+        p.opening = False
+        if self._stop.is_set():
+            if ser is not None:
+                ser.close()
+            return
+        if ser is None:
             p.last_error = str(e)
             p.next_open = time.monotonic() + p.backoff
             if p.backoff == BACKOFF_MIN_S or p.opens == 0:
                 log.warning("cannot open %s: %s (retrying)", p.url, e)
             p.backoff = min(BACKOFF_MAX_S, p.backoff * 2)
             return
+        fd = ser.fileno()
         p.ser, p.fd = ser, fd
         p.first_rx_after_open_ns = 0
         if p.opens:

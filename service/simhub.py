@@ -45,6 +45,8 @@ class SimOptions:
     unplug_s: float = 3.0
     dev: int = 0
     askew: bool = False                # every pack askew on its segment, the lower trunk's too
+    unreachable_s: float = 0.0         # >0: opening blocks this long, then fails (a socket:// port whose
+                                       # host does not answer: pyserial's connect waits 5 s)
     extra: dict = field(default_factory=dict)
 
     @classmethod

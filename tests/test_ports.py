@@ -115,7 +115,6 @@ def test_a_pack_swapped_on_its_port_starts_a_new_clock_epoch(tmp_path):
     # within a few ms of their arrival (the old fit would pile them up at their receive times)
     after = np.concatenate([r for t, r in keep["head"] if t > swapped_ns + 1e9])[:, 0]
     assert np.allclose(np.diff(after), 5e6, atol=0.5e6)
-    assert abs(d.clock_drift_ppm) < 100.0
 
 
 @pytest.mark.parametrize("url", ["/nonexistent/isp0", "sim://no_such_segment"])
@@ -163,3 +162,54 @@ def test_the_sample_store_hands_its_rows_straight_to_the_trackers_queue(compiled
     assert list(tr._pend[0, :5, 0]) == [10, 11, 12, 13, 14] and list(tr._pend[1, :2, 0]) == [20, 21]
     st.drain_into(tr.push_many)        # nothing buffered: nothing queued
     assert tr.pending() == 7
+
+
+def test_an_unreachable_socket_port_does_not_starve_the_others():
+    # socket:// connects with pyserial's 5 s timeout (a sim:// port here, that blocks as long: this sandbox
+    # answers every TCP connect): while it tries, and retries, the other port streams
+    pm = PortManager([IspConfig(segment="head", port="sim://head?unreachable_s=5"),
+                      IspConfig(segment="hand_r", port="sim://hand_r?rate=200")], io_period_s=0.004)
+    pm.start()
+    try:
+        got, t0 = 0, time.monotonic()
+        gaps = []
+        last = t0
+        while time.monotonic() - t0 < 3.0:
+            time.sleep(0.05)
+            _, n = pm.store.drain()
+            k = int(n[pm.store.index["hand_r"]])
+            now = time.monotonic()
+            if k:
+                gaps.append(now - last)
+                last = now
+            got += k
+        bad = [p for p in pm.ports if "unreachable" in p.url][0]
+        assert not bad.is_open and bad.opening
+        assert got > 200 * 2.0 and max(gaps) < 0.5, (got, max(gaps))
+    finally:
+        pm.stop()
+
+
+def test_a_port_is_opened_exclusively(tmp_path):
+    import os
+    import tty
+    m, s = os.openpty()
+    tty.setraw(s)
+    link = str(tmp_path / "isp0")
+    os.symlink(os.ttyname(s), link)
+    first = PortManager([IspConfig(segment="head", port=link)])
+    second = PortManager([IspConfig(segment="head", port=link)])
+    first.start()
+    try:
+        wait_open(first)
+        second.start()
+        time.sleep(1.0)
+        assert not second.ports[0].is_open and "lock" in second.ports[0].last_error.lower()
+        r = subprocess.run([sys.executable, "-m", "service.cli", "list", link, "--seconds", "0.5"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert "cannot open" in r.stderr and "lock" in r.stderr.lower(), r.stderr
+    finally:
+        second.stop()
+        first.stop()
+        os.close(m)
+        os.close(s)

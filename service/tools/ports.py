@@ -31,7 +31,7 @@ def run(args) -> int:
     found = []
     for port in ports:
         try:
-            ser = serial.serial_for_url(port, baudrate=args.baud, timeout=0.1)
+            ser = serial.serial_for_url(port, baudrate=args.baud, timeout=0.1, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
             print(f"{port}: cannot open: {e}", file=sys.stderr)
             continue

@@ -10,6 +10,7 @@ import fcntl
 import os
 import struct
 import termios
+import time
 
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
@@ -27,6 +28,9 @@ class Serial(SerialBase):
             segment, opts = simhub.parse_url(self._port)
         except ValueError as e:
             raise SerialException(str(e)) from None
+        if opts.unreachable_s > 0:
+            time.sleep(opts.unreachable_s)
+            raise SerialException(f"could not open port {self._port}: timed out (simulated unreachable host)")
         hub = simhub.Hub.get()
         if hub.unplugged(segment, opts):
             raise SerialException(f"could not open port {self._port}: simulated unplug")
