@@ -32,17 +32,25 @@ def _round(v, nd):
     return round(v, nd) if isinstance(v, float) else v
 
 
+MAX_SUBJECTS = 64          # subjects kept: anyone may publish under body/**, the table must not grow unbounded
+
+
 class Hub:
-    """The latest state of every subject, shared by the zenoh callbacks and the browser threads."""
+    """The latest state of every subject, shared by the zenoh callbacks and the browser threads. Frames
+    are checked against the message contract before they are kept (``bad`` counts those refused), and at
+    most ``MAX_SUBJECTS`` subjects are kept."""
 
     def __init__(self):
         self.cond = threading.Condition()
         self.version = 0
         self.subjects: dict[str, dict] = {}
+        self.bad = 0
 
-    def _sub(self, name: str) -> dict:
+    def _sub(self, name: str) -> dict | None:
         s = self.subjects.get(name)
         if s is None:
+            if len(self.subjects) >= MAX_SUBJECTS:
+                return None
             s = self.subjects[name] = {"name": name, "alive": False, "frame": None, "frame_seq": 0, "json": None,
                                        "json_seq": -1, "status": None, "health": None, "rx_ns": 0,
                                        "latency_ms": None, "frames": 0}
@@ -66,9 +74,17 @@ class Hub:
         if got is None:
             return
         name, fr = got
+        try:                        # a malformed frame must not reach the browsers' threads
+            messages.Frame.model_validate(fr)
+        except Exception:
+            with self.cond:
+                self.bad += 1
+            return
         now = time.time_ns()
         with self.cond:
             s = self._sub(name)
+            if s is None:
+                return
             s["frame"] = fr
             s["frame_seq"] += 1
             s["frames"] += 1
@@ -82,8 +98,10 @@ class Hub:
         if got is None:
             return
         with self.cond:
-            self._sub(got[0])["status"] = got[1]
-            self._bump()
+            s = self._sub(got[0])
+            if s is not None:
+                s["status"] = got[1]
+                self._bump()
 
     def on_alive(self, sample) -> None:
         parts = str(sample.key_expr).split("/")
@@ -91,13 +109,17 @@ class Hub:
             return
         import zenoh
         with self.cond:
-            self._sub(parts[1])["alive"] = sample.kind == zenoh.SampleKind.PUT
-            self._bump()
+            s = self._sub(parts[1])
+            if s is not None:
+                s["alive"] = sample.kind == zenoh.SampleKind.PUT
+                self._bump()
 
     def on_health(self, name: str, health: dict) -> None:
         with self.cond:
-            self._sub(name)["health"] = health
-            self._bump()
+            s = self._sub(name)
+            if s is not None:
+                s["health"] = health
+                self._bump()
 
     def frame_json(self, name: str) -> tuple[int, str | None]:
         """(seq, JSON text) of the subject's latest frame, converted once for every browser."""
@@ -139,10 +161,25 @@ def make_server(hub: Hub, host: str, port: int, max_hz: float):
     from websockets.sync.server import serve
 
     page = _page()
+    local = host in ("127.0.0.1", "localhost", "::1")
+    names = {f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}"} if local else None
+
+    def refuse(why: str):
+        body = f"forbidden: {why}\n".encode()
+        return Response(403, "Forbidden", Headers([("Content-Type", "text/plain"),
+                                                   ("Content-Length", str(len(body)))]), body)
 
     def process_request(conn, request):
         path = request.path.split("?")[0]
+        h = request.headers.get("Host", "")
+        # served on loopback, only loopback names: a page elsewhere cannot reach it by DNS rebinding
+        if names is not None and h not in names:
+            return refuse(f"Host {h!r}")
         if path == "/ws":
+            # a browser says which page opened the socket: only this one's own may read the stream
+            origin = request.headers.get("Origin")
+            if origin is not None and origin not in (f"http://{h}", f"https://{h}"):
+                return refuse(f"Origin {origin!r}")
             return None                        # the WebSocket handshake
         if path in ("/", "/index.html"):
             return Response(200, "OK", Headers([("Content-Type", "text/html; charset=utf-8"),
