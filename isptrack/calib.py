@@ -26,12 +26,26 @@ _BINS = np.array([[x, y, z] for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1
 _BINS /= np.linalg.norm(_BINS, axis=1, keepdims=True)
 
 
-def coverage(v: np.ndarray) -> tuple[float, np.ndarray]:
-    """Fraction of the 26 direction bins that the vectors v (N, 3) point into, and the missing bins (K, 3)."""
-    u = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+MAG_FLOOR_UT = 5.0     # a field sample this close to the samples' mean points nowhere: noise, not turning
+
+
+def coverage(v: np.ndarray, floor: float = 0.0) -> tuple[float, np.ndarray]:
+    """Fraction of the 26 direction bins that the vectors v (N, 3) point into, and the missing bins (K, 3).
+    Vectors shorter than ``floor`` point nowhere and count for no bin: mean-removed samples of a pack
+    held still are noise of some 0.3 uT, whose directions fill every bin (:data:`MAG_FLOOR_UT`)."""
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    u = (v / np.maximum(n, 1e-12))[n[:, 0] >= max(floor, 1e-12)]
     hit = np.zeros(len(_BINS), dtype=bool)
-    hit[np.unique(np.argmax(u @ _BINS.T, axis=1))] = True
+    if len(u):
+        hit[np.unique(np.argmax(u @ _BINS.T, axis=1))] = True
     return float(hit.mean()), _BINS[~hit]
+
+
+def field_coverage(mag: np.ndarray) -> tuple[float, np.ndarray]:
+    """:func:`coverage` of magnetometer samples (N, 3) uT: the field's directions about their mean, with
+    the noise floor :data:`MAG_FLOOR_UT`."""
+    m = np.asarray(mag, dtype=float)
+    return coverage(m - m.mean(axis=0), MAG_FLOOR_UT)
 
 
 def hint_for(missing: np.ndarray) -> str:
@@ -91,7 +105,7 @@ def fit_magnetometer(mag: np.ndarray, field_ut: float | None = None, min_coverag
     m = np.asarray(mag, dtype=float)
     if len(m) < min_samples:
         raise FitError(f"only {len(m)} samples: keep rotating the pack")
-    cov, missing = coverage(m - m.mean(axis=0))
+    cov, missing = field_coverage(m)
     if cov < min_coverage:
         raise FitError(f"the pack was not turned enough ({100 * cov:.0f} % of directions, need "
                        f"{100 * min_coverage:.0f} %): {hint_for(missing)}")

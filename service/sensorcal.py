@@ -74,7 +74,7 @@ class Procedure(threading.Thread):
         if len(rows) == 0:
             return 0.0, "waiting for samples"
         if self.procedure == "magnetometer":
-            cov, missing = calib.coverage(rows[:, MAG] - rows[:, MAG].mean(axis=0))
+            cov, missing = calib.field_coverage(rows[:, MAG])
             return cov, calib.hint_for(missing)
         poses = calib.distinct_poses(calib.still_windows(rows[:, ACC], rows[:, GYR], self.rate.get(seg, 100.0)))
         return min(1.0, len(poses) / 6.0), f"{len(poses)} of 6 faces: rest the pack on another face for a second"

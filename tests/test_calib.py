@@ -40,6 +40,18 @@ def test_magnetometer_fit_refuses_without_rotation():
         calib.fit_magnetometer(mag)
 
 
+def test_a_pack_held_still_covers_no_direction():
+    # its field samples differ by noise only (0.3 uT): that is no coverage, and the refusal says to turn
+    # it (it said "done: hold still" with coverage 1.0, and blamed a magnet)
+    e, t, acc, gyr, mag = record("npose", SensorParams(), 20)
+    cov, missing = calib.field_coverage(mag)
+    assert cov == 0.0 and len(missing) == 26 and calib.hint_for(missing) != "done: hold still"
+    with pytest.raises(calib.FitError, match="not turned enough"):
+        calib.fit_magnetometer(mag)
+    e, t, acc, gyr, mag = record("tumble", SensorParams(), 60)
+    assert calib.field_coverage(mag)[0] > 0.9
+
+
 def test_accelerometer_six_pose_fit():
     p = SensorParams(acc_bias=0.15, acc_scale=0.02, acc_cross=0.0)
     e, t, acc, gyr, mag = record("faces", p, 20, dwell_s=2.0)
