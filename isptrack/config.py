@@ -174,6 +174,9 @@ class RecordConfig(_Model):
     dir: str = Field("recordings", description="where; relative to the state directory")
     max_mb: float = Field(100.0, gt=0.0, description="start a new file after this many megabytes")
     max_s: float = Field(3600.0, gt=0.0, description="start a new file after this many seconds")
+    min_free_mb: float = Field(200.0, ge=0.0, description="refuse to start, or pause, below this much free "
+                                                          "space in the recordings' file system (MB)")
+    fsync_s: float = Field(1.0, gt=0.0, le=60.0, description="make the file durable this often (s)")
 
 
 class IspConfig(_Model):

@@ -93,7 +93,12 @@ class Daemon:
         self.frames_out = open(frames_out, "wb") if frames_out else None
         self.recorder_lock = threading.Lock()
         if cfg.record.enabled and replay is None:
-            self.ports.set_recorder(self.new_recorder())
+            rec = self.new_recorder()
+            try:
+                rec.open()
+                self.ports.set_recorder(rec)
+            except OSError as e:          # the service runs on; recording can be started later
+                log.error("cannot record: %s", e)
         if cfg.publish.raw and replay is None:
             self.ports.set_raw_tap(deque(maxlen=200_000))
         self.loop_stats = LoopStats()
@@ -120,7 +125,9 @@ class Daemon:
         rec_dir = Path(self.cfg.record.dir)
         if not rec_dir.is_absolute():
             rec_dir = state_dir() / rec_dir
-        return Recorder(rec_dir, self.record_header, int(self.cfg.record.max_mb * 1e6), self.cfg.record.max_s)
+        r = self.cfg.record
+        return Recorder(rec_dir, self.record_header, int(r.max_mb * 1e6), r.max_s,
+                        min_free_bytes=int(r.min_free_mb * 1e6), fsync_s=r.fsync_s)
 
     def record_header(self) -> dict:
         tr = self.tracker

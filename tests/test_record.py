@@ -214,6 +214,7 @@ def test_recorder_rotates_by_size_with_a_header_per_file(tmp_path):
         n_hdr["n"] += 1
         return recording.header({"subject": "s1"}, None, {}, 0, 0)
     r = Recorder(tmp_path, header, max_bytes=20_000, max_s=3600)
+    r.open()
     rng = np.random.default_rng(1)
     sent = []
     for k in range(200):
@@ -303,3 +304,75 @@ def test_raw_samples_on_zenoh_and_recording_started_over_zenoh(tmp_path, reader)
     assert rr.returncode == 0, rr.stderr
     frames = export.read_frames(str(frames_out))
     assert len(frames) > 100 and all(frames[-1]["valid"])
+
+
+def _samples(k):
+    rng = np.random.default_rng(k)
+    g, a, m = (rng.normal(size=(8, 3)) for _ in range(3))
+    return recording.samples("head", 0, k * 10_000_000, np.arange(8) + 8 * k, None, g, a, m)
+
+
+def _hdr():
+    return recording.header({"subject": "s1"}, None, {}, 0, 0)
+
+
+def test_a_stop_and_a_start_in_one_second_make_two_files_and_the_floor_is_kept(tmp_path):
+    from service.recorder import Recorder
+    a = Recorder(tmp_path, _hdr, 10**9, 3600)
+    a.open()
+    a.write(_samples(1))
+    a.close()
+    b = Recorder(tmp_path, _hdr, 10**9, 3600)
+    b.open()
+    b.write(_samples(2))
+    b.close()
+    files = sorted(tmp_path.glob("*.isprec"))
+    assert len(files) == 2 and a.files != b.files
+    for f, k in zip([a.files[0], b.files[0]], (1, 2)):
+        with open(f, "rb") as fh:
+            recs = list(recording.read(fh))
+        assert [r["k"] for r in recs] == ["header", recs[1]["k"]] and recs[1] == _samples(k)
+    c = Recorder(tmp_path, _hdr, 10**9, 3600, min_free_bytes=10**18)     # more than any disk has free
+    with pytest.raises(OSError, match="free"):
+        c.open()
+    assert len(list(tmp_path.glob("*.isprec"))) == 2
+
+
+def test_the_reading_path_never_waits_for_the_disk(tmp_path):
+    from service.recorder import Recorder
+    r = Recorder(tmp_path, _hdr, 10**9, 3600, queue_records=10)
+    for k in range(25):                  # the writer is not running: the queue fills, the rest is counted
+        r.write(_samples(k))
+    assert r.dropped == 15 and r.status()["queued"] == 10
+
+
+def test_a_full_disk_closes_the_part_and_recording_resumes_in_a_new_one(tmp_path):
+    # the file-size limit makes writes fail as a full disk does (EFBIG; no tmpfs needed): each part that
+    # fails is closed and stays readable, the recorder says so, and resumes in a new part
+    code = (
+        "import resource, signal, sys, time\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))\n"
+        "from tests.test_record import _samples, _hdr\n"
+        "from service.recorder import Recorder\n"
+        "r = Recorder(sys.argv[1], _hdr, 10**9, 3600, fsync_s=0.05)\n"
+        "r.open()\n"
+        "states = set()\n"
+        "for k in range(400):\n"
+        "    r.write(_samples(k)); time.sleep(0.003); states.add(r.state)\n"
+        "time.sleep(1.5)\n"
+        "r.close()\n"
+        "import json; print(json.dumps([r.errors, len(r.files), r.records, r.dropped, sorted(states)]))\n")
+    import sys
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
+                         cwd=Path(__file__).parent.parent, timeout=120)
+    assert out.returncode == 0, out.stderr
+    errors, nfiles, records, dropped, states = json.loads(out.stdout.strip().splitlines()[-1])
+    assert int(errors) >= 1 and int(nfiles) >= 2 and "waiting for space" in states, out.stdout
+    total = 0
+    for f in sorted(tmp_path.glob("*.isprec")):
+        with open(f, "rb") as fh:
+            recs = list(recording.read(fh))
+        assert recs[0]["k"] == "header"          # every part opens with its header and reads back
+        total += len(recs) - 1
+    assert total >= int(records) - int(nfiles) and int(records) + int(dropped) <= 400
