@@ -46,6 +46,14 @@ if [ ! -e "$etc/config.toml" ]; then
 else
   say "kept existing $etc/config.toml"
 fi
+if [ ! -e "$etc/config-tls.toml" ]; then
+  # the same, but reachable from other machines only over mutual TLS with access control (deploy/zenoh/)
+  sed -e 's|^listen = \[.*|listen = []                       # the endpoint of zenoh/daemon.json5: TLS only|' \
+      -e 's|^\[zenoh\]|[zenoh]\nconfig_file = "/etc/isptrack/zenoh/daemon.json5"|' "$src/config.toml" \
+      > "$etc/config-tls.toml"
+  chmod 0644 "$etc/config-tls.toml"
+  say "wrote $etc/config-tls.toml (TLS and access control: certificates in $etc/zenoh/certs)"
+fi
 install -d -m 0755 "$etc/zenoh"
 for f in daemon.json5 consumer.json5 make-certs.sh; do
   [ -e "$etc/zenoh/$f" ] || install -m 0644 "$src/deploy/zenoh/$f" "$etc/zenoh/$f"

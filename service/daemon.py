@@ -109,6 +109,7 @@ class Daemon:
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
                                        {"state": "none"})
         self.health_snapshot: dict = {}
+        self.health_file = os.environ.get("ISPTRACK_HEALTH_FILE") or None
         self.frame_static = dict(segments=segs, joints=body.joints,
                                  parent=[segs[i] for i in body.joint_parent],
                                  child=[segs[i] for i in body.joint_child])
@@ -283,6 +284,18 @@ class Daemon:
                 "confidence": {s: round(float(c), 3) for s, c in zip(tr.segments, cal.confidence)},
                 "missing": r.missing if r is not None else []}
 
+    def _write_health_file(self, health: dict) -> None:
+        """The state for a container's HEALTHCHECK, whatever the network configuration (TLS, loopback):
+        ``ISPTRACK_HEALTH_FILE``, replaced atomically every status period (deploy/docker/healthcheck.sh)."""
+        try:
+            tmp = f"{self.health_file}.tmp"
+            with open(tmp, "w") as f:
+                json.dump({"state": health["state"], "reasons": health.get("reasons", []),
+                           "t_wall_ns": time.time_ns()}, f)
+            os.replace(tmp, self.health_file)
+        except OSError as e:
+            log.debug("health file: %s", e)
+
     def _fixed_delay_ms(self) -> float:
         """The delay when it is not automatic; replay runs an automatic one at its start value, so that
         it stays exact whatever the machine measures."""
@@ -362,6 +375,8 @@ class Daemon:
                     auto.set_target([d.arrival_ms_p999 for d in self.ports.status()], extra_ms)
                 health = self.health(res)
                 self.health_snapshot = health
+                if self.health_file:
+                    self._write_health_file(health)
                 try:
                     self.api.status(health, time.time_ns())
                 except Exception as e:

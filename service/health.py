@@ -14,6 +14,8 @@ from isptrack.fusion import FLAG_ACC, FLAG_MAG
 from isptrack.tracker import FLAG_RECOVERING
 from service.ioproc import IoProcess
 
+STARTING_S = 10.0    # after this long, a daemon still waiting for some of its ISPs is degraded, not starting
+
 
 class LoopStats:
     """Timing of the fixed-rate loop, for health: lateness of each tick's start and its work time."""
@@ -88,8 +90,8 @@ def health(daemon, res=None) -> dict:
     mag = [x["segment"] for x in isp if "magnetometer" in x["ignoring"]]
     if mag:
         reasons.append(f"magnetometer ignored on {', '.join(mag)}")
-    if state == "running" and reasons:
-        state = "degraded"
+    if reasons and (state == "running" or (state == "starting" and time.monotonic() - daemon.t_start > STARTING_S)):
+        state = "degraded"     # running without some of it (or never got all of it: a pack missing from start)
     return {"v": 1, "subject": daemon.subject, "state": state, "reasons": reasons, "version": isptrack.__version__,
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),

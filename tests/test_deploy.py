@@ -80,9 +80,20 @@ def test_install_into_a_scratch_root_is_idempotent(tmp_path):
     r = subprocess.run([str(hc)], env=dict(os.environ, ISPTRACK_HEALTH_ENDPOINT=f"tcp/127.0.0.1:{free_port()}"),
                        capture_output=True, timeout=60)
     assert r.returncode != 0
-    # the Dockerfile runs install.sh and that HEALTHCHECK script, nothing else
+    # the TLS variant of the configuration, for consumers on other machines
+    tls = cfg.parent / "config-tls.toml"
+    r = subprocess.run([str(daemon), "--check-config", str(tls)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    z = json.loads(r.stdout)["zenoh"]
+    assert z["listen"] == [] and z["config_file"] == "/etc/isptrack/zenoh/daemon.json5"
+    # the Dockerfile runs install.sh and that HEALTHCHECK script, nothing else; in two stages (the image
+    # has neither the sources nor the build's files), listening on loopback unless given the TLS config
     df = (ROOT / "Dockerfile").read_text()
     assert "deploy/install.sh" in df and "healthcheck.sh" in df and "EXPOSE 7447" in df and "USER isptrack" in df
+    assert df.count("FROM ") == 2 and "COPY --from=build" in df and "LISTEN=tcp/0.0.0.0" not in df
+    assert "config-tls.toml" in df and "ISPTRACK_HEALTH_FILE" in df
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert ".git" in ignored and ".venv" in ignored
 
 
 def start_daemon(tmp, zenoh_lines, isps=("upper_trunk", "head")):
@@ -99,10 +110,8 @@ def test_healthcheck_script_against_a_running_daemon(tmp_path):
     port = free_port()
     d = start_daemon(tmp_path, ['mode = "router"', f'listen = ["tcp/127.0.0.1:{port}"]'])
     try:
-        hc = tmp_path / "hc.sh"
-        hc.write_text((ROOT / "deploy/docker/healthcheck.sh").read_text().replace('"$here/../venv/bin/isptrack"',
-                                                                                  f'"{tool("isptrack")}"'))
-        env = dict(os.environ, ISPTRACK_HEALTH_ENDPOINT=f"tcp/127.0.0.1:{port}")
+        hc = ROOT / "deploy/docker/healthcheck.sh"
+        env = dict(os.environ, ISPTRACK_HEALTH_ENDPOINT=f"tcp/127.0.0.1:{port}", ISPTRACK_BIN=tool("isptrack"))
         deadline = time.monotonic() + 30
         while True:
             r = subprocess.run(["sh", str(hc)], env=env, capture_output=True, timeout=60)
@@ -113,6 +122,36 @@ def test_healthcheck_script_against_a_running_daemon(tmp_path):
     finally:
         d.terminate()
         assert d.wait(10) == 0
+
+
+def test_healthcheck_from_the_health_file_passes_degraded_and_fails_when_stale(tmp_path):
+    # the image's way (any network configuration): one ISP missing makes the daemon degraded, which is
+    # healthy for Docker; a daemon gone leaves a stale file, which is not
+    port = free_port()
+    hf = tmp_path / "health.json"
+    cfg = tmp_path / "config.toml"
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "[zenoh]", 'mode = "router"',
+             f'listen = ["tcp/127.0.0.1:{port}"]', "[calibration]", "on_start = false",
+             "[[isp]]", 'segment = "upper_trunk"', 'port = "sim://upper_trunk?rate=100"',
+             "[[isp]]", 'segment = "head"', f'port = "{tmp_path}/no-such-port"']
+    cfg.write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path), ISPTRACK_HEALTH_FILE=str(hf))
+    hc = ROOT / "deploy/docker/healthcheck.sh"
+    assert subprocess.run(["sh", str(hc)], env=env, timeout=60).returncode != 0       # no file yet
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 40
+        while not (hf.exists() and json.loads(hf.read_text())["state"] == "degraded"):
+            assert time.monotonic() < deadline and d.poll() is None
+            time.sleep(0.3)
+        assert any("head" in r for r in json.loads(hf.read_text())["reasons"])
+        assert subprocess.run(["sh", str(hc)], env=env, timeout=60).returncode == 0
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0
+    h = json.loads(hf.read_text())
+    hf.write_text(json.dumps({**h, "t_wall_ns": time.time_ns() - 60 * 10**9}))        # a minute old
+    assert subprocess.run(["sh", str(hc)], env=env, timeout=60).returncode != 0
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Make a private CA and certificates for isptrackd's TLS endpoint (mutual TLS).
 #   deploy/zenoh/make-certs.sh DIR [HOSTNAME-OR-IP ...]
+# Run it on an administrator's machine, not on the daemon's host (docs/deployment.md): the daemon needs
+# only ca.pem, daemon.pem and daemon-key.pem; ca-key.pem never leaves DIR.
 # DIR/ca.pem, ca-key.pem: the CA (keep ca-key.pem offline);
 # DIR/daemon.pem, daemon-key.pem: the daemon (CN=isptrackd, SANs: localhost, 127.0.0.1 and the names given);
 # DIR/consumer.pem, consumer-key.pem: a consumer (CN=consumer): may subscribe to body/** and query health;
