@@ -238,3 +238,17 @@ def test_the_clamped_pose_is_the_reference_on_both_paths():
     for name in ("quat", "p_prox", "p_dist", "joint_angle", "joint_axis"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-12, err_msg=name)
     assert a.joint_limit.any()
+
+
+@pytest.mark.parametrize("method", ["zhu2004", "zhu2004_fading", "zhu2004_bias", "zhu2004_robust"])
+def test_the_compiled_batch_run_equals_the_reference_sample_by_sample(method):
+    # fusion.estimate's one compiled call over a whole recording (Zhu2004.run) against the numpy filter
+    # updated sample by sample: the same orientations and flags
+    t, gyr, acc, mag, _ = record("walk", SensorParams(), rate=100, dur=8)
+    G, A, M = (np.stack([v, v[::-1]], axis=1) for v in (gyr, acc, mag))     # two lanes
+    dt = np.full(G.shape[:2], 0.01)
+    (qa, fa), (qb, fb) = both(lambda c: fusion.make_filter(method, 2, compiled=c).run(G, A, M, dt))
+    np.testing.assert_allclose(np.abs((qa * qb).sum(-1)), 1.0, atol=1e-9)
+    np.testing.assert_array_equal(fa, fb)
+    q = fusion.estimate(gyr, acc, mag, 100.0, method)
+    np.testing.assert_allclose(np.abs((q * qa[:, 0]).sum(-1)), 1.0, atol=1e-9)

@@ -86,6 +86,9 @@ def estimate(gyr, acc, mag, rate_hz: float, method: str = DEFAULT,
     mag = np.asarray(mag, dtype=float)
     n = len(gyr)
     f = make_filter(method, 1, params, rate_hz)
+    if isinstance(f, Zhu2004):                 # the batch API: compiled, one call for the whole recording
+        q, fl = f.run(gyr[:, None], acc[:, None], mag[:, None], np.full((n, 1), 1.0 / rate_hz))
+        return (q[:, 0], fl[:, 0]) if return_flags else q[:, 0]
     out = np.empty((n, 4))
     flags = np.empty(n, dtype=np.uint8)
     dt = np.array([1.0 / rate_hz])

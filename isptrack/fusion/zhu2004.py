@@ -565,6 +565,33 @@ class Zhu2004:
                          a(np.broadcast_to(navg, (n,))), a(gyr), self._eye3_b if M is None else a(M), M is not None,
                          self.coef, self._ridge, *self.state.arrays())
 
+    def run(self, gyr, acc, mag, dt) -> tuple[np.ndarray, np.ndarray]:
+        """The batch API: :meth:`update` with every lane at every sample of whole recordings, gyr, acc, mag
+        (N, B, 3) rad/s, m/s^2, uT, dt (N, B) s. Returns the orientation after each sample as quaternions
+        sensor -> world (N, B, 4) [w, x, y, z] and the flags (N, B). Compiled: one call for all of it
+        (kernels.zhu_batch); numpy: sample by sample. The same results either way (tests)."""
+        gyr, acc, mag = (np.asarray(v, dtype=float) for v in (gyr, acc, mag))
+        dt = np.asarray(dt, dtype=float)
+        N, B = gyr.shape[:2]
+        q = np.empty((N, B, 4))
+        fl = np.empty((N, B), dtype=np.uint8)
+        k = 0
+        while k < N and not self._all_init:           # initialisation (the first sample) in Python
+            self.update(gyr[k], acc[k], mag[k], dt[k])
+            q[k], fl[k] = self.quat(), self.flags
+            k += 1
+        if k == N:
+            return q, fl
+        if self.compiled:
+            a = kernels.arg
+            kernels.zhu_batch(a(gyr[k:]), a(acc[k:]), a(mag[k:]), a(dt[k:]), self.p.lever_tau_s > 0, self.coef,
+                              self._ridge, self._eye3_b, *self.state.arrays(), q[k:], fl[k:])
+            return q, fl
+        for j in range(k, N):
+            self.update(gyr[j], acc[j], mag[j], dt[j])
+            q[j], fl[j] = self.quat(), self.flags
+        return q, fl
+
     def matrix(self, dt_ahead=None, pre=None, gyr=None) -> np.ndarray:
         """R_world_sensor (B,3,3); ``dt_ahead`` (s, scalar or (B,)) propagates with the last gyro (or
         ``gyr`` (B, 3), rad/s), after the transition ``pre`` (B, 3, 3) from :meth:`transition` of samples

@@ -75,7 +75,7 @@ def _jit(f):
 # the kernels, by the module they mirror (imported after _jit, which they use)
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.tracker import queue_push, queue_take  # noqa: E402
-from isptrack.kernels.zhu2004 import chain_transitions, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
+from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
 
 __all__ = ["ENABLED", "REASON", "status", "use", "arg", "pose", "queue_push", "queue_take", "chain_transitions",
-           "zhu_gather", "zhu_orientation", "zhu_step"]
+           "zhu_batch", "zhu_gather", "zhu_orientation", "zhu_step"]

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from isptrack.kernels import _jit
-from isptrack.kernels.rotations import _mul3, _rotvec, _triad
+from isptrack.kernels.rotations import _mul3, _quat, _rotvec, _triad
 
 
 @_jit
@@ -169,16 +169,8 @@ def zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, 
 
 
 @_jit
-def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
-             x, P, acc_lpf, acc_lpf_rate, lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time,
-             field_norm, field_dip, r_acc, r_mag, lam, flags, last_gyr, initialised):
-    """Zhu2004._step for every segment where ``run``, the state arrays updated in place: predict over dt
-    (B,) with the transitions Phi (B, 3, 3), then update with the measurement (acc, mag) averaged over navg
-    samples; M (B, 3, 3) maps the lever arm to its acceleration (if ``use_M``); ``prm`` the filter's
-    coefficients (``Zhu2004Coefficients``, read by name), ridge (3, 3) the lever fit's regularisation. The
-    arguments from ``x`` on are the fields of ``Zhu2004State`` in their order (``last_gyr`` and
-    ``initialised`` are not touched here)."""
-    B, ns = x.shape
+def _scratch(ns):
+    """The step's working arrays for a state of ns entries (allocated once per call, or once per batch)."""
     F = np.zeros((ns, ns))
     FP = np.empty((ns, ns))
     FPF = np.empty((ns, ns))
@@ -198,6 +190,31 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
     ph = np.empty((3, 3))
     MtM = np.empty((3, 3))
     rhs = np.empty(3)
+    return F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs
+
+
+@_jit
+def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
+             x, P, acc_lpf, acc_lpf_rate, lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time,
+             field_norm, field_dip, r_acc, r_mag, lam, flags, last_gyr, initialised):
+    """Zhu2004._step for every segment where ``run``, the state arrays updated in place: predict over dt
+    (B,) with the transitions Phi (B, 3, 3), then update with the measurement (acc, mag) averaged over navg
+    samples; M (B, 3, 3) maps the lever arm to its acceleration (if ``use_M``); ``prm`` the filter's
+    coefficients (``Zhu2004Coefficients``, read by name), ridge (3, 3) the lever fit's regularisation. The
+    arguments from ``x`` on are the fields of ``Zhu2004State`` in their order (``last_gyr`` and
+    ``initialised`` are not touched here)."""
+    F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
+    _step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate, lever, lever_A,
+          lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam, flags, F, FP, FPF,
+          Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
+
+
+@_jit
+def _step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate, lever, lever_A,
+          lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam, flags, F, FP, FPF,
+          Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs):
+    """The step itself, on the working arrays of :func:`_scratch` (which it leaves as it needs them)."""
+    B, ns = x.shape
     s2, bias2 = prm.gyr2, prm.bias2
     for i in range(B):
         if not run[i]:
@@ -433,3 +450,44 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
                     m = 0.5 * (Pi[r, c] + Pi[c, r])
                     Pi[r, c] = m
                     Pi[c, r] = m
+
+
+@_jit
+def zhu_batch(gyr, acc, mag, dt, use_M, prm, ridge, eye3, x, P, acc_lpf, acc_lpf_rate, lever, lever_A, lever_b,
+              rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam, flags, last_gyr,
+              initialised, out_q, out_flags):
+    """Zhu2004.update sample after sample over whole recordings, in one call: gyr, acc, mag (N, B, 3), dt
+    (N, B) s, every lane initialised and running at every sample; the orientation after each sample as
+    quaternions sensor -> world into out_q (N, B, 4) and the flags into out_flags (N, B). The state
+    arguments are ``Zhu2004State``'s fields, updated in place (the batch API, fusion.estimate)."""
+    N, B = gyr.shape[0], gyr.shape[1]
+    C = np.empty((B, 3, 3))
+    T = np.empty(B)
+    z = np.empty((B, 6))
+    gm = np.empty((B, 3))
+    last = np.empty((B, 3))
+    nz = np.empty(B)
+    M = np.empty((B, 3, 3))
+    counts = np.ones(B, dtype=np.int64)
+    run = np.ones(B, dtype=np.bool_)
+    R = np.empty((3, 3))
+    bias = np.zeros((B, 3))
+    za = np.empty((B, 3))
+    zm = np.empty((B, 3))
+    F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
+    for k in range(N):
+        if x.shape[1] == 9:
+            bias[:, :] = x[:, 6:9]
+        zhu_gather(gyr[k].reshape((B, 1, 3)), acc[k].reshape((B, 1, 3)), mag[k].reshape((B, 1, 3)),
+                   dt[k].reshape((B, 1)), counts, bias, last_gyr, prm.gyr_prev_weight, C, T, z, gm, last, nz, M)
+        last_gyr[:, :] = last
+        za[:, :] = z[:, :3]
+        zm[:, :] = z[:, 3:]
+        Mk = M if use_M else eye3
+        _step(C, T, za, zm, run, nz, gm, Mk, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate,
+              lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam,
+              flags, F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
+        for i in range(B):
+            _triad(x[i, 0], x[i, 1], x[i, 2], x[i, 3], x[i, 4], x[i, 5], R)
+            _quat(R, out_q[k, i])
+            out_flags[k, i] = flags[i]
