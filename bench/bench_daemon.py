@@ -133,7 +133,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     return dict(cpu=100 * (c1 - c0) / (t1 - t0), rss=rss, jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
                 work50=lp["work_us_p50"], work99=lp["work_us_p99"],
                 over=lp["overruns"], ticks=lp["ticks"], skipped=lp["skipped"] - s0, hz=lp["measured_hz"],
-                got_min=min(got[1:] if slow_ms else got), got_slow=got[0] if slow_ms else None,
+                got_min=min(got[1:] if slow_ms else got), fps=min(r["per_s"] for r in fast),
+                got_slow=got[0] if slow_ms else None,
                 lat50=float(np.median([r["lat50"] for r in fast])), lat99=max(r["lat99"] for r in fast),
                 delay=h["loop"].get("delay_ms"), rate=min(i["rate_hz"] for i in h["isp"]))
 
@@ -169,7 +170,7 @@ def main():
         try:
             print(f"{'tree':>5} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
                   f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} {'overrun':>10} "
-                  f"{'skip':>4} | {'frames':>7} "
+                  f"{'skip':>4} | {'frames':>7} {'per s':>6} "
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
             for tree in (("base", a.base), ("this", None)) if a.base else (("this", None),):
                 for loop_hz, delay, per_key, reader, subs, key, slow, label in cases:
@@ -180,12 +181,13 @@ def main():
                           f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"
-                          f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {slow_s} | "
+                          f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {r['fps']:6.1f} {slow_s} | "
                           f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms", flush=True)
         finally:
             sim.send_signal(signal.SIGTERM)
             sim.wait(10)
-    print("frames: the share of ticks the worst consumer received (by tick number); lat: from the instant a")
+    print("frames: the share of ticks the worst consumer received (by tick number; skipped ticks have no number),")
+    print("per s: the frames it received per second (the loop's rate less its skipped ticks); lat: from the instant a")
     print("frame describes to its receipt, so it includes the loop's delay")
 
 

@@ -68,7 +68,8 @@ def main():
         t = np.array(sorted(set(ticks)))
         x = np.array(lat)
     span = int(t[-1] - t[0] + 1) if len(t) else 0
-    print(json.dumps({"frames": int(len(t)), "span": span, "missing": span - int(len(t)), "other": other[0],
+    print(json.dumps({"frames": int(len(t)), "span": span, "per_s": len(t) / a.seconds,
+                       "missing": span - int(len(t)), "other": other[0],
                       "lat50": float(np.percentile(x, 50)) if len(x) else None,
                       "lat99": float(np.percentile(x, 99)) if len(x) else None,
                       "lat999": float(np.percentile(x, 99.9)) if len(x) else None}), flush=True)

@@ -215,8 +215,8 @@ class AutoDelayParams:
     quantile: float = 99.9       # of each ISP's arrival delays the delay covers, %
     margin_ms: float = 0.5       # on top: the reader's own hand-over and the tick's wake-up
     min_ms: float = 1.0
-    max_ms: float = 6.0          # beyond it the gyro predicts (loop.delay_max_ms; bench/bench_latency.py)
-    start_ms: float = 6.0        # until every ISP has been measured
+    max_ms: float = 4.0          # beyond it the gyro predicts (loop.delay_max_ms; bench/bench_latency.py)
+    start_ms: float = 4.0        # until every ISP has been measured
     up_per_tick: float = 0.5     # the delay grows by at most this share of a period per tick, and ...
     down_per_tick: float = 0.02  # ... shrinks by at most this: the instants ticks describe still advance
 
