@@ -55,10 +55,10 @@ if [ ! -e "$etc/config-tls.toml" ]; then
   say "wrote $etc/config-tls.toml (TLS and access control: certificates in $etc/zenoh/certs)"
 fi
 install -d -m 0755 "$etc/zenoh"
-for f in daemon.json5 consumer.json5 make-certs.sh; do
+for f in daemon.json5 consumer.json5 local.json5 make-certs.sh make-users.sh; do
   [ -e "$etc/zenoh/$f" ] || install -m 0644 "$src/deploy/zenoh/$f" "$etc/zenoh/$f"
 done
-chmod 0755 "$etc/zenoh/make-certs.sh"
+chmod 0755 "$etc/zenoh/make-certs.sh" "$etc/zenoh/make-users.sh"
 install -d -m 0750 "$root/var/lib/isptrack"
 install -D -m 0755 "$src/deploy/docker/healthcheck.sh" "$root$PREFIX/deploy/healthcheck.sh"
 

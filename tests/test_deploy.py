@@ -203,6 +203,64 @@ def test_remote_access_over_mutual_tls_with_access_control(tmp_path):
         assert d.wait(10) == 0, (tmp_path / "d.log").read_text()
 
 
+def test_local_access_control_keeps_calibrate_and_record_to_operators(tmp_path):
+    # one machine, several users, no TLS: deploy/zenoh/local.json5 with the credentials make-users.sh
+    # writes. Anyone with the consumer file watches; only the operator file calibrates or records;
+    # without credentials, nothing; nobody may publish under body/**
+    zdir = tmp_path / "zenoh"
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    subprocess.run(["bash", str(ROOT / "deploy/zenoh/make-users.sh"), str(zdir), ep], check=True,
+                   capture_output=True)
+    assert oct((zdir / "operator-local.json5").stat().st_mode & 0o777) == "0o600"
+    zd = tmp_path / "local.json5"
+    zd.write_text((ROOT / "deploy/zenoh/local.json5").read_text().replace("/etc/isptrack/zenoh", str(zdir))
+                  .replace("tcp/127.0.0.1:7447", ep))
+    d = start_daemon(tmp_path, ['mode = "router"', "listen = []", f'config_file = "{zd}"'])
+    consumer, operator = str(zdir / "consumer-local.json5"), str(zdir / "operator-local.json5")
+    anon = tmp_path / "anon.json5"
+    anon.write_text('{ mode: "client", connect: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } } }'
+                    % ep)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            r = subprocess.run([tool("isptrack"), "echo", "body/s1/frame", "--count", "3", "--duration", "5", "-c",
+                                consumer], capture_output=True, text=True, timeout=60)
+            lines = [json.loads(x) for x in r.stdout.splitlines()]
+            if len(lines) >= 3 or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert len(lines) >= 3, r.stderr
+        r = subprocess.run([tool("isptrack"), "health", "--json", "-c", consumer], capture_output=True, text=True,
+                           timeout=60)
+        assert '"subject": "s1"' in r.stdout, r.stderr
+        r = subprocess.run([tool("isptrack"), "health", "--timeout", "3", "-c", str(anon)], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode != 0 and '"subject"' not in r.stdout
+        for args in (["calibrate"], ["recording", "start"]):
+            r = subprocess.run([tool("isptrack"), *args, "--timeout", "3", "-c", consumer], capture_output=True,
+                               text=True, timeout=60)
+            assert r.returncode != 0 and "no daemon answered" in r.stderr, (args, r.stdout, r.stderr)
+        r = subprocess.run([tool("isptrack"), "recording", "status", "--timeout", "8", "-c", operator],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "recording" in r.stdout, r.stdout + r.stderr
+        # a consumer publishing a fake frame: the daemon's router does not pass it to the other consumer
+        import zenoh
+        got = []
+        with zenoh.open(zenoh.Config.from_file(consumer)) as a, zenoh.open(zenoh.Config.from_file(operator)) as b:
+            sub = b.declare_subscriber("body/fake/**", lambda smp: got.append(smp))
+            time.sleep(1.0)
+            for _ in range(5):
+                a.put("body/fake/frame", b"forged")
+                time.sleep(0.1)
+            time.sleep(1.0)
+            sub.undeclare()
+        assert got == []
+    finally:
+        d.terminate()
+        assert d.wait(10) == 0, (tmp_path / "d.log").read_text()
+
+
 def test_list_reports_attached_isps(tmp_path):
     sim = subprocess.Popen([tool("isptrack"), "sim", "--dir", str(tmp_path / "p"), "--segments", "head,foot_l"],
                            stderr=subprocess.DEVNULL)
