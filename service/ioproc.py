@@ -50,8 +50,8 @@ OUTBOX_MAX = 8 << 20          # bytes waiting for the daemon to read; beyond thi
 _HDR = struct.Struct("<IB")
 MAX_FRAME = 256 << 20         # no frame is larger: a header saying so means the stream is broken
 HANG_S = 3.0                  # a child silent this long hangs (it reports its state every STATE_EVERY_S)
-RESTART_MIN_S, RESTART_MAX_S = 0.5, 30.0   # restarts of a child that keeps crashing back off up to this
-RESTART_RESET_S = 60.0        # a child that ran this long before ending is restarted at once again
+RESTART_MIN_S, RESTART_MAX_S = 0.2, 30.0   # restarts of a child that keeps crashing back off up to this
+RESTART_RESET_S = 5.0         # a child that ran this long before ending is restarted at once again
 
 
 class _Hung(Exception):

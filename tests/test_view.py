@@ -23,6 +23,7 @@ if chromium_path() is None:
 
 OK = np.array([0x4F, 0xC3, 0xF7]) / 255
 BAD = np.array([0xE5, 0x39, 0x35]) / 255
+ACC = np.array([0xFF, 0xA0, 0x00]) / 255
 UNPLUG_AT, UNPLUG_S = 14.0, 8.0
 
 
@@ -99,7 +100,9 @@ def test_live_view_in_chromium(tmp_path):
         png = b.screenshot()
         (tmp_path / "view.png").write_bytes(png)
         c = scene_pixels(b, png)
-        assert count_color(a, OK) > 500 and count_color(c, OK) > 500, "no figure in the tracking color"
+        # drawn as tracked: blue, or amber where the filter ignores an accelerometer (the feet, walking)
+        tracked = [count_color(x, OK) + count_color(x, ACC) for x in (a, c)]
+        assert min(tracked) > 500 and count_color(a, OK) > 200, f"no figure in the tracking colors: {tracked}"
         moved = (np.abs(a - c).max(axis=2) > 0.1).mean()
         assert moved > 0.001, f"the figure did not move ({moved:.5f} of the pixels changed)"
         assert b.eval("isptrackView.fps") > 5
