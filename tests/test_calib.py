@@ -131,10 +131,14 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path, reader):
     d = start()
     try:
         health()
-        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "magnetometer", "--isp", "upper_trunk", *ep],
-                           capture_output=True, text=True, timeout=200)
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert "upper_trunk: ok" in r.stdout and "%" in r.stdout          # progress was shown
+        # the magnetometer procedure (30 s of tumbling) with the I/O process, whose pipe the captures cross;
+        # the thread's in-process captures are proven by the gyro procedures below
+        mag = reader == "process"
+        if mag:
+            r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "magnetometer", "--isp", "upper_trunk",
+                                *ep], capture_output=True, text=True, timeout=200)
+            assert r.returncode == 0, r.stdout + r.stderr
+            assert "upper_trunk: ok" in r.stdout and "%" in r.stdout          # progress was shown
         r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "head", *ep],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
@@ -152,9 +156,11 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path, reader):
     by = {x["segment"]: x for x in h["isp"]}
     files = {p.stem: json.loads(p.read_text()) for p in (tmp_path / "sensors").glob("*.json")}
     ut, hd = by["upper_trunk"], by["head"]
-    assert ut["serial"] in files and hd["serial"] in files
+    assert (ut["serial"] in files) == mag and hd["serial"] in files
     # against the simulator's truth
     for seg, url in urls.items():
+        if seg == "upper_trunk" and not mag:
+            continue
         opts = SimOptions.from_query(url.split("?")[1])
         e = make_isp(seg, opts, make_motion(opts.motion))
         c = calib.SensorCalibration.from_dict(files[by[seg]["serial"]])
@@ -162,12 +168,13 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path, reader):
             np.testing.assert_allclose(c.mag_offset, e.model.hard, atol=1.0)
         else:   # 10 s at 0.5 deg/s per-sample noise: 1 sigma 0.016 deg/s, plus the bias's own random walk
             np.testing.assert_allclose(c.gyr_bias, e.model.b_gyr, atol=np.radians(0.1))
-    assert "magnetometer" in ut["sensor_calibration"] and "gyro" in hd["sensor_calibration"]
+    assert (not mag or "magnetometer" in ut["sensor_calibration"]) and "gyro" in hd["sensor_calibration"]
     d = start()        # a restart keeps each ISP's own calibration
     try:
         h = health()
         by = {x["segment"]: x for x in h["isp"]}
-        assert by["upper_trunk"]["sensor_calibration"]["magnetometer"]["coverage"] > 0.85
+        if mag:
+            assert by["upper_trunk"]["sensor_calibration"]["magnetometer"]["coverage"] > 0.85
         assert "gyro" in by["head"]["sensor_calibration"]
     finally:
         d.terminate()
