@@ -45,7 +45,8 @@ class Recorder:
         self._bytes = 0
         self.errors = 0
         self.dropped = 0                   # records the queue had no room for
-        self.records = 0                   # records written
+        self.records = 0                   # records on disk (flushed to the file system)
+        self._pending = 0                  # records written into the file's buffer since the last flush
         self.files: list[str] = []
         self.state = "starting"            # writing, waiting for space, stopped
         self.last_error: str | None = None
@@ -133,7 +134,9 @@ class Recorder:
         self._bytes += len(data)
 
     def _sync(self) -> None:
-        self.f.flush()
+        self.f.flush()                     # raises on a full disk: _fail counts the buffer's records dropped
+        self.records += self._pending
+        self._pending = 0
         os.fsync(self.f.fileno())
         self._synced = time.monotonic()
 
@@ -143,6 +146,12 @@ class Recorder:
             return
         try:
             f.flush()
+        except OSError:
+            self.dropped += self._pending
+        else:
+            self.records += self._pending
+        self._pending = 0
+        try:
             os.fsync(f.fileno())
         except OSError:
             pass
@@ -155,6 +164,8 @@ class Recorder:
         """A write failed: close the part; resume in a new one when there is space (``_resume``)."""
         self.errors += 1
         self.last_error = str(e)
+        self.dropped += self._pending      # what the buffer held did not reach the disk
+        self._pending = 0
         log.error("recording to %s failed: %s (the part is closed; a new one starts when space returns)",
                   self.path, e)
         self._close_part()
@@ -197,7 +208,7 @@ class Recorder:
                         self.part += 1
                         self._open()
                     self._write(rec)
-                    self.records += 1
+                    self._pending += 1
                 if now - self._synced >= self.fsync_s:
                     self._sync()
                     if self.min_free_bytes and self._free() < self.min_free_bytes:

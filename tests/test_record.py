@@ -375,4 +375,6 @@ def test_a_full_disk_closes_the_part_and_recording_resumes_in_a_new_one(tmp_path
             recs = list(recording.read(fh))
         assert recs[0]["k"] == "header"          # every part opens with its header and reads back
         total += len(recs) - 1
-    assert total >= int(records) - int(nfiles) and int(records) + int(dropped) <= 400
+    # every record is counted once: on disk (records: flushed), or dropped (a failed flush's buffer, a full
+    # queue, waiting for space); what was counted on disk reads back (a failed part may end in a fragment)
+    assert total >= int(records) and int(records) + int(dropped) <= 400
