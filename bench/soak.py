@@ -33,7 +33,6 @@ import sys
 import tempfile
 import threading
 import time
-import tty
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +41,7 @@ import zenoh
 from isptrack import protocol as P
 from isptrack import recording
 from isptrack.body import SEGMENTS
+from service.simpty import PtyPort
 
 BIN = Path(sys.executable).parent
 HERE = Path(__file__).parent
@@ -58,28 +58,17 @@ class Pack:
         self.serial = f"SOAK{i:04d}"
         self.clock = 1_000_000 * (i + 1)
         self.k = 0
-        self.fd = self.slave = None
         self.down_until = 0.0
         self.junk = b""
         self.t_next_info = 0.0
-        self.open()
+        self.port = PtyPort(path)               # the simulator's pty (plug, unplug, non-blocking writes)
 
-    def open(self):
-        m, s = os.openpty()
-        tty.setraw(s)
-        os.set_blocking(m, False)
-        tmp = str(self.path) + ".tmp"
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        os.symlink(os.ttyname(s), tmp)
-        os.replace(tmp, self.path)
-        self.fd, self.slave = m, s
+    @property
+    def up(self) -> bool:
+        return self.port.master is not None
 
     def unplug(self, dur: float):
-        os.unlink(self.path)
-        for fd in (self.fd, self.slave):
-            os.close(fd)
-        self.fd = None
+        self.port.unplug()
         self.down_until = time.monotonic() + dur
 
     def swap(self):
@@ -88,11 +77,11 @@ class Pack:
         self.t_next_info = 0.0
 
     def write(self, now: float, t: float):
-        if self.fd is None:
+        if not self.up:
             if now < self.down_until:
                 self.k = int(t * RATE)          # the pack goes on sampling while unplugged
                 return
-            self.open()
+            self.port.plug()
             self.t_next_info = 0.0
         out = bytearray()
         if now >= self.t_next_info:
@@ -108,10 +97,7 @@ class Pack:
             self.k = k1
         out += self.junk
         self.junk = b""
-        try:
-            os.write(self.fd, bytes(out))
-        except (BlockingIOError, OSError):
-            pass                                  # nobody reading now: the bytes are lost (counted as gaps)
+        self.port.write(bytes(out))               # nobody reading: held, then dropped (counted as gaps)
 
 
 def free_port():
@@ -235,7 +221,7 @@ def main() -> int:
             next_fault = now + random.expovariate(1 / a.every)
             kind = random.choice(["unplug", "swap", "garbage", "kill_io", "consumer", "record", "calibrate"])
             busy = {seg for _, seg, _, _ in pending}
-            free = [p for p in packs if SEGMENTS[p.i] not in busy and p.fd is not None]
+            free = [p for p in packs if SEGMENTS[p.i] not in busy and p.up]
             if kind in ("unplug", "swap", "garbage") and (not free or "*" in busy):
                 continue
             if kind == "kill_io" and pending:
