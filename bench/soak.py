@@ -15,7 +15,7 @@ the daemon reading them in its I/O process, and at random:
 - calibration queries (npose, gyro) at random.
 
 Invariants, checked every 0.25 s: the daemon never exits; every pack is valid again within 1.5 s of its
-fault ending (3 s after an I/O process kill, which restarts every pack); every garbage byte and every
+fault ending (also after an I/O process kill, which restarts every pack); every garbage byte and every
 lost sample is counted (corrupt and lost in health never decrease, corrupt grows with each flood); each
 recording reads back whole and the last one replays (isptrackd --replay --fast).
 """
@@ -46,8 +46,9 @@ from service.simpty import PtyPort
 BIN = Path(sys.executable).parent
 HERE = Path(__file__).parent
 RATE = 100
+FAULTS = ("unplug", "swap", "garbage", "kill_io", "consumer", "record", "calibrate")
 BACK_S = 1.5            # a pack is back within this of its fault ending
-BACK_KILL_S = 3.0       # after kill -9 of the I/O process: the process restarts, then every port reopens
+BACK_KILL_S = 1.5       # after kill -9 of the I/O process: the spare takes over and reopens every port
 
 
 class Pack:
@@ -111,7 +112,12 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--every", type=float, default=2.0, help="mean seconds between faults")
+    ap.add_argument("--faults", default=",".join(FAULTS),
+                    help=f"the kinds to inject, comma-separated (default: all of {','.join(FAULTS)})")
     a = ap.parse_args()
+    kinds = [k for k in a.faults.split(",") if k]
+    if not kinds or set(kinds) - set(FAULTS):
+        ap.error(f"--faults: choose from {','.join(FAULTS)}")
     random.seed(a.seed)
     tmp = Path(tempfile.mkdtemp(prefix="isptrack-soak-"))
     (tmp / "ports").mkdir()
@@ -149,6 +155,7 @@ def main() -> int:
     injected: dict[str, int] = {}
     survived: dict[str, int] = {}
     worst: dict[str, float] = {}
+    backs: dict[str, list[float]] = {}
     pending: list[tuple[str, str, float, float]] = []   # (kind, segment or "*", fault end, limit)
     consumers: list[tuple[subprocess.Popen, float]] = []
     recording_on = False
@@ -208,6 +215,7 @@ def main() -> int:
                     pending.remove(item)
                     survived[kind] = survived.get(kind, 0) + 1
                     worst[kind] = max(worst.get(kind, 0.0), now - t_end)
+                    backs.setdefault(kind, []).append(now - t_end)
                 elif now - t_end > limit:
                     pending.remove(item)
                     broken.append(f"{kind} of {seg}: not back {now - t_end:.1f} s after the fault ended")
@@ -219,7 +227,7 @@ def main() -> int:
             if now < next_fault:
                 continue
             next_fault = now + random.expovariate(1 / a.every)
-            kind = random.choice(["unplug", "swap", "garbage", "kill_io", "consumer", "record", "calibrate"])
+            kind = random.choice(kinds)
             busy = {seg for _, seg, _, _ in pending}
             free = [p for p in packs if SEGMENTS[p.i] not in busy and p.up]
             if kind in ("unplug", "swap", "garbage") and (not free or "*" in busy):
@@ -304,9 +312,11 @@ def main() -> int:
     if tmpfs:
         subprocess.run(["umount", str(rec_dir)], capture_output=True)
     print(f"soak: {a.minutes:g} min, seed {a.seed}; recordings on a 3 MB tmpfs: {'yes' if tmpfs else 'no (skipped)'}")
-    print(f"{'fault':<10} {'injected':>8} {'survived':>8} {'worst back s':>12}")
+    print(f"{'fault':<10} {'injected':>8} {'survived':>8} {'median back s':>13} {'worst back s':>12}")
     for k in sorted(set(injected) | set(survived)):
-        print(f"{k:<10} {injected.get(k, 0):>8} {survived.get(k, 0):>8} {worst.get(k, float('nan')):>12.2f}")
+        med = float(np.median(backs[k])) if backs.get(k) else float("nan")
+        print(f"{k:<10} {injected.get(k, 0):>8} {survived.get(k, 0):>8} {med:>13.2f} "
+              f"{worst.get(k, float('nan')):>12.2f}")
     io = h.get("io", {})
     print(f"counted: corrupt frames and resyncs {last['corrupt']}, lost {last['lost']}, "
           f"I/O restarts {io.get('restarts')}, recordings {len(files)}; daemon log {tmp / 'daemon.log'}")

@@ -54,6 +54,8 @@ class LoopConfig(_Model):
     io_reader: Literal["auto", "process", "thread"] = Field(
         "auto", description="read the ports in a process of their own or in a thread of the daemon (which "
                             "shares the interpreter lock with the loop); auto: a process above 250 Hz")
+    io_spare: bool = Field(True, description="with the I/O process: keep a spare one started, imports done, "
+                                             "so that a restart only opens the ports (about 30 MB)")
 
     @property
     def io_in_process(self) -> bool:

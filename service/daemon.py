@@ -82,7 +82,8 @@ class Daemon:
         self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")
         if cfg.loop.io_in_process and replay is None:
-            self.ports = IoProcess(cfg.isp, segs, cfg.loop.io_period_s, calstore=self.calstore)
+            self.ports = IoProcess(cfg.isp, segs, cfg.loop.io_period_s, calstore=self.calstore,
+                                   spare=cfg.loop.io_spare)
         else:
             self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore,
                                      segments=segs)

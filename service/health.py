@@ -99,7 +99,8 @@ def health(daemon, res=None) -> dict:
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},
             "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect},
-            "io": ({"process": ports.pid, "restarts": ports.restarts, "bad_frames": ports.bad_frames,
+            "io": ({"process": ports.pid, "spare": ports.spare_pid, "restarts": ports.restarts,
+                    "bad_frames": ports.bad_frames,
                     "last_error": ports.last_error, "progress_age_s": round(age, 3)} if isinstance(ports, IoProcess)
                    else {"process": None, "progress_age_s": round(age, 3)}),
             "calibration": {**daemon.last_calibration, "functional": daemon.functional_summary(),

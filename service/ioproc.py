@@ -52,6 +52,7 @@ MAX_FRAME = 256 << 20         # no frame is larger: a header saying so means the
 HANG_S = 3.0                  # a child silent this long hangs (it reports its state every STATE_EVERY_S)
 RESTART_MIN_S, RESTART_MAX_S = 0.2, 30.0   # restarts of a child that keeps crashing back off up to this
 RESTART_RESET_S = 5.0         # a child that ran this long before ending is restarted at once again
+SPARE_AFTER_S = 1.0           # a spare child is started this long after a child starts (not to slow its start)
 
 
 class _Hung(Exception):
@@ -138,7 +139,9 @@ def _state(pm: PortManager, store: _CycleStore) -> dict:
 
 
 def child_main() -> int:
-    """``python -m service.ioproc``: the first stdin line is the set-up (JSON), then commands."""
+    """``python -m service.ioproc``: the first stdin line is the set-up (JSON), then commands. Everything is
+    imported before the set-up is read, so that a spare child waiting for it starts at once."""
+    from service import sensorcal, systemd
     # Ctrl-C and systemd's SIGTERM are the daemon's to handle: it stops this process (or, gone, closes stdin)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -153,7 +156,6 @@ def child_main() -> int:
     setup = json.loads(line)
     frames_fd = sys.stdout.fileno()
     sys.stdout = sys.stderr                               # a stray print must not corrupt the frames
-    from service import sensorcal, systemd
     systemd.setup_logging(setup.get("log_level", "INFO"))
     out = _Outbox(frames_fd)
     calstore = sensorcal.Store(setup["calstore"]) if setup.get("calstore") else None
@@ -239,7 +241,7 @@ class IoProcess(Reader):
     the recorder and the raw tap are commands to it, sent again when a restarted child starts."""
 
     def __init__(self, isps: list[IspConfig], segments: list[str], io_period_s: float, calstore=None,
-                 buffer_capacity: int = 8192):
+                 buffer_capacity: int = 8192, spare: bool = True):
         self.store = SampleStore(segments, buffer_capacity)
         self._setup = {"isps": [i.model_dump() for i in isps], "segments": list(segments),
                        "io_period_s": io_period_s, "calstore": str(calstore.dir) if calstore is not None else None,
@@ -261,11 +263,20 @@ class IoProcess(Reader):
         self.hang_s = HANG_S
         self.pid = None
         self._proc: subprocess.Popen | None = None
+        self.keep_spare = spare           # a child started ahead, waiting for its set-up: restarts skip imports
+        self._spare: subprocess.Popen | None = None
+        self._spawned = 0.0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     # --- the Reader interface
+    @property
+    def spare_pid(self) -> int | None:
+        """The waiting spare child's pid (health ``io.spare``), or None."""
+        sp = self._spare
+        return sp.pid if sp is not None else None
+
     def progress_age_s(self) -> float:
         """Seconds since the child last sent anything (ten times a second while it runs)."""
         return time.monotonic() - self.last_rx
@@ -325,11 +336,21 @@ class IoProcess(Reader):
         self._thread = threading.Thread(target=self._run, name="isptrack-io-rx", daemon=True)
         self._thread.start()
 
+    @staticmethod
+    def _launch() -> subprocess.Popen:
+        # the reader needs no compiled kernels: without numba (LLVM) it takes ~60 MB instead of ~110
+        return subprocess.Popen([sys.executable, "-m", "service.ioproc"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, bufsize=0, env=dict(os.environ, ISPTRACK_JIT="0"))
+
     def _spawn(self) -> None:
         with self._lock:
-            # the reader needs no compiled kernels: without numba (LLVM) it takes ~60 MB instead of ~110
-            self._proc = subprocess.Popen([sys.executable, "-m", "service.ioproc"], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE, bufsize=0, env=dict(os.environ, ISPTRACK_JIT="0"))
+            spare, self._spare = self._spare, None
+            if spare is not None and spare.poll() is None:
+                self._proc = spare                     # imported already: it only opens the ports
+            else:
+                self._drop(spare)
+                self._proc = self._launch()
+            self._spawned = time.monotonic()
             self.pid = self._proc.pid
             self._proc.stdin.write((json.dumps(self._setup) + "\n").encode())
             self._proc.stdin.flush()
@@ -339,11 +360,30 @@ class IoProcess(Reader):
             self._command({"cmd": "capture", "segment": seg, "on": True})
         log.info("I/O process %d started", self.pid)
 
+    @staticmethod
+    def _drop(proc: subprocess.Popen | None) -> None:
+        """End a child that never got its set-up (the spare)."""
+        if proc is not None:
+            proc.kill()
+            proc.wait()
+            proc.stdin.close()
+            proc.stdout.close()
+
+    def _spare_up(self) -> None:
+        """Start the spare child once the running one has been up a while (its imports, ~0.5 s of a core,
+        would otherwise slow the start that matters)."""
+        if self.keep_spare and self._spare is None and time.monotonic() - self._spawned > SPARE_AFTER_S:
+            with self._lock:
+                if not self._stop.is_set():
+                    self._spare = self._launch()
+
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
         self._command({"cmd": "stop"})
         with self._lock:
+            spare, self._spare = self._spare, None
             proc = self._proc
+        self._drop(spare)
         if proc is not None:
             try:
                 proc.wait(timeout)
@@ -377,11 +417,14 @@ class IoProcess(Reader):
             code = proc.wait()
             self.restarts += 1
             self.last_error = f"I/O process {self.pid} {why} (status {code})"
-            # a child that crashes at once again and again is restarted ever more slowly (up to 30 s)
-            backoff = RESTART_MIN_S if time.monotonic() - started > RESTART_RESET_S else min(RESTART_MAX_S,
-                                                                                            backoff * 2)
-            log.error("%s: starting it again in %.1f s", self.last_error, backoff)
-            if self._stop.wait(backoff):
+            # a child that ran a while is restarted at once; one that crashes at once again and again, ever
+            # more slowly (0.2 s doubling up to 30 s)
+            if time.monotonic() - started > RESTART_RESET_S:
+                backoff, wait = RESTART_MIN_S, 0.0
+            else:
+                wait, backoff = backoff, min(RESTART_MAX_S, backoff * 2)
+            log.error("%s: starting it again in %.1f s", self.last_error, wait)
+            if self._stop.wait(wait):
                 break
             self._spawn()
 
@@ -415,6 +458,8 @@ class IoProcess(Reader):
             if body is None:
                 return "ended"
             self.last_rx = time.monotonic()
+            if self._spare is None:
+                self._spare_up()
             try:
                 if kind == ord("S"):
                     self._samples(body)

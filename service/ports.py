@@ -34,7 +34,7 @@ if "service.urlhandler" not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append("service.urlhandler")
 
 BACKOFF_MIN_S = 0.05
-BACKOFF_MAX_S = 0.5
+BACKOFF_MAX_S = 0.25
 
 
 class SampleStore:

@@ -269,8 +269,9 @@ def test_per_joint_and_per_segment_keys_reach_their_subscribers(run):
 def test_io_process_killed_is_started_again_and_streams(run):
     run.wait_sim(UNPLUG[1] + UNPLUG[2] + 2.0)               # past the unplug test's window
     h = run.health()
-    pid, restarts = h["io"]["process"], h["io"]["restarts"]
+    pid, restarts, spare = h["io"]["process"], h["io"]["restarts"], h["io"]["spare"]
     assert pid and pid != run.daemon.pid
+    assert spare and spare != pid                          # imported already, waiting for its set-up
     os.kill(pid, signal.SIGKILL)
     deadline = time.monotonic() + 20
     while True:
@@ -279,6 +280,13 @@ def test_io_process_killed_is_started_again_and_streams(run):
         if h["io"]["restarts"] == restarts + 1 and h["io"]["process"] != pid and all(x["valid"] for x in h["isp"]):
             break
         assert time.monotonic() < deadline and run.daemon.poll() is None, (h["io"], run.log())
+    assert h["io"]["process"] == spare                      # the spare took over; another waits
+    for _ in range(20):                                     # and a new spare waits, a second or so later
+        if run.health()["io"]["spare"] not in (None, pid, spare):
+            break
+        time.sleep(0.5)
+    else:
+        raise AssertionError(f"no new spare I/O process: {run.health()['io']}")
     n0 = len(run.frames)
     time.sleep(1.0)
     recent = decoded(run)[n0:]

@@ -39,10 +39,12 @@ def drain_counts(pm, counts, keep=None):
             keep[s].append((time.monotonic_ns(), rows[i, :k].copy()))
 
 
-def run(tmp_path, seconds, extra=(), keep=None):
+def run(tmp_path, seconds, extra=(), keep=None, meanwhile=None):
     w = start_writer(tmp_path, "--seconds", str(seconds), *extra)
     pm = PortManager([IspConfig(segment=s, port=str(tmp_path / s)) for s in SEGMENTS])
     pm.start()
+    if meanwhile is not None:
+        threading.Thread(target=meanwhile, args=(pm,), daemon=True).start()
     counts = {}
     lines = []
     stop = threading.Event()
@@ -80,6 +82,34 @@ def test_fifteen_ports_at_1khz_for_10s_lose_nothing(tmp_path):
         assert (c.crc_errors, c.lost_samples, c.dropped_no_info, c.bytes_discarded) == (0, 0, 0, 0), p.url
     assert counts == {s: n for s in SEGMENTS}
     assert not pm.store.dropped.any()
+
+
+def test_captures_started_and_stopped_while_samples_flow_lose_nothing(tmp_path):
+    # a calibration procedure starts, reads and stops its capture from another thread than the one that
+    # ingests (sensorcal): a capture stopped between ingest's check and its append must not fail the port
+    seen = []
+
+    def toggler(pm):
+        t_end = time.monotonic() + 4.0
+        while time.monotonic() < t_end:
+            for s in SEGMENTS:
+                pm.start_capture(s)
+            time.sleep(0.0002)
+            seen.append(sum(len(pm.captured(s)) for s in SEGMENTS))
+            for s in SEGMENTS:
+                pm.stop_capture(s)
+            time.sleep(0.0002)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)                      # the threads interleave as finely as they can
+    try:
+        pm, counts, lines = run(tmp_path, 5, meanwhile=toggler)
+    finally:
+        sys.setswitchinterval(old)
+    n = int(lines[-1][1])
+    assert len(seen) > 500 and sum(seen) > 0         # captures did catch samples
+    for p in pm.ports:
+        assert p.reconnects == 0 and p.errors == 0, (p.url, p.last_error)
+    assert counts == {s: n for s in SEGMENTS}
 
 
 def test_unplug_and_replug_recovers_one_port_only(tmp_path):
