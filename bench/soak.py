@@ -11,7 +11,8 @@ the daemon reading them in its I/O process, and at random:
 - kill -9 of the I/O process;
 - consumers of body/** (bench/subscriber.py) joining and leaving;
 - a raw recording started and stopped over zenoh;
-- a full disk: the recordings on a 3 MB tmpfs (where this machine lets us mount one; else skipped);
+- a full disk: the recordings on a 3 MB tmpfs (where this machine lets us mount one; else skipped), and
+  space freed again while the recorder waits for it (the older recordings deleted, as an operator would);
 - calibration queries (npose, gyro) at random.
 
 Invariants, checked every 0.25 s: the daemon never exits; every pack is valid again within 1.5 s of its
@@ -46,8 +47,9 @@ from service.simpty import PtyPort
 BIN = Path(sys.executable).parent
 HERE = Path(__file__).parent
 RATE = 100
-FAULTS = ("unplug", "swap", "garbage", "kill_io", "consumer", "record", "calibrate")
+FAULTS = ("unplug", "swap", "garbage", "kill_io", "consumer", "record", "calibrate", "free_space")
 BACK_S = 1.5            # a pack is back within this of its fault ending
+BACK_SPACE_S = 3.0      # a recorder waiting for space retries every second
 BACK_KILL_S = 1.5       # after kill -9 of the I/O process: the spare takes over and reopens every port
 
 
@@ -161,6 +163,7 @@ def main() -> int:
     recording_on = False
     last = {"corrupt": 0, "lost": 0}
     floods = 0
+    freed = 0                                 # recordings deleted to free space (not checked at the end)
     kills_seen = [0, None]                    # I/O restarts and pid at the last kill
 
     def health():
@@ -209,6 +212,8 @@ def main() -> int:
                 if now < t_end:
                     continue
                 ok = all(valid.values()) if seg == "*" else valid.get(seg, False)
+                if kind == "free_space":       # back means: writing again, in a new part
+                    ok = h["recording"].get("state") == "writing"
                 if kind == "kill_io":          # back means: a new I/O process, and every pack valid through it
                     ok = ok and h["io"]["restarts"] > kills_seen[0] and h["io"]["process"] != kills_seen[1]
                 if ok:
@@ -234,6 +239,9 @@ def main() -> int:
                 continue
             if kind == "kill_io" and pending:
                 continue
+            rec_state = h["recording"].get("state")
+            if kind == "free_space" and (rec_state != "waiting for space" or "rec" in busy):
+                continue
             injected[kind] = injected.get(kind, 0) + 1
             if kind == "unplug":
                 p = random.choice(free)
@@ -258,6 +266,11 @@ def main() -> int:
                     injected[kind] -= 1
                     continue
                 pending.append((kind, "*", now, BACK_KILL_S))
+            elif kind == "free_space":         # the operator deletes the older recordings of the full disk
+                for f in sorted(rec_dir.glob("*.isprec"))[:-1]:
+                    f.unlink()
+                    freed += 1
+                pending.append((kind, "rec", now, BACK_SPACE_S))
             elif kind == "consumer":
                 secs = random.uniform(1.0, 8.0)
                 consumers.append((subprocess.Popen([sys.executable, str(HERE / "subscriber.py"), "--connect", ep,
@@ -319,7 +332,8 @@ def main() -> int:
               f"{worst.get(k, float('nan')):>12.2f}")
     io = h.get("io", {})
     print(f"counted: corrupt frames and resyncs {last['corrupt']}, lost {last['lost']}, "
-          f"I/O restarts {io.get('restarts')}, recordings {len(files)}; daemon log {tmp / 'daemon.log'}")
+          f"I/O restarts {io.get('restarts')}, recordings {len(files)} (and {freed} deleted to free space); "
+          f"daemon log {tmp / 'daemon.log'}")
     for b in broken:
         print("BROKEN:", b)
     print("PASS" if not broken else f"FAIL: {len(broken)} invariant(s) broken")

@@ -51,8 +51,8 @@ _HDR = struct.Struct("<IB")
 MAX_FRAME = 256 << 20         # no frame is larger: a header saying so means the stream is broken
 HANG_S = 3.0                  # a child silent this long hangs (it reports its state every STATE_EVERY_S)
 RESTART_MIN_S, RESTART_MAX_S = 0.2, 30.0   # restarts of a child that keeps crashing back off up to this
-RESTART_RESET_S = 5.0         # a child that ran this long before ending is restarted at once again
-SPARE_AFTER_S = 1.0           # a spare child is started this long after a child starts (not to slow its start)
+RESTART_BURST, RESTART_WINDOW_S = 5, 10.0  # one that streamed: restarted at once, 5 times in 10 s at most
+SPARE_AFTER_S = 0.5           # a spare child is started this long after a child starts (not to slow its start)
 
 
 class _Hung(Exception):
@@ -266,6 +266,7 @@ class IoProcess(Reader):
         self.keep_spare = spare           # a child started ahead, waiting for its set-up: restarts skip imports
         self._spare: subprocess.Popen | None = None
         self._spawned = 0.0
+        self._streamed = False            # the running child has sent samples
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -401,8 +402,9 @@ class IoProcess(Reader):
     # --- the receiving thread
     def _run(self) -> None:
         backoff = RESTART_MIN_S
+        deaths: list[float] = []
         while not self._stop.is_set():
-            started = time.monotonic()
+            self._streamed = False
             why = "ended"
             try:
                 why = self._receive(self._proc.stdout)
@@ -417,9 +419,12 @@ class IoProcess(Reader):
             code = proc.wait()
             self.restarts += 1
             self.last_error = f"I/O process {self.pid} {why} (status {code})"
-            # a child that ran a while is restarted at once; one that crashes at once again and again, ever
-            # more slowly (0.2 s doubling up to 30 s)
-            if time.monotonic() - started > RESTART_RESET_S:
+            # a child that streamed samples is restarted at once (a kill, a one-off crash), unless that
+            # happened more than RESTART_BURST times in RESTART_WINDOW_S; one that dies before it streams
+            # (a crash loop), ever more slowly: 0.2 s doubling up to 30 s
+            now = time.monotonic()
+            deaths = [t for t in deaths if now - t < RESTART_WINDOW_S] + [now]
+            if self._streamed and len(deaths) <= RESTART_BURST:
                 backoff, wait = RESTART_MIN_S, 0.0
             else:
                 wait, backoff = backoff, min(RESTART_MAX_S, backoff * 2)
@@ -478,6 +483,7 @@ class IoProcess(Reader):
         rows = np.frombuffer(body, dtype=np.float64, count=S * K * WIDTH, offset=8 + 8 * S).reshape(S, K, WIDTH)
         for i in np.flatnonzero(counts):
             self.store.push(int(i), rows[i, :counts[i]])
+        self._streamed = True
 
     def _message(self, m: dict) -> None:
         kind = m.get("kind")
