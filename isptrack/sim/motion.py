@@ -489,6 +489,7 @@ MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, Daily, Functiona
 
 
 def make_motion(name: str, **kw) -> Motion:
+    from isptrack.sim import gait  # noqa: F401  (registers the motions through the room)
     try:
         cls = MOTIONS[name]
     except KeyError:
