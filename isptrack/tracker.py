@@ -27,6 +27,8 @@ from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004Params
+from isptrack.locomotion import FEET as LOCO_FEET
+from isptrack.locomotion import Locomotion, LocomotionParams
 from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 
 MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
@@ -45,6 +47,9 @@ class TickResult:
     flags: np.ndarray           # (S,) uint8 fusion flags (FLAG_ACC, FLAG_MAG, FLAG_FADING)
     consumed: np.ndarray        # (S,) samples consumed this tick
     last_ns: np.ndarray         # (S,) host time of each segment's newest consumed sample (-1: none)
+    contact: np.ndarray | None = None       # (2,) bool, foot_r and foot_l on the floor (None: no feet)
+    contact_conf: np.ndarray | None = None  # (2,) 0..1
+    com: np.ndarray | None = None           # (3,) centre of mass, world, m
 
 
 @dataclass
@@ -81,12 +86,14 @@ class Tracker:
                  batched: bool = True, correct_hz: float | None = None, functional: str = "online",
                  functional_params: FunctionalParams | None = None, gyr_range_rps=32.767,
                  recover_deg: float = 10.0, recover_s: float = 0.5, hold_heading: bool = True,
-                 compiled: bool | None = None):
+                 compiled: bool | None = None, locomotion: str | None = "contacts",
+                 locomotion_params: LocomotionParams | None = None):
         self._args = dict(method=method, rate_hz=rate_hz, timeout_s=timeout_s, params=params, body=body,
                           still_s=still_s, loop_hz=loop_hz, reference=reference, batched=batched,
                           correct_hz=correct_hz, functional=functional, functional_params=functional_params,
                           gyr_range_rps=gyr_range_rps, recover_deg=recover_deg, recover_s=recover_s,
-                          hold_heading=hold_heading, compiled=compiled)
+                          hold_heading=hold_heading, compiled=compiled, locomotion=locomotion,
+                          locomotion_params=locomotion_params)
         self.compiled = kernels.use(compiled)
         self.segments = list(segments)
         self.S = len(self.segments)
@@ -128,6 +135,14 @@ class Tracker:
         self._fn_dt = self._fn_every / loop_hz
         self._fn_fit_every = max(1, int(round(self.hinges.params.update_s * loop_hz)))
         self._mount_flags = np.zeros(self.S, dtype=np.uint8)
+        # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
+        self.locomotion = (Locomotion(self.body, locomotion_params, locomotion) if locomotion is not None
+                           else None)
+        feet = [self.segments.index(f) for f in LOCO_FEET if f in self.segments]
+        self._feet = np.array(feet if len(feet) == 2 else [], dtype=np.int64)
+        self._foot_gyr = np.full(2, np.nan)     # the tick's largest foot gyro rate, rad/s
+        self._foot_acc = np.full(2, np.nan)     # and accelerometer departure from 1 g, m/s^2
+        self._tick_s = 1.0 / loop_hz
         self._set_mount_flags()
         # recovery after a lost track: a gyro sample at its range (saturated), or the filter's gravity more
         # than recover_deg from a quasi-static accelerometer for recover_s, restarts the segment's filter
@@ -260,6 +275,7 @@ class Tracker:
             # stay queued (from _p0) for the next correction
             gyr_before = self.gyr.copy()
             rows, dt, counts = self._take(self._pp, t_ns, self.last_ns)
+            self._foot_energy(rows, counts)
             self._pp += counts
             if rows.shape[1]:
                 C = f.transition(rows[:, :, GYR], dt, counts, gyr_before)
@@ -268,6 +284,7 @@ class Tracker:
         else:
             # a correction: the Kalman step over every sample since the last one, up to the instant
             rows, dt, counts = self._take(self._p0, t_ns, self._last_f)
+            self._foot_energy(rows, counts)
             consumed = self._p0 + counts - self._pp
             self._p0 += counts
             self._pp[:] = self._p0
@@ -296,8 +313,32 @@ class Tracker:
             flags = flags | on[0] | on[1]
             np.maximum(self._timed - 1, 0, out=self._timed)
         res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
+        if self.locomotion is not None:
+            shift, contact, conf = self.locomotion.update(pose.R_world_seg, pose.p_prox, self._foot_gyr,
+                                                          self._foot_acc, self._tick_s)
+            pose.p_prox += shift
+            pose.p_dist += shift
+            res.contact, res.contact_conf = contact.copy(), conf.copy()
+            res.com = self.locomotion.com(pose.R_world_seg, pose.p_prox)
         self.tick_no += 1
         return res
+
+    def _foot_energy(self, rows: np.ndarray, counts: np.ndarray) -> None:
+        """The feet's largest gyro rate and accelerometer departure from 1 g among this tick's samples
+        (NaN for a foot without any), for contact detection."""
+        if not len(self._feet):
+            return
+        n = counts[self._feet]
+        if not rows.shape[1] or not n.any():
+            self._foot_gyr[:] = np.nan
+            self._foot_acc[:] = np.nan
+            return
+        fr = rows[self._feet]
+        ok = self._ar[:fr.shape[1]] < n[:, None]
+        g = np.sqrt((fr[:, :, GYR] ** 2).sum(-1))
+        a = np.abs(np.sqrt((fr[:, :, ACC] ** 2).sum(-1)) - 9.80665)
+        self._foot_gyr[:] = np.where(n > 0, np.where(ok, g, 0.0).max(1), np.nan)
+        self._foot_acc[:] = np.where(n > 0, np.where(ok, a, 0.0).max(1), np.nan)
 
     def _watch(self, rows: np.ndarray, dt: np.ndarray, counts: np.ndarray) -> None:
         """After a Kalman step: detect a lost track (saturated gyro samples in ``rows``, or the filter's
@@ -433,6 +474,8 @@ class Tracker:
         if new_base:
             self.hinges.reset()
             self.functional_result = None
+            if self.locomotion is not None:   # a new N-pose: the subject stands on floor 0, at the origin
+                self.locomotion.reset()
         self._set_mount_flags()
 
     def refine(self) -> FunctionalResult | None:

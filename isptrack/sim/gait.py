@@ -64,6 +64,7 @@ class Locomotion(Motion):
     name = "locomotion"
     knee_drop_m = 0.09        # how much lower the hips go than in the N-pose while moving
     clearance_m = 0.08        # how high a swinging foot lifts
+    pitch_rad = 0.5           # how far a swinging foot's toes point down after lift-off (up before touch-down)
 
     def __init__(self, *a, **k):
         super().__init__(*a, **k)
@@ -134,7 +135,8 @@ class Locomotion(Motion):
         rise = np.maximum(xyz[j, 2] - xyz[i, 2], 0.0)
         a = xyz[i] + s[:, None] * (xyz[j] - xyz[i])
         a[:, 2] += bump * (self.clearance_m + rise)
-        return a, psi[i] + s * (psi[j] - psi[i]), -0.35 * bump * np.sin(np.pi * u)
+        # toes down after lift-off, up before touch-down: the foot turns fastest mid-swing (~4 rad/s)
+        return a, psi[i] + s * (psi[j] - psi[i]), -self.pitch_rad * bump * np.cos(np.pi * u)
 
     def frames(self, t):
         t = np.asarray(t, dtype=float)

@@ -29,6 +29,9 @@ class BodyRun:
     tracker: Tracker
     body: BodyModel
     events: list = field(default_factory=list)
+    contact: np.ndarray | None = None     # (N, 2) bool, estimated, foot_r and foot_l
+    contact_conf: np.ndarray | None = None
+    com: np.ndarray | None = None         # (N, 3) estimated centre of mass, m
 
     def joint_errors_deg(self, t_from: float = 0.0) -> np.ndarray:
         """(n, J) angle of R_pc_est^T R_pc_true for every joint, deg, from ``t_from`` s."""
@@ -91,7 +94,7 @@ def run_body(motion: Motion, duration_s: float, *, sensors: SensorParams | None 
     cal_t = motion.hold_s - 0.1 if calibrate_at is None else calibrate_at
     period = 1.0 / loop_hz
     n = int(duration_s * loop_hz)
-    ts, Re, Pe, fl = [], [], [], []
+    ts, Re, Pe, fl, ct, cc, cm = [], [], [], [], [], [], []
     events = []
     calibrated = False
     for k in range(1, n):
@@ -110,6 +113,11 @@ def run_body(motion: Motion, duration_s: float, *, sensors: SensorParams | None 
             Re.append(res.pose.R_world_seg.copy())
             Pe.append(res.pose.p_prox.copy())
             fl.append(res.flags.copy())
+            if res.contact is not None:
+                ct.append(res.contact)
+                cc.append(res.contact_conf)
+                cm.append(res.com)
     t = np.array(ts)
     R_true, P_true = motion.frames(t)
-    return BodyRun(t, R_true, P_true, np.array(Re), np.array(Pe), np.array(fl), tr, body, events)
+    loco = (np.array(ct), np.array(cc), np.array(cm)) if ct else (None, None, None)
+    return BodyRun(t, R_true, P_true, np.array(Re), np.array(Pe), np.array(fl), tr, body, events, *loco)

@@ -1,0 +1,226 @@
+"""The body moving through the room: foot contacts, the root's position, floors, the centre of mass.
+
+Pure: per tick, from the body's pose (forward kinematics with the root held at its N-pose place) and each
+foot pack's samples of that tick. Three stages:
+
+1. **Contacts** (:meth:`Locomotion.update`): zero-velocity detection as pedestrian dead reckoning does it,
+   on the foot pack: the largest gyro rate and accelerometer departure from 1 g among the tick's samples,
+   below ``gyr_on`` and ``acc_on`` for ``hold_on_s``, with hysteresis (contact ends above ``gyr_off`` or
+   ``acc_off``), and only while the foot's lowest point is within ``height_max_m`` of a floor. Each foot
+   has a flag and a confidence (1 when still well below the thresholds and on a floor, 0 when off).
+2. **Root**: a foot that touches down pins its sole's centre where it is; while any foot is down, the
+   root is where the pinned feet say (weighted by confidence, a new contact fading in over ``blend_s``),
+   so the stance foot does not skate. With no foot down (a jump, a run) the root flies ballistically from
+   the velocity it had at take-off.
+3. **Floors**: a touch-down within ``floor_snap_m`` of a known floor lands on it; anywhere else it starts
+   a new floor. Stairs keep each step's height; level ground stays at the height of the N-pose's floor.
+
+The centre of mass (:func:`centre_of_mass`) is the mass-weighted mean of the segments' centres, de Leva
+(1996) (docs/body.md has the table and how it maps onto these segments).
+
+Shapes: S segments (the body model's), feet in the order ``FEET``; positions m, world frame (z up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+G = 9.80665
+FEET = ("foot_r", "foot_l")
+
+# de Leva (1996), "Adjustments to Zatsiorsky-Seluyanov's segment inertia parameters", J. Biomech. 29(9),
+# table 4, male: mass (fraction of body mass) and centre of mass (fraction of the way from our segment's
+# proximal end to its distal end). Mapped onto these segments: lower trunk = LPT (omphalion to the hip
+# centres, CoM 61.15 % from the omphalion); upper trunk = MPT + UPT (xiphoid taken at the segment's middle:
+# 27.5 % and 74.7 %, mass-weighted 50.8 %); head = vertex to C7, 50.02 % from the vertex; hand = wrist to
+# the 3rd metacarpal head, 79.0 %, taken as half our wrist-to-fingertip hand (39.5 %); the foot's CoM is
+# 44.15 % of the way from heel to toe tip, half the ankle height above the sole.
+MASS_FRACTION: dict[str, float] = {
+    "lower_trunk": 0.1117, "upper_trunk": 0.3229, "head": 0.0694,
+    "upper_arm_r": 0.0271, "upper_arm_l": 0.0271, "lower_arm_r": 0.0162, "lower_arm_l": 0.0162,
+    "hand_r": 0.0061, "hand_l": 0.0061, "thigh_r": 0.1416, "thigh_l": 0.1416,
+    "shank_r": 0.0433, "shank_l": 0.0433, "foot_r": 0.0137, "foot_l": 0.0137,
+}
+COM_FRACTION: dict[str, float] = {
+    "lower_trunk": 0.3885, "upper_trunk": 0.508, "head": 0.4998,
+    "upper_arm_r": 0.5772, "upper_arm_l": 0.5772, "lower_arm_r": 0.4574, "lower_arm_l": 0.4574,
+    "hand_r": 0.395, "hand_l": 0.395, "thigh_r": 0.4095, "thigh_l": 0.4095,
+    "shank_r": 0.4459, "shank_l": 0.4459, "foot_r": 0.4415, "foot_l": 0.4415,
+}
+
+
+def foot_points(distal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(heel, toe) in a foot's frame from its distal end (the toe, 3/4 of the foot ahead of the ankle, on
+    the sole): the heel is the other quarter behind it, on the sole."""
+    toe = np.asarray(distal, dtype=float)
+    return np.array([0.0, -toe[1] / 3.0, toe[2]]), toe
+
+
+def com_points(segments: list[str], distal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mass fractions (S,) normalised over ``segments``, each centre of mass in its segment's frame (S, 3))
+    from the segments' distal ends (S, 3)."""
+    m = np.array([MASS_FRACTION[s] for s in segments])
+    c = np.array([COM_FRACTION[s] for s in segments])[:, None] * distal
+    for i, s in enumerate(segments):
+        if s.startswith("foot"):
+            heel, toe = foot_points(distal[i])
+            c[i] = heel + COM_FRACTION[s] * (toe - heel) + np.array([0.0, 0.0, -0.5 * toe[2]])
+    return m / m.sum(), c
+
+
+def centre_of_mass(R_world_seg: np.ndarray, p_prox: np.ndarray, mass: np.ndarray, c_seg: np.ndarray) -> np.ndarray:
+    """Centre of mass (..., 3), m, of segments with orientations R (..., S, 3, 3), proximal ends (..., S, 3),
+    mass fractions (S,) and centres in their frames (S, 3) (:func:`com_points`)."""
+    c = p_prox + (R_world_seg @ c_seg[:, :, None])[..., 0]
+    return (mass[:, None] * c).sum(-2)
+
+
+@dataclass
+class LocomotionParams:
+    """Tunables of contact detection, root tracking and floors (units in the names)."""
+
+    gyr_on: float = 0.5          # rad/s: a foot turning slower than this may stand
+    acc_on: float = 1.2          # m/s^2: |acc| within this of 1 g
+    gyr_off: float = 1.2         # rad/s: a standing foot turning faster than this lifts
+    acc_off: float = 3.0         # m/s^2
+    hold_on_s: float = 0.0       # still this long (beyond one tick of samples) before it counts as down
+    height_max_m: float = 0.05   # a foot's lowest point higher than this above its floor is not down
+    blend_s: float = 0.10        # a new contact's weight in the root rises over this
+    floor_snap_m: float = 0.05   # a touch-down this close to a known floor lands on it
+    landing_snap_m: float = 0.15  # after a flight (no foot down), this close
+    new_floor_s: float = 0.05    # a foot still this long is down even away from every known floor
+    vel_ticks: int = 6           # the root's velocity (the take-off's): a quadratic through this many ticks
+
+
+@dataclass
+class LocomotionState:
+    """What evolves: the root's offset from its N-pose place ``root`` (3,) m and velocity ``vel`` (3,) m/s,
+    per foot the contact flag, confidence, time down, time still, pin (its sole centre's world position),
+    and the floors learned (heights, m; the N-pose's floor 0 first)."""
+
+    root: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    contact: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=bool))
+    conf: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    down_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    still_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    pin: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
+    floor: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    floors: list = field(default_factory=lambda: [0.0])
+    hist: list = field(default_factory=list)   # the last vel_ticks root positions, for the velocity
+    flights: int = 0              # flight phases seen (no foot down after one was)
+
+
+class Locomotion:
+    """Contacts, the root's position and floors (see the module's docstring) for a body model with both
+    feet. ``mode``: ``"contacts"`` (the root moves through the room) or ``"fixed"`` (contacts and the
+    centre of mass only; the root stays)."""
+
+    def __init__(self, body, params: LocomotionParams | None = None, mode: str = "contacts"):
+        if mode not in ("contacts", "fixed"):
+            raise ValueError(f"locomotion mode must be 'contacts' or 'fixed', not {mode!r}")
+        self.p = params or LocomotionParams()
+        self.mode = mode
+        self.body = body
+        self.feet = np.array([body.index.get(f, -1) for f in FEET])
+        self.has_feet = bool((self.feet >= 0).all())
+        fi = np.maximum(self.feet, 0)
+        heel, toe = zip(*(foot_points(body.distal[i]) for i in fi))
+        self._heel = np.array(heel)[:, :, None]        # (2, 3, 1) in the foot frames
+        self._toe = np.array(toe)[:, :, None]
+        self._fi = fi
+        self.mass, self.c_seg = com_points(body.segments, body.distal)
+        self.state = LocomotionState()
+
+    def reset(self) -> None:
+        """Forget the root's travel and the floors (a new N-pose: the subject stands on floor 0)."""
+        self.state = LocomotionState()
+
+    def update(self, R_world_seg: np.ndarray, p_prox: np.ndarray, gyr_max: np.ndarray, acc_dev: np.ndarray,
+               dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One tick: orientations (S, 3, 3), proximal ends (S, 3) with the root at its N-pose place, each
+        foot pack's largest gyro rate (2,) rad/s and accelerometer departure from 1 g (2,) m/s^2 among the
+        tick's samples (NaN: none), the tick's length s. Returns (the root's offset (3,) to add to every
+        position, contact (2,) bool, confidence (2,))."""
+        st, p = self.state, self.p
+        if not self.has_feet:
+            return st.root, st.contact, st.conf
+        Rf = R_world_seg[self._fi]
+        ankle = p_prox[self._fi]
+        heel = ankle + (Rf @ self._heel)[:, :, 0]
+        toe = ankle + (Rf @ self._toe)[:, :, 0]
+        sole = 0.5 * (heel + toe)                       # the pinned point: the sole's centre
+        low = np.minimum(heel[:, 2], toe[:, 2])         # the foot's lowest point, N-pose root
+        was = st.contact.copy()
+        # the root's prediction: held while a foot is down, ballistic in flight
+        if was.any() or self.mode == "fixed":
+            root = st.root.copy()
+        else:
+            root = st.root + st.vel * dt
+            root[2] -= 0.5 * G * dt * dt
+        # zero-velocity detection with hysteresis, gated by the foot's height above the nearest floor below
+        known = np.isfinite(gyr_max) & np.isfinite(acc_dev)
+        still = known & (gyr_max < p.gyr_on) & (acc_dev < p.acc_on)
+        moving = known & ((gyr_max > p.gyr_off) | (acc_dev > p.acc_off))
+        st.still_s = np.where(still, st.still_s + dt, np.where(known, 0.0, st.still_s))  # no sample: as it was
+        z_low = low + root[2]
+        floor_below = np.array([self._floor_near(z) for z in z_low])
+        near = (z_low - floor_below) < p.height_max_m
+        # a foot still for longer is down wherever it is (a stair: a new floor)
+        contact = np.where(was, ~moving, (st.still_s > p.hold_on_s) & (near | (st.still_s >= p.new_floor_s)))
+        # confidence: how far below the thresholds, and how close to the floor
+        q = np.minimum(np.clip((p.gyr_off - np.nan_to_num(gyr_max, nan=9.0)) / (p.gyr_off - p.gyr_on), 0, 1),
+                       np.clip((p.acc_off - np.nan_to_num(acc_dev, nan=99.0)) / (p.acc_off - p.acc_on), 0, 1))
+        h = np.clip(1.0 - (z_low - floor_below) / (2 * p.height_max_m), 0.0, 1.0)
+        conf = np.where(contact, np.maximum(q * h, 0.05), 0.0)
+        snap = p.floor_snap_m if was.any() else p.landing_snap_m   # a landing: the flight's drift too
+        for j in np.flatnonzero(contact & ~was):        # touch-down: the sole lands on a floor
+            fl = self._floor_near(z_low[j])
+            if abs(z_low[j] - fl) > snap:
+                fl = float(z_low[j])
+                st.floors.append(fl)
+            st.floor[j] = fl
+            st.pin[j] = sole[j] + root
+            st.pin[j, 2] = fl + (sole[j, 2] - low[j])
+            st.down_s[j] = 0.0
+        st.down_s = np.where(contact, st.down_s + dt, 0.0)
+        if self.mode == "contacts" and contact.any():
+            w = conf * np.clip(st.down_s / p.blend_s, 0.05, 1.0) * contact
+            root = ((st.pin - sole) * w[:, None]).sum(0) / w.sum()
+            st.hist.append(root)
+            if len(st.hist) > p.vel_ticks:
+                del st.hist[0]
+            st.vel = self._velocity(st.hist, dt)
+        elif self.mode == "contacts":
+            if was.any():
+                st.flights += 1
+            st.vel = st.vel + np.array([0.0, 0.0, -G * dt])
+            st.hist.clear()
+        st.root, st.contact, st.conf = root, contact, conf
+        return root, contact, conf
+
+    _VW: dict = {}
+
+    @classmethod
+    def _velocity(cls, hist: list, dt: float) -> np.ndarray:
+        """The velocity at the newest of ``hist`` (positions dt apart): the slope of the least-squares
+        quadratic through them (no lag when the root accelerates steadily, as in a jump's push)."""
+        n = len(hist)
+        if n < 3:
+            return (hist[-1] - hist[0]) / (dt * (n - 1)) if n > 1 else np.zeros(3)
+        w = cls._VW.get((n, dt))
+        if w is None:                     # the fit's slope weights, once per length and tick
+            t = (np.arange(n) - (n - 1)) * dt
+            w = cls._VW[(n, dt)] = np.linalg.pinv(np.stack([np.ones(n), t, t * t], -1))[1]
+        return w @ np.array(hist)
+
+    def _floor_near(self, z: float) -> float:
+        """The known floor closest to height z (m)."""
+        fl = self.state.floors
+        return fl[int(np.argmin([abs(z - f) for f in fl]))]
+
+    def com(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> np.ndarray:
+        """The centre of mass (3,) m of a pose."""
+        return centre_of_mass(R_world_seg, p_prox, self.mass, self.c_seg)
