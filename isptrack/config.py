@@ -119,7 +119,9 @@ class BodyConfig(_Model):
     offsets_m: dict[str, list[float]] = Field(default_factory=dict,
                                               description="per-segment proximal joint in the parent's frame, m")
     clamp_limits: bool = False
-    anchor: Literal["fixed", "stance_foot"] = Field("fixed", description="world translation of the body")
+    anchor: Literal["contacts", "fixed", "stance_foot"] = Field(
+        "contacts", description="world translation of the body: contacts (the feet pin it, ballistic in "
+                                "flight; docs/body.md), fixed (the pelvis stays), stance_foot (the lower foot)")
 
     @field_validator("dimensions")
     @classmethod

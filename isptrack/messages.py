@@ -52,6 +52,11 @@ class Frame(_Msg):
     axis: list[list[float]]
     joint_valid: list[bool]
     limit: list[bool]
+    # added in v1 (absent from older daemons' frames): feet on the floor (foot_r, foot_l), 0..1 confidence,
+    # the centre of mass (world, m)
+    contact: list[bool] | None = None
+    contact_conf: list[float] | None = None
+    com: list[float] | None = None
 
     @model_validator(mode="after")
     def _shapes(self):
@@ -147,13 +152,20 @@ class RawBatch(BaseModel):
 def frame_dict(subject: str, tick: int, t_ns: int, t_wall_ns: int, segments: list[str], joints: list[str],
                parent: list[str], child: list[str], q: np.ndarray, p_prox: np.ndarray, p_dist: np.ndarray,
                valid: np.ndarray, flags: np.ndarray, angle: np.ndarray, axis: np.ndarray,
-               joint_valid: np.ndarray, limit: np.ndarray) -> dict:
+               joint_valid: np.ndarray, limit: np.ndarray, contact: np.ndarray | None = None,
+               contact_conf: np.ndarray | None = None, com: np.ndarray | None = None) -> dict:
     """A frame as the plain dict the daemon packs (fields as :class:`Frame`)."""
-    return {"v": VERSION, "subject": subject, "tick": tick, "t_ns": t_ns, "t_wall_ns": t_wall_ns,
+    out = {"v": VERSION, "subject": subject, "tick": tick, "t_ns": t_ns, "t_wall_ns": t_wall_ns,
             "segments": segments, "q": q.tolist(), "p_prox": p_prox.tolist(), "p_dist": p_dist.tolist(),
             "valid": valid.tolist(), "flags": flags.tolist(), "joints": joints, "parent": parent,
             "child": child, "angle": angle.tolist(), "axis": axis.tolist(),
             "joint_valid": joint_valid.tolist(), "limit": limit.tolist()}
+    if contact is not None:
+        out["contact"] = contact.tolist()
+        out["contact_conf"] = np.round(contact_conf, 3).tolist()
+    if com is not None:
+        out["com"] = com.tolist()
+    return out
 
 
 def joint_dict(frame: dict, j: int) -> dict:

@@ -63,7 +63,11 @@ class Daemon:
         self.segments = segs
         self.seg_index = {s: i for i, s in enumerate(segs)}
         geom = cfg.body.geometry()
-        body = BodyModel(segs, geom, root=cfg.body.root, clamp=cfg.body.clamp_limits, anchor=cfg.body.anchor)
+        anchor = cfg.body.anchor
+        body = BodyModel(segs, geom, root=cfg.body.root, clamp=cfg.body.clamp_limits,
+                         anchor="stance_foot" if anchor == "stance_foot" else "fixed")
+        # contacts and the centre of mass always; the root moves with the contacts unless it is held
+        self.root_mode = anchor if anchor != "contacts" or body.pin is None else "fixed"
         f = cfg.fusion
         kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
                                 ("acc_noise_mps2_rthz", f.acc_noise_mps2_rthz),
@@ -77,7 +81,8 @@ class Daemon:
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz,
-                               functional=cfg.calibration.functional, gyr_range_rps=self._gyr_ranges())
+                               functional=cfg.calibration.functional, gyr_range_rps=self._gyr_ranges(),
+                               locomotion="contacts" if self.root_mode == "contacts" else "fixed")
         self.functional_proc: dict | None = None     # procedure=functional while it runs
         self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")

@@ -1,6 +1,6 @@
 """``isptrack export``: frames (a frames file from ``isptrackd --frames-out`` or ``isptrack record``) to
 the formats motion tools read: BVH (Blender, MotionBuilder), CSV (spreadsheets), OpenSim ``.sto``
-orientations (OpenSense). See docs/export.md."""
+orientations (OpenSense), C3D virtual markers (biomechanics labs, through ezc3d). See docs/recording.md."""
 
 from __future__ import annotations
 
@@ -138,4 +138,53 @@ def to_sto(frames, out: str) -> None:
     Path(out).write_text("\n".join(lines) + "\n")
 
 
-WRITERS = {"csv": to_csv, "bvh": to_bvh, "sto": to_sto}
+# the virtual markers of a C3D export: each segment's proximal end is named after its joint
+C3D_PROXIMAL = {"lower_trunk": "HIP_CENTRE", "upper_trunk": "LUMBAR", "head": "NECK",
+                "upper_arm_r": "R_SHOULDER", "lower_arm_r": "R_ELBOW", "hand_r": "R_WRIST",
+                "upper_arm_l": "L_SHOULDER", "lower_arm_l": "L_ELBOW", "hand_l": "L_WRIST",
+                "thigh_r": "R_HIP", "shank_r": "R_KNEE", "foot_r": "R_ANKLE",
+                "thigh_l": "L_HIP", "shank_l": "L_KNEE", "foot_l": "L_ANKLE"}
+C3D_DISTAL = {"head": "HEAD_TOP", "hand_r": "R_FINGERTIP", "hand_l": "L_FINGERTIP", "foot_r": "R_TOE",
+              "foot_l": "L_TOE"}
+
+
+def c3d_markers(frames) -> tuple[list[str], np.ndarray, float]:
+    """(labels, positions (N, M, 3) m, frame rate Hz): every segment's proximal end (its joint), the distal
+    ends of the chains (head top, fingertips, toes), and the centre of mass where the frames carry it."""
+    f0 = frames[0]
+    segs = f0["segments"]
+    t, _, prox, dist = _arrays(frames)
+    labels = [C3D_PROXIMAL[s] for s in segs] + [C3D_DISTAL[s] for s in segs if s in C3D_DISTAL]
+    pts = [prox] + [dist[:, [segs.index(s) for s in segs if s in C3D_DISTAL]]]
+    if all(f.get("com") is not None for f in frames):
+        labels.append("COM")
+        pts.append(np.array([f["com"] for f in frames])[:, None, :])
+    rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 1 else 100.0
+    return labels, np.concatenate(pts, axis=1), rate
+
+
+def to_c3d(frames, out: str) -> None:
+    """C3D (millimetres, z up) through ezc3d: the virtual markers of :func:`c3d_markers`, with their labels
+    and the frame rate; invalid segments' markers are written as missing (residual -1)."""
+    try:
+        import ezc3d
+    except ImportError:
+        raise RuntimeError("C3D export needs ezc3d: pip install 'isptrack[c3d]'") from None
+    labels, P, rate = c3d_markers(frames)
+    segs = frames[0]["segments"]
+    valid = np.array([f["valid"] for f in frames], dtype=bool)                      # (N, S)
+    vm = np.concatenate([valid, valid[:, [segs.index(s) for s in segs if s in C3D_DISTAL]]], axis=1)
+    if len(labels) > vm.shape[1]:
+        vm = np.concatenate([vm, valid.all(1, keepdims=True)], axis=1)
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [rate]
+    c["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    pts = np.ones((4, len(labels), len(frames)))
+    pts[:3] = np.transpose(P * 1000.0, (2, 1, 0))
+    pts[:3, ~vm.T] = np.nan                                   # ezc3d writes NaN as a missing marker
+    c["data"]["points"] = pts
+    c.write(str(out))
+
+
+WRITERS = {"csv": to_csv, "bvh": to_bvh, "sto": to_sto, "c3d": to_c3d}

@@ -106,5 +106,18 @@ def health(daemon, res=None) -> dict:
             "calibration": {**daemon.last_calibration, "functional": daemon.functional_summary(),
                             "procedure_running": daemon.functional_proc is not None},
             "sensor_calibration": daemon.last_sensor_calibration,
+            "body": _body(daemon),
             "recording": (ports.recorder.status() if ports.recorder is not None else {"recording": False}),
             "config": daemon.source}
+
+
+def _body(daemon) -> dict:
+    """How the body moves through the room: the root mode, the floors learned, flights seen."""
+    lo = daemon.tracker.locomotion
+    out = {"root_mode": daemon.root_mode, "contacts": lo is not None and lo.has_feet}
+    if lo is not None and lo.has_feet:
+        st = lo.state
+        out.update(floors_m=[round(f, 3) for f in st.floors], flights=st.flights,
+                   root_m=[round(float(x), 3) for x in st.root])
+    return out
+

@@ -117,7 +117,8 @@ class ZenohApi:
         jv = res.valid[body.joint_parent] & res.valid[body.joint_child]
         fr = msg.frame_dict(d.subject, res.tick, res.t_ns, t_wall_ns, st["segments"], st["joints"],
                             st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
-                            p.joint_angle, p.joint_axis, jv, p.joint_limit)
+                            p.joint_angle, p.joint_axis, jv, p.joint_limit, res.contact, res.contact_conf,
+                            res.com)
         data = msg.pack(fr)
         self.pub_frame.put(data)
         for j, pub in enumerate(self.pub_joint.values()):

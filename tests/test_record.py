@@ -115,16 +115,30 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     assert killed - last_rx < 1.5e9
 
 
-def test_export_bvh_csv_sto(rec, tmp_path):
+def test_export_bvh_csv_sto_c3d(rec, tmp_path):
     tmp, f, _ = rec
     frames_file = tmp_path / "f.bin"
     subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--frames-out", str(frames_file)],
                    check=True, capture_output=True, timeout=120, env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
     frames = export.read_frames(str(frames_file))
-    for fmt in ("bvh", "csv", "sto"):
+    for fmt in ("bvh", "csv", "sto", "c3d"):
         r = subprocess.run([tool("isptrack"), "export", str(frames_file), "--format", fmt, "--out",
                             str(tmp_path / f"out.{fmt}")], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
+    # C3D, read back with ezc3d: the joints' and chain ends' virtual markers in mm, the centre of mass, rate
+    ezc3d = pytest.importorskip("ezc3d")
+    c = ezc3d.c3d(str(tmp_path / "out.c3d"))
+    labels = c["parameters"]["POINT"]["LABELS"]["value"]
+    assert labels[:len(SEGS)] == [export.C3D_PROXIMAL[s] for s in frames[0]["segments"]] and labels[-1] == "COM"
+    assert labels[len(SEGS):-1] == [export.C3D_DISTAL[s] for s in frames[0]["segments"] if s in export.C3D_DISTAL]
+    rate = 1e9 / np.median(np.diff([fr["t_ns"] for fr in frames]))
+    assert c["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(rate, rel=1e-6)
+    pts = c["data"]["points"]
+    assert pts.shape[1:] == (len(labels), len(frames))
+    k = len(frames) // 2
+    if all(frames[k]["valid"]):
+        np.testing.assert_allclose(pts[:3, :len(SEGS), k].T, np.array(frames[k]["p_prox"]) * 1000, atol=0.01)
+        np.testing.assert_allclose(pts[:3, -1, k], np.array(frames[k]["com"]) * 1000, atol=0.01)
     # CSV: one row per frame, joint angles in degrees
     rows = list(csv.reader(open(tmp_path / "out.csv")))
     assert len(rows) == len(frames) + 1

@@ -1,4 +1,4 @@
-"""``isptrack export``: frames to BVH, CSV or OpenSim .sto."""
+"""``isptrack export``: frames to BVH, CSV, OpenSim .sto or C3D."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 def add_arguments(p) -> None:
     p.add_argument("input", help="a frames file (isptrackd --frames-out, isptrack record)")
-    p.add_argument("--format", choices=["bvh", "csv", "sto"], default="bvh")
+    p.add_argument("--format", choices=["bvh", "csv", "sto", "c3d"], default="bvh")
     p.add_argument("--out", default=None)
 
 
@@ -20,6 +20,10 @@ def run(args) -> int:
         print(f"isptrack export: {e}", file=sys.stderr)
         return 66
     out = args.out or str(args.input).rsplit(".", 1)[0] + "." + args.format
-    export.WRITERS[args.format](frames, out)
+    try:
+        export.WRITERS[args.format](frames, out)
+    except RuntimeError as e:          # a writer's missing library
+        print(f"isptrack export: {e}", file=sys.stderr)
+        return 69
     print(f"{len(frames)} frames -> {out}")
     return 0
