@@ -1,0 +1,57 @@
+"""The body through the room (isptrack/locomotion.py) against the simulator's truth: a 21 m walk with three
+turns, a flight of six stairs, six forward jumps; every pack askew (the lower trunk's too), the subject
+facing anywhere, realistic sensor errors, 3 seeds. Prints, per case, mean / worst over the seeds: the
+root's final horizontal error (% of the path), vertical RMS, foot skating in stance, contact agreement,
+floors, flights, the centre of mass. `python bench/bench_locomotion.py [--seeds N] [--ideal]`."""
+
+import argparse
+import time
+
+import numpy as np
+
+from isptrack.sim.gait import Course, ForwardJumps
+from isptrack.sim.locoscore import score
+from isptrack.sim.sensors import SensorParams
+from isptrack.sim.session import run_body
+
+CASES = {
+    "walk 21 m, turns": lambda seed, h: Course(hold_s=2.0, heading_deg=h, seed=seed),
+    "stairs 6 x 0.15 m": lambda seed, h: Course(hold_s=2.0, heading_deg=h, seed=seed,
+                                                legs=(("straight", 2.0), ("stairs", 6, 0.15, 0.3),
+                                                      ("straight", 1.5))),
+    "6 forward jumps": lambda seed, h: ForwardJumps(hold_s=2.0, heading_deg=h, seed=seed),
+}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--ideal", action="store_true", help="ideal sensors instead of realistic errors")
+    a = ap.parse_args()
+    rng = np.random.default_rng(7)
+    print(f"{'case':<20} {'final %':>14} {'vert cm':>12} {'skate cm':>12} {'contacts %':>12} "
+          f"{'floor cm':>9} {'flights':>8} {'COM cm':>12}  (mean / worst of {a.seeds} seeds)")
+    for name, make in CASES.items():
+        rows = []
+        t0 = time.perf_counter()
+        for seed in range(1, a.seeds + 1):
+            m = make(seed, float(rng.uniform(0, 360)))
+            r = run_body(m, m.end_s, seed=seed, sensors=None if a.ideal else SensorParams())
+            rows.append(score(r, m))
+        def f(k, s=1.0, rows=rows):
+            return np.mean([x[k] for x in rows]) * s, max(x[k] for x in rows) * s
+        ca = [x["contact_agreement"] * 100 for x in rows]
+        fl = f("floor_error_max_m", 100)
+        print(f"{name:<20} {'%.2f / %.2f' % f('final_horizontal_pct'):>14} "
+              f"{'%.1f / %.1f' % f('vertical_rms_m', 100):>12} "
+              f"{'%.2f / %.2f' % f('skating_max_m', 100):>12} {'%.1f / %.1f' % (np.mean(ca), min(ca)):>12} "
+              f"{fl[1]:>9.1f} {'%d/%d' % (min(x['flights_detected'] for x in rows), rows[0]['flights_true']):>8} "
+              f"{'%.1f / %.1f' % f('com_rel_rms_m', 100):>12}  ({time.perf_counter() - t0:.0f} s; path "
+              f"{rows[0]['path_m']:.1f} m; COM absolute {f('com_rms_m', 100)[0]:.1f} cm)")
+    print("final %: the root's horizontal error at the end over the path; contacts: frames whose both flags "
+          "agree with the truth (worst: the lowest seed); floor: the worst learned floor's error; COM: with "
+          "the root's error taken out (absolute: what the root's path adds)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""The body through the room against the simulator's truth (isptrack/locomotion.py, isptrack/sim/gait.py):
+every pack askew (the lower trunk's too), the subject facing anywhere, a body of its own dimensions,
+realistic sensor errors. The figures are `python bench/bench_locomotion.py`'s; these bounds hold them
+with a margin, and each fails when the feature is missing (a fixed root, no contacts, no floors)."""
+
+import numpy as np
+import pytest
+
+from isptrack.body import BodyModel, Geometry
+from isptrack.locomotion import Locomotion, centre_of_mass, com_points
+from isptrack.sim.gait import Course, ForwardJumps, bspline
+from isptrack.sim.locoscore import score
+from isptrack.sim.motion import derivatives
+from isptrack.sim.sensors import SensorParams
+from isptrack.sim.session import run_body
+
+GEOM = Geometry.from_dimensions(1.68, {"hip_height": 0.87, "knee_height": 0.47, "shoulder_width": 0.37,
+                                       "foot_length": 0.25})
+
+
+def run(motion, seed=2):
+    return run_body(motion, motion.end_s, seed=seed, sensors=SensorParams())
+
+
+def test_the_simulated_feet_stand_still_in_stance_and_the_paths_are_smooth():
+    m = Course(hold_s=2.0, heading_deg=200.0, geometry=GEOM,
+               legs=(("straight", 2.0), ("turn", 90.0, 1.5), ("stairs", 3, 0.15, 0.3)))
+    t = np.arange(0.0, m.end_s, 0.002)
+    R, P = m.frames(t)
+    c = m.contacts(t)
+    for j, i in enumerate((11, 14)):
+        toe = P[:, i] + R[:, i] @ GEOM.distal["foot_r"]
+        v = np.linalg.norm(np.diff(toe, axis=0), axis=1) / 0.002
+        assert v[c[1:, j] & c[:-1, j]].max() < 1e-3               # still on the floor
+        assert v[~c[1:, j]].max() > 1.0                           # and swinging between
+    assert m.floors(t[-1:])[0].tolist() == pytest.approx([0.45, 0.45])
+    _, w, _, a = derivatives(m, t[::10], np.zeros((15, 3)))
+    assert np.abs(a).max() < 100 and np.abs(w).max() < 15           # no impulses anywhere
+    x = bspline(np.array([0.0, 1.0, 2.0]), 0.0, 1.0, np.array([1.0, 1.0, 1.0]))
+    assert x == pytest.approx([1.0, 1.0, 1.0])
+
+
+def test_a_walk_with_turns_ends_where_the_subject_is_with_the_feet_on_the_floor():
+    m = Course(hold_s=2.0, heading_deg=137.0, geometry=GEOM, seed=2)
+    r = run(m)
+    s = score(r, m)
+    assert s["path_m"] > 20
+    assert s["final_horizontal_pct"] < 3.0          # measured 0.9-2.5 % (bench); a fixed root: ~100 %
+    assert s["vertical_rms_m"] < 0.02
+    assert s["contact_agreement"] > 0.975
+    assert s["skating_max_m"] < 0.05
+    assert s["floors_learned"] == [0.0] and s["flights_detected"] == 0
+    assert s["com_rel_rms_m"] < 0.01
+    # the frame's contact flags alternate with the steps: each foot lifts and lands about 18 times
+    lands = (np.diff(r.contact.astype(int), axis=0) == 1).sum(0)
+    assert (lands >= 16).all(), lands
+    assert ((r.contact_conf > 0) == r.contact).all()
+
+
+def test_stairs_keep_each_floor():
+    m = Course(hold_s=2.0, heading_deg=20.0, geometry=GEOM, seed=3,
+               legs=(("straight", 2.0), ("stairs", 6, 0.15, 0.3), ("straight", 1.5)))
+    s = score(run(m, 3), m)
+    assert len(s["floors_learned"]) == 7 and s["floor_error_max_m"] < 0.025, s["floors_learned"]
+    assert s["vertical_rms_m"] < 0.03
+
+
+def test_every_jump_is_a_flight_and_the_landings_stay_on_the_floor():
+    m = ForwardJumps(hold_s=2.0, heading_deg=290.0, geometry=GEOM, seed=4)
+    r = run(m, 4)
+    s = score(r, m)
+    assert s["flights_detected"] == s["flights_true"] == 6
+    air = ~m.contacts(r.t).any(1)
+    assert r.contact[air].any(1).mean() < 0.2                  # in the air, no foot down (but the edges)
+    assert s["final_horizontal_pct"] < 10.0 and s["floors_learned"] == [0.0]   # 6.5 % here; a fixed root 100
+    assert s["vertical_rms_m"] < 0.05
+
+
+def test_fixed_root_mode_reports_contacts_and_keeps_the_root():
+    m = Course(hold_s=2.0, heading_deg=0.0, legs=(("straight", 3.0),))
+    r = run_body(m, m.end_s, seed=1, tracker_kw=dict(locomotion="fixed"))
+    assert np.allclose(r.P_est[:, 0], r.P_est[0, 0])
+    assert (np.diff(r.contact.astype(int), axis=0) == 1).sum() >= 4
+
+
+def test_centre_of_mass_of_the_npose_and_a_partial_body():
+    body = BodyModel(geometry=GEOM)
+    mass, c = com_points(body.segments, body.distal)
+    assert mass.sum() == pytest.approx(1.0)
+    R = np.repeat(np.eye(3)[None], 15, axis=0)
+    pose = body.pose(R)
+    com = centre_of_mass(R, pose.p_prox, mass, c)
+    # standing: over the midline, a little above the hips (de Leva: about 0.55-0.57 of body height)
+    assert abs(com[0]) < 1e-9 and 0.54 * 1.68 < com[2] < 0.60 * 1.68, com
+    arm = BodyModel(["upper_trunk", "upper_arm_r", "lower_arm_r", "hand_r"], geometry=GEOM)
+    lo = Locomotion(arm)
+    assert not lo.has_feet and lo.mass.sum() == pytest.approx(1.0)
