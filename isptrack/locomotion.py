@@ -91,6 +91,8 @@ class LocomotionParams:
     floor_snap_m: float = 0.05   # a touch-down this close to a known floor lands on it
     landing_snap_m: float = 0.15  # after a flight (no foot down), this close
     new_floor_s: float = 0.05    # a foot still this long is down even away from every known floor
+    flight_max_s: float = 0.6    # no foot down for longer than any jump: the root's travel glides to a stop
+    glide_tau_s: float = 0.3
     vel_ticks: int = 6           # the root's velocity (the take-off's): a quadratic through this many ticks
 
 
@@ -111,6 +113,7 @@ class LocomotionState:
     floors: list = field(default_factory=lambda: [0.0])
     hist: list = field(default_factory=list)   # the last vel_ticks root positions, for the velocity
     flights: int = 0              # flight phases seen (no foot down after one was)
+    air_s: float = 0.0            # time since the last foot lifted
 
 
 class Locomotion:
@@ -196,8 +199,18 @@ class Locomotion:
         elif self.mode == "contacts":
             if was.any():
                 st.flights += 1
+                st.air_s = 0.0
+            st.air_s += dt
             st.vel = st.vel + np.array([0.0, 0.0, -G * dt])
             st.hist.clear()
+            # no foot goes through the floor it left (feet that never stand still, a shuffle, must not
+            # make the body fall), and a "flight" longer than any jump glides to a stop
+            below = st.floor.max() - (low.min() + root[2])
+            if below > 0:
+                root[2] += below
+                st.vel[2] = max(st.vel[2], 0.0)
+            if st.air_s > p.flight_max_s:
+                st.vel[:2] *= np.exp(-dt / p.glide_tau_s)
         st.root, st.contact, st.conf = root, contact, conf
         return root, contact, conf
 

@@ -143,6 +143,8 @@ class Tracker:
         self._foot_gyr = np.full(2, np.nan)     # the tick's largest foot gyro rate, rad/s
         self._foot_acc = np.full(2, np.nan)     # and accelerometer departure from 1 g, m/s^2
         self._tick_s = 1.0 / loop_hz
+        self.locomotion_errors = 0              # updates that raised (the state is reset; health shows it)
+        self.locomotion_error: str | None = None
         self._set_mount_flags()
         # recovery after a lost track: a gyro sample at its range (saturated), or the filter's gravity more
         # than recover_deg from a quasi-static accelerometer for recover_s, restarts the segment's filter
@@ -314,12 +316,18 @@ class Tracker:
             np.maximum(self._timed - 1, 0, out=self._timed)
         res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
         if self.locomotion is not None:
-            shift, contact, conf = self.locomotion.update(pose.R_world_seg, pose.p_prox, self._foot_gyr,
-                                                          self._foot_acc, self._tick_s)
-            pose.p_prox += shift
-            pose.p_dist += shift
-            res.contact, res.contact_conf = contact.copy(), conf.copy()
-            res.com = self.locomotion.com(pose.R_world_seg, pose.p_prox)
+            try:
+                shift, contact, conf = self.locomotion.update(pose.R_world_seg, pose.p_prox, self._foot_gyr,
+                                                              self._foot_acc, self._tick_s)
+            except Exception as e:     # the body's travel is an extra: it must never stop the poses
+                self.locomotion_errors += 1
+                self.locomotion_error = f"{type(e).__name__}: {e}"
+                self.locomotion.reset()
+            else:
+                pose.p_prox += shift
+                pose.p_dist += shift
+                res.contact, res.contact_conf = contact.copy(), conf.copy()
+                res.com = self.locomotion.com(pose.R_world_seg, pose.p_prox)
         self.tick_no += 1
         return res
 

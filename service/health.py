@@ -114,7 +114,8 @@ def health(daemon, res=None) -> dict:
 def _body(daemon) -> dict:
     """How the body moves through the room: the root mode, the floors learned, flights seen."""
     lo = daemon.tracker.locomotion
-    out = {"root_mode": daemon.root_mode, "contacts": lo is not None and lo.has_feet}
+    out = {"root_mode": daemon.root_mode, "contacts": lo is not None and lo.has_feet,
+           "errors": daemon.tracker.locomotion_errors, "last_error": daemon.tracker.locomotion_error}
     if lo is not None and lo.has_feet:
         st = lo.state
         out.update(floors_m=[round(f, 3) for f in st.floors], flights=st.flights,

@@ -95,3 +95,15 @@ def test_centre_of_mass_of_the_npose_and_a_partial_body():
     arm = BodyModel(["upper_trunk", "upper_arm_r", "lower_arm_r", "hand_r"], geometry=GEOM)
     lo = Locomotion(arm)
     assert not lo.has_feet and lo.mass.sum() == pytest.approx(1.0)
+
+
+def test_feet_that_never_stand_still_keep_the_body_on_the_floor():
+    # the old sinusoidal walk skates its feet (never still): no contact, so the root glides; it must not
+    # fall through the floor or fly away
+    from isptrack.sim.motion import make_motion
+    m = make_motion("walk", hold_s=2.0, heading_deg=30.0, seed=1)
+    r = run_body(m, 10.0, seed=1, sensors=SensorParams())
+    z = r.P_est[:, 0, 2]
+    assert 0.8 < z.min() and z.max() < 1.1, (z.min(), z.max())
+    assert np.linalg.norm(r.P_est[-1, 0, :2] - r.P_est[0, 0, :2]) < 15.0
+    assert r.tracker.locomotion_errors == 0
