@@ -292,7 +292,6 @@ class PortManager(Reader):
                 else:
                     timeout = min(timeout, max(0.0, p.next_open - now))
         events = self._sel.select(timeout)
-        t_rx = time.monotonic_ns()
         for key, _ in events:
             p = key.data
             if p is None:
@@ -301,9 +300,11 @@ class PortManager(Reader):
                 except OSError:
                     pass
                 continue
-            if self._yield_to_loop():
-                t_rx = time.monotonic_ns()    # bytes read from now on may have come meanwhile: a later stamp
-            self._read(p, t_rx)
+            self._yield_to_loop()
+            # each read stamped just before it: bytes that came while the ports before it were decoded
+            # must not get an earlier stamp than their arrival (the clock fit takes the earliest as the
+            # floor, and one such point turns its line)
+            self._read(p, time.monotonic_ns())
 
     def _yield_to_loop(self) -> bool:
         """Just before the loop's next deadline (``next_tick_ns``), wait until it has begun its tick: a read
