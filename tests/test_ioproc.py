@@ -15,11 +15,11 @@ def test_a_child_that_crashes_at_once_is_restarted_ever_more_slowly(caplog):
     io._setup["isps"] = [{"segment": "head", "no_such_key": 1}]   # every child dies reading its set-up
     io.start()
     try:
-        time.sleep(4.0)
+        time.sleep(3.0)
         n = io.restarts
     finally:
         io.stop()
     waits = [float(w) for w in re.findall(r"starting it again in ([0-9.]+) s", caplog.text)]
     assert waits[:3] == [0.2, 0.4, 0.8][:len(waits)] and len(waits) >= 2, caplog.text
-    assert 2 <= n <= 5, n          # at once every time, ~8 starts of ~0.5 s would fit in 4 s
+    assert 2 <= n <= 4, n          # at once every time, ~6 starts of ~0.5 s would fit in 3 s
     assert "status 1" in io.last_error and not io._streamed

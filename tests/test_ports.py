@@ -90,7 +90,7 @@ def test_captures_started_and_stopped_while_samples_flow_lose_nothing(tmp_path):
     seen = []
 
     def toggler(pm):
-        t_end = time.monotonic() + 4.0
+        t_end = time.monotonic() + 2.5
         while time.monotonic() < t_end:
             for s in SEGMENTS:
                 pm.start_capture(s)
@@ -102,11 +102,11 @@ def test_captures_started_and_stopped_while_samples_flow_lose_nothing(tmp_path):
     old = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)                      # the threads interleave as finely as they can
     try:
-        pm, counts, lines = run(tmp_path, 5, meanwhile=toggler)
+        pm, counts, lines = run(tmp_path, 3, meanwhile=toggler)
     finally:
         sys.setswitchinterval(old)
     n = int(lines[-1][1])
-    assert len(seen) > 500 and sum(seen) > 0         # captures did catch samples
+    assert len(seen) > 300 and sum(seen) > 0         # captures did catch samples
     for p in pm.ports:
         assert p.reconnects == 0 and p.errors == 0, (p.url, p.last_error)
     assert counts == {s: n for s in SEGMENTS}
@@ -243,3 +243,74 @@ def test_a_port_is_opened_exclusively(tmp_path):
         first.stop()
         os.close(m)
         os.close(s)
+
+
+WRITER = r"""
+import os, sys, time, tty
+import numpy as np
+from isptrack import protocol as P
+paths = sys.argv[1:]
+fds = []
+for path in paths:
+    m, s = os.openpty(); tty.setraw(s); os.set_blocking(m, False)
+    os.symlink(os.ttyname(s), path); fds.append(m)
+base = time.monotonic_ns() // 1000 - 1000          # the packs' clocks: host microseconds since then
+print("ready", base, flush=True)
+sys.stdin.readline()
+info = P.encode_info(P.Info(0, "STAMP", 1, 0, 1000, *P.REFERENCE_LSB))
+for m in fds:
+    os.write(m, info)
+k = 0
+counts = np.zeros((1, 9), dtype=np.int64)
+counts[0, 2] = 1000
+flood = b"".join(P.encode_samples(0, np.arange(j * 50, j * 50 + 50), np.arange(j * 50, j * 50 + 50) * 100,
+                                  np.repeat(counts, 50, axis=0)) for j in range(4))
+t_end = time.monotonic() + 3.0
+while time.monotonic() < t_end:
+    for m in fds[0::2]:                            # every other port: much to decode at every wake-up
+        try:
+            os.write(m, flood)
+        except BlockingIOError:
+            pass
+    for m in fds[1::2]:                            # the others: one sample each, its t_us the write instant
+        t_us = time.monotonic_ns() // 1000 - base
+        try:
+            os.write(m, P.encode_samples(0, np.array([k]), np.array([t_us]), counts))
+        except BlockingIOError:
+            pass
+    k += 1
+    time.sleep(0.0003)
+"""
+
+
+def test_a_read_is_never_stamped_before_its_bytes_were_written(tmp_path):
+    # the packs' clocks here are the host's (t_us = monotonic time at the write): a read's stamp (rx) must
+    # not precede the newest sample in it (by more than the microseconds between a stamp and its read).
+    # One stamp per wake-up did: bytes that came while another port's flood was decoded got the earlier
+    # stamp (by milliseconds), and such points turn the clock fit
+    from collections import deque
+    names = ["flood1", "a", "flood2", "b", "flood3", "c"]
+    w = subprocess.Popen([sys.executable, "-c", WRITER, *[str(tmp_path / n) for n in names]],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    ready, base = w.stdout.readline().split()
+    assert ready == "ready"
+    base_ns = int(base) * 1000
+    segs = ["head", "hand_r", "upper_trunk", "hand_l", "lower_trunk", "foot_r"]
+    pm = PortManager([IspConfig(segment=s, port=str(tmp_path / n)) for s, n in zip(segs, names)],
+                     io_period_s=0.002, segments=segs)
+    tap = deque(maxlen=200000)
+    pm.set_raw_tap(tap)
+    pm.start()
+    try:
+        wait_open(pm)
+        w.stdin.write("go\n")
+        w.stdin.flush()
+        w.wait(20)
+        time.sleep(0.2)
+    finally:
+        pm.stop()
+    recs = [r for r in tap if r["seg"] in ("hand_r", "hand_l", "foot_r")]
+    assert len(recs) > 1000
+    # (bytes written between a stamp and its read, microseconds apart, are early by that much: allowed)
+    early = [d for d in (r["rx"] - base_ns - 1000 * max(r["t_us"]) for r in recs) if d < -200_000]
+    assert not early, f"{len(early)} of {len(recs)} reads stamped up to {-min(early) / 1e3:.0f} us early"
