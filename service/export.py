@@ -165,7 +165,8 @@ def c3d_markers(frames) -> tuple[list[str], np.ndarray, float]:
 
 def to_c3d(frames, out: str) -> None:
     """C3D (millimetres, z up) through ezc3d: the virtual markers of :func:`c3d_markers`, with their labels
-    and the frame rate; invalid segments' markers are written as missing (residual -1)."""
+    and the frame rate; invalid segments' markers are written as missing (residual -1); the feet's
+    contacts as gait events (:func:`gait_events`)."""
     try:
         import ezc3d
     except ImportError:
@@ -184,7 +185,28 @@ def to_c3d(frames, out: str) -> None:
     pts[:3] = np.transpose(P * 1000.0, (2, 1, 0))
     pts[:3, ~vm.T] = np.nan                                   # ezc3d writes NaN as a missing marker
     c["data"]["points"] = pts
+    t0 = frames[0]["t_ns"]
+    for t_ns, side, label in gait_events(frames):
+        t = (t_ns - t0) * 1e-9
+        c.add_event([int(t // 60), float(t % 60)], context=side, label=label, icon_id=1 if "Strike" in label else 2)
     c.write(str(out))
+
+
+def gait_events(frames) -> list[tuple[int, str, str]]:
+    """(t_ns, "Right" or "Left", "Foot Strike" or "Foot Off") where a frame's ``contact`` flag turns on or
+    off (foot_r, foot_l), in time order: the gait events labs expect in a C3D file."""
+    ev = []
+    prev = None
+    for f in frames:
+        c = f.get("contact")
+        if c is None:
+            continue
+        if prev is not None:
+            for j, side in enumerate(("Right", "Left")):
+                if c[j] != prev[j]:
+                    ev.append((f["t_ns"], side, "Foot Strike" if c[j] else "Foot Off"))
+        prev = c
+    return ev
 
 
 WRITERS = {"csv": to_csv, "bvh": to_bvh, "sto": to_sto, "c3d": to_c3d}

@@ -107,3 +107,33 @@ def test_feet_that_never_stand_still_keep_the_body_on_the_floor():
     assert 0.8 < z.min() and z.max() < 1.1, (z.min(), z.max())
     assert np.linalg.norm(r.P_est[-1, 0, :2] - r.P_est[0, 0, :2]) < 15.0
     assert r.tracker.locomotion_errors == 0
+
+
+def test_c3d_carries_the_markers_through_the_room_and_the_gait_events(tmp_path):
+    ezc3d = pytest.importorskip("ezc3d")
+    from isptrack import messages as msg
+    from service import export
+    m = Course(hold_s=2.0, heading_deg=10.0, legs=(("straight", 3.0),))
+    r = run_body(m, m.end_s, seed=1, record_every=2)
+    b = r.body
+    frames = []
+    for k in range(len(r.t)):
+        q = np.array([[1.0, 0, 0, 0]] * 15)
+        frames.append(msg.frame_dict("s1", k, int(r.t[k] * 1e9), 0, list(b.segments), b.joints,
+                                     [b.segments[i] for i in b.joint_parent], [b.segments[i] for i in b.joint_child],
+                                     q, r.P_est[k], r.P_est[k], np.ones(15, bool), np.zeros(15, int),
+                                     np.zeros(14), np.zeros((14, 3)), np.ones(14, bool), np.zeros(14, bool),
+                                     r.contact[k], r.contact_conf[k], r.com[k]))
+    export.to_c3d(frames, str(tmp_path / "walk.c3d"))
+    c = ezc3d.c3d(str(tmp_path / "walk.c3d"))
+    pts = c["data"]["points"]
+    hip = c["parameters"]["POINT"]["LABELS"]["value"].index("HIP_CENTRE")
+    assert np.linalg.norm(pts[:2, hip, -1] - pts[:2, hip, 0]) > 2500          # walked 3 m (mm)
+    ev = c["parameters"]["EVENT"]
+    labels, contexts = ev["LABELS"]["value"], ev["CONTEXTS"]["value"]
+    want = export.gait_events(frames)
+    assert len(labels) == len(want) >= 8
+    assert sorted(zip(contexts, labels)) == sorted((s, lab) for _, s, lab in want)
+    times = np.array(ev["TIMES"]["value"])                                    # (2, n): minutes, seconds
+    got = np.sort(times[0] * 60 + times[1])
+    np.testing.assert_allclose(got, np.sort([(t - frames[0]["t_ns"]) * 1e-9 for t, _, _ in want]), atol=1e-4)
