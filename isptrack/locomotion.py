@@ -93,7 +93,7 @@ class LocomotionParams:
     new_floor_s: float = 0.05    # a foot still this long is down even away from every known floor
     flight_max_s: float = 0.6    # no foot down for longer than any jump: the root's travel glides to a stop
     glide_tau_s: float = 0.3
-    vel_ticks: int = 6           # the root's velocity (the take-off's): a quadratic through this many ticks
+    vel_ticks: int = 10           # the root's velocity (the take-off's): a quadratic through this many ticks
 
 
 @dataclass
