@@ -23,6 +23,7 @@ Shapes: S segments (the body model's), feet in the order ``FEET``; positions m, 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +50,10 @@ COM_FRACTION: dict[str, float] = {
     "hand_r": 0.395, "hand_l": 0.395, "thigh_r": 0.4095, "thigh_l": 0.4095,
     "shank_r": 0.4459, "shank_l": 0.4459, "foot_r": 0.4415, "foot_l": 0.4415,
 }
+
+
+def _unit(x: float) -> float:
+    return 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
 
 
 def foot_points(distal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -106,10 +111,10 @@ class LocomotionState:
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     contact: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=bool))
     conf: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    down_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    still_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    down_s: list = field(default_factory=lambda: [0.0, 0.0])
+    still_s: list = field(default_factory=lambda: [0.0, 0.0])
     pin: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
-    floor: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    floor: list = field(default_factory=lambda: [0.0, 0.0])
     floors: list = field(default_factory=lambda: [0.0])
     hist: list = field(default_factory=list)   # the last vel_ticks root positions, for the velocity
     flights: int = 0              # flight phases seen (no foot down after one was)
@@ -130,9 +135,7 @@ class Locomotion:
         self.feet = np.array([body.index.get(f, -1) for f in FEET])
         self.has_feet = bool((self.feet >= 0).all())
         fi = np.maximum(self.feet, 0)
-        heel, toe = zip(*(foot_points(body.distal[i]) for i in fi))
-        self._heel = np.array(heel)[:, :, None]        # (2, 3, 1) in the foot frames
-        self._toe = np.array(toe)[:, :, None]
+        self._pts = np.array([np.stack(foot_points(body.distal[i]), -1) for i in fi])   # (2, 3, [heel, toe])
         self._fi = fi
         self.mass, self.c_seg = com_points(body.segments, body.distal)
         self.state = LocomotionState()
@@ -146,73 +149,82 @@ class Locomotion:
         """One tick: orientations (S, 3, 3), proximal ends (S, 3) with the root at its N-pose place, each
         foot pack's largest gyro rate (2,) rad/s and accelerometer departure from 1 g (2,) m/s^2 among the
         tick's samples (NaN: none), the tick's length s. Returns (the root's offset (3,) to add to every
-        position, contact (2,) bool, confidence (2,))."""
+        position, contact (2,) bool, confidence (2,)).
+
+        Per tick on the loop's path: one numpy product for the feet's points, the rest in Python floats
+        (two feet: numpy's per-call cost would be most of it)."""
         st, p = self.state, self.p
         if not self.has_feet:
             return st.root, st.contact, st.conf
-        Rf = R_world_seg[self._fi]
-        ankle = p_prox[self._fi]
-        heel = ankle + (Rf @ self._heel)[:, :, 0]
-        toe = ankle + (Rf @ self._toe)[:, :, 0]
-        sole = 0.5 * (heel + toe)                       # the pinned point: the sole's centre
-        low = np.minimum(heel[:, 2], toe[:, 2])         # the foot's lowest point, N-pose root
-        was = st.contact.copy()
-        # the root's prediction: held while a foot is down, ballistic in flight
-        if was.any() or self.mode == "fixed":
-            root = st.root.copy()
-        else:
-            root = st.root + st.vel * dt
-            root[2] -= 0.5 * G * dt * dt
-        # zero-velocity detection with hysteresis, gated by the foot's height above the nearest floor below
-        known = np.isfinite(gyr_max) & np.isfinite(acc_dev)
-        still = known & (gyr_max < p.gyr_on) & (acc_dev < p.acc_on)
-        moving = known & ((gyr_max > p.gyr_off) | (acc_dev > p.acc_off))
-        st.still_s = np.where(still, st.still_s + dt, np.where(known, 0.0, st.still_s))  # no sample: as it was
-        z_low = low + root[2]
-        floor_below = np.array([self._floor_near(z) for z in z_low])
-        near = (z_low - floor_below) < p.height_max_m
-        # a foot still for longer is down wherever it is (a stair: a new floor)
-        contact = np.where(was, ~moving, (st.still_s > p.hold_on_s) & (near | (st.still_s >= p.new_floor_s)))
-        # confidence: how far below the thresholds, and how close to the floor
-        q = np.minimum(np.clip((p.gyr_off - np.nan_to_num(gyr_max, nan=9.0)) / (p.gyr_off - p.gyr_on), 0, 1),
-                       np.clip((p.acc_off - np.nan_to_num(acc_dev, nan=99.0)) / (p.acc_off - p.acc_on), 0, 1))
-        h = np.clip(1.0 - (z_low - floor_below) / (2 * p.height_max_m), 0.0, 1.0)
-        conf = np.where(contact, np.maximum(q * h, 0.05), 0.0)
-        snap = p.floor_snap_m if was.any() else p.landing_snap_m   # a landing: the flight's drift too
-        for j in np.flatnonzero(contact & ~was):        # touch-down: the sole lands on a floor
-            fl = self._floor_near(z_low[j])
-            if abs(z_low[j] - fl) > snap:
-                fl = float(z_low[j])
-                st.floors.append(fl)
-            st.floor[j] = fl
-            st.pin[j] = sole[j] + root
-            st.pin[j, 2] = fl + (sole[j, 2] - low[j])
-            st.down_s[j] = 0.0
-        st.down_s = np.where(contact, st.down_s + dt, 0.0)
-        if self.mode == "contacts" and contact.any():
-            w = conf * np.clip(st.down_s / p.blend_s, 0.05, 1.0) * contact
-            root = ((st.pin - sole) * w[:, None]).sum(0) / w.sum()
-            st.hist.append(root)
+        e = (R_world_seg[self._fi] @ self._pts + p_prox[self._fi][:, :, None]).tolist()   # (2, 3, [heel, toe])
+        g, acc = gyr_max.tolist(), acc_dev.tolist()
+        was = st.contact.tolist()
+        any_was = was[0] or was[1]
+        rx, ry, rz = st.root.tolist()
+        if not any_was and self.mode != "fixed":          # flight: ballistic; else held by the feet below
+            vx, vy, vz = st.vel.tolist()
+            rx, ry, rz = rx + vx * dt, ry + vy * dt, rz + vz * dt - 0.5 * G * dt * dt
+        still_s, down_s = st.still_s, st.down_s
+        contact, conf, sole, low, z_low = [False, False], [0.0, 0.0], [None, None], [0.0, 0.0], [0.0, 0.0]
+        for j in (0, 1):
+            (hx, tx), (hy, ty), (hz, tz) = e[j]
+            sole[j] = (0.5 * (hx + tx), 0.5 * (hy + ty), 0.5 * (hz + tz))   # the pinned point: the sole's centre
+            low[j] = min(hz, tz)                                          # the foot's lowest point
+            gj, aj = g[j], acc[j]
+            known = gj == gj and aj == aj                                  # NaN: no sample this tick
+            moving = known and (gj > p.gyr_off or aj > p.acc_off)
+            if known:       # zero-velocity detection with hysteresis; no sample: as it was
+                still_s[j] = still_s[j] + dt if gj < p.gyr_on and aj < p.acc_on else 0.0
+            z_low[j] = zl = low[j] + rz
+            above = zl - self._floor_near(zl)
+            if was[j]:
+                c = not moving
+            else:           # gated by the height above the nearest floor; still for longer: down anywhere
+                c = still_s[j] > p.hold_on_s and (above < p.height_max_m or still_s[j] >= p.new_floor_s)
+            if c:           # confidence: how far below the thresholds, and how close to the floor
+                q = min(_unit((p.gyr_off - (gj if gj == gj else 9.0)) / (p.gyr_off - p.gyr_on)),
+                        _unit((p.acc_off - (aj if aj == aj else 99.0)) / (p.acc_off - p.acc_on)))
+                conf[j] = max(q * _unit(1.0 - above / (2 * p.height_max_m)), 0.05)
+            contact[j] = c
+        snap = p.floor_snap_m if any_was else p.landing_snap_m   # a landing: the flight's drift too
+        for j in (0, 1):
+            if contact[j] and not was[j]:                 # touch-down: the sole lands on a floor
+                fl = self._floor_near(z_low[j])
+                if abs(z_low[j] - fl) > snap:
+                    fl = z_low[j]
+                    st.floors.append(fl)
+                st.floor[j] = fl
+                st.pin[j] = (sole[j][0] + rx, sole[j][1] + ry, fl + (sole[j][2] - low[j]))
+                down_s[j] = 0.0
+            down_s[j] = down_s[j] + dt if contact[j] else 0.0
+        if self.mode == "contacts" and (contact[0] or contact[1]):
+            pin = st.pin.tolist()
+            w = [conf[j] * min(1.0, max(0.05, down_s[j] / p.blend_s)) if contact[j] else 0.0 for j in (0, 1)]
+            sw = w[0] + w[1]
+            rx, ry, rz = (sum(w[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / sw for k in range(3))
+            st.hist.append((rx, ry, rz))
             if len(st.hist) > p.vel_ticks:
                 del st.hist[0]
             st.vel = self._velocity(st.hist, dt)
         elif self.mode == "contacts":
-            if was.any():
+            if any_was:
                 st.flights += 1
                 st.air_s = 0.0
             st.air_s += dt
-            st.vel = st.vel + np.array([0.0, 0.0, -G * dt])
+            st.vel[2] -= G * dt
             st.hist.clear()
             # no foot goes through the floor it left (feet that never stand still, a shuffle, must not
             # make the body fall), and a "flight" longer than any jump glides to a stop
-            below = st.floor.max() - (low.min() + root[2])
+            below = max(st.floor[0], st.floor[1]) - (min(low) + rz)
             if below > 0:
-                root[2] += below
+                rz += below
                 st.vel[2] = max(st.vel[2], 0.0)
             if st.air_s > p.flight_max_s:
-                st.vel[:2] *= np.exp(-dt / p.glide_tau_s)
-        st.root, st.contact, st.conf = root, contact, conf
-        return root, contact, conf
+                st.vel[:2] *= math.exp(-dt / p.glide_tau_s)
+        st.root = np.array((rx, ry, rz))
+        st.contact = np.array(contact)
+        st.conf = np.array(conf)
+        return st.root, st.contact, st.conf
 
     _VW: dict = {}
 
@@ -222,7 +234,7 @@ class Locomotion:
         quadratic through them (no lag when the root accelerates steadily, as in a jump's push)."""
         n = len(hist)
         if n < 3:
-            return (hist[-1] - hist[0]) / (dt * (n - 1)) if n > 1 else np.zeros(3)
+            return (np.subtract(hist[-1], hist[0]) / (dt * (n - 1))) if n > 1 else np.zeros(3)
         w = cls._VW.get((n, dt))
         if w is None:                     # the fit's slope weights, once per length and tick
             t = (np.arange(n) - (n - 1)) * dt
@@ -231,8 +243,7 @@ class Locomotion:
 
     def _floor_near(self, z: float) -> float:
         """The known floor closest to height z (m)."""
-        fl = self.state.floors
-        return fl[int(np.argmin([abs(z - f) for f in fl]))]
+        return min(self.state.floors, key=lambda f: abs(z - f))
 
     def com(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> np.ndarray:
         """The centre of mass (3,) m of a pose."""
