@@ -2,8 +2,9 @@
 1 kHz sample per segment per tick, with the default filter: take the samples, fuse, propagate to the
 instant, pose the body. Four ways in the same run: the Kalman correction every tick or every tenth
 (multi-rate, fusion.correct_hz = 100), each with the numpy code and with the compiled kernels
-(isptrack.kernels). Prints the mean and p99 cost per tick (a tight loop: warm caches) and the ratio to
-the first row, the pipeline as the previous release ran it. Target: a 1 kHz loop's tick well under 1 ms.
+(isptrack.kernels); and the last without the body's travel (isptrack.locomotion). Prints the mean and
+p99 cost per tick (a tight loop: warm caches) and the ratio to the first row, the pipeline as the
+previous release ran it. Target: a 1 kHz loop's tick well under 1 ms.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 from isptrack.tracker import Tracker
 
 
-def run(correct_hz, compiled, ticks=3000):
-    tr = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz, compiled=compiled)
+def run(correct_hz, compiled, ticks=3000, locomotion="contacts"):
+    tr = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz, compiled=compiled,
+                 locomotion=locomotion)
     tr.warm_up()
     rng = np.random.default_rng(0)
     rows = np.zeros((15, 1, WIDTH))
@@ -48,6 +50,8 @@ def main():
     for correct_hz, label in ((None, "every tick"), (100.0, "every 10th")):
         for compiled in ((False, True) if avail else (False,)):
             rows.append((label, "compiled" if compiled else "numpy", *run(correct_hz, compiled)))
+    if avail:   # what the body's travel (contacts, root, centre of mass: isptrack.locomotion) costs
+        rows.append(("every 10th", "compiled, no locomotion", *run(100.0, True, locomotion=None)))
     base = rows[0][2]
     print(f"  {'correction':<11} {'kernels':<9} {'mean us':>8} {'p99 us':>8} {'vs first':>9}")
     for label, kind, mean, p99 in rows:
