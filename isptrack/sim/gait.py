@@ -96,6 +96,10 @@ class Locomotion(Motion):
                 out[:, j] |= (t >= p.t_on) & (t <= p.t_off)
         return out
 
+    def in_flight(self, t: np.ndarray) -> np.ndarray:
+        """(N,) bool: no foot on the floor (a jump's flight)."""
+        return ~self.contacts(t).any(1)
+
     def floors(self, t: np.ndarray) -> np.ndarray:
         """(N, 2) the floor height of each foot's last (or current) placement, m (world: the motion's frame
         turned by its heading, so heights are the same)."""
@@ -373,9 +377,6 @@ class ForwardJumps(Locomotion):
     def end_s(self) -> float:
         return self.t0 + self.n * self.period + (self.period - self.flight) + 1.5
 
-    def flight_phases(self) -> list[tuple[float, float]]:
-        ground = self.period - self.flight
-        return [(self.t0 + j * self.period + ground, self.t0 + (j + 1) * self.period) for j in range(self.n)]
 
 
 MOTIONS.update({m.name: m for m in (Course, ForwardJumps)})

@@ -44,7 +44,7 @@ def score(run: BodyRun, motion: Locomotion) -> dict:
     out["floors_learned"] = [round(x, 4) for x in learned]
     out["floor_error_max_m"] = (max(min(abs(t - x) for x in learned) for t in true_floors)
                                 if len(learned) == len(true_floors) else float("inf"))
-    flight_true = int(np.sum(np.diff((~truth.any(1)).astype(int)) == 1))
+    flight_true = int(np.sum(np.diff(motion.in_flight(run.t).astype(int)) == 1))
     out["flights_true"], out["flights_detected"] = flight_true, run.tracker.locomotion.state.flights
     mass, c_seg = com_points(list(b.segments), b.distal)
     com_t = centre_of_mass(run.R_true, run.P_true, mass, c_seg)
