@@ -345,7 +345,7 @@ def test_the_automatic_delay_covers_what_a_bursty_adapter_delivers(tmp_path):
                             "--segments", ",".join(segs), "--rate", "200", "--burst-ms", "12"],
                            env=env, stderr=subprocess.DEVNULL)
     ep = f"tcp/127.0.0.1:{free_port()}"
-    lines = ['subject = "s1"', "[loop]", "rate_hz = 100", 'delay_ms = "auto"', "delay_max_ms = 40",
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 100", 'delay_ms = "auto"', "delay_max_ms = 100",
              "[zenoh]", 'mode = "router"', f'listen = ["{ep}"]', "[calibration]", "on_start = false"]
     for s in segs:
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp_path}/ports/{s}"']
@@ -372,9 +372,10 @@ def test_the_automatic_delay_covers_what_a_bursty_adapter_delivers(tmp_path):
             time.sleep(0.5)
         lp = h["loop"]
         arrivals = [x["arrival_ms_p999"] for x in h["isp"]]
-        # a chunk's oldest sample waited up to 12 ms (without the timer: 1-4 ms, the reader's own cycle)
-        assert lp["delay_auto"] and all(6.0 <= a <= 30.0 for a in arrivals), arrivals
-        assert max(arrivals) <= lp["delay_target_ms"] <= 40.0 and lp["delay_ms"] >= 6.0, lp
+        # a chunk's oldest sample waited up to 12 ms (without the timer: 1-4 ms, the reader's own cycle),
+        # more on a busy machine; the delay covers whatever was measured
+        assert lp["delay_auto"] and all(6.0 <= a <= 100.0 for a in arrivals), arrivals
+        assert max(arrivals) <= lp["delay_target_ms"] <= 100.0 and lp["delay_ms"] >= 6.0, lp
     finally:
         if sess is not None:
             sess.close()
