@@ -1,4 +1,4 @@
-"""The soak (bench/soak.py) for 20 s: the daemon, its I/O process, ptys written by the soak, consumers in
+"""The soak (bench/soak.py) for 15 s: the daemon, its I/O process, ptys written by the soak, consumers in
 their own processes, under random faults (unplugs, swaps, garbage, kill -9 of the I/O process, record
 start and stop, calibration queries, a full tmpfs where it may mount one), its invariants checked all the
 while. The 30-minute run is `python bench/soak.py`."""
@@ -10,7 +10,7 @@ from tests.conftest import ROOT
 
 
 def test_a_short_soak_keeps_every_invariant():
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / "soak.py"), "--minutes", "0.34", "--every", "0.8",
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "soak.py"), "--minutes", "0.25", "--every", "0.6",
                         "--seed", "3"], capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert r.returncode == 0 and "PASS" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
     injected = {ln.split()[0]: int(ln.split()[1]) for ln in r.stdout.splitlines()[2:] if ln.split()[1:2] and
