@@ -57,6 +57,8 @@ class Daemon:
         self.source = source
         self.subject = cfg.subject
         self.stop_event = threading.Event()
+        self.stop_requested = False       # request_stop: a flag, so that a signal handler takes no lock
+        self.stop_signal: int | None = None
         self.state = "starting"
         self.t_start = time.monotonic()
         segs = cfg.segments()
@@ -338,7 +340,7 @@ class Daemon:
             t0, wall_off = rp.t0 + period, rp.wall_off
         real0 = time.monotonic_ns()
         k = 0
-        while not self.stop_event.is_set():
+        while not self.stop_requested and not self.stop_event.is_set():
             deadline = t0 + k * period
             if rp is not None:
                 if not rp.fast:
@@ -428,6 +430,13 @@ class Daemon:
         if auto and res.valid.all() and self.tracker.window.full():
             self._calibrate()      # refused quietly while the subject is not still; retried later
 
+    def request_stop(self, signum: int | None = None) -> None:
+        """Stop the loop within a tick. Safe in a signal handler: it takes no lock. (The handler runs in
+        the main thread between two bytecodes, maybe while that thread holds the stop Event's own lock on
+        its way into the loop's wait; setting the Event there blocked the daemon for good on SIGTERM.)"""
+        self.stop_signal = signum
+        self.stop_requested = True
+
     def run(self) -> int:
         t = time.monotonic()
         self.tracker.warm_up()          # the compiled kernels, before READY and the watchdog
@@ -446,6 +455,9 @@ class Daemon:
                          self.cfg.zenoh.listen)
                 self.run_loop()
             finally:
+                self.stop_event.set()
+                if self.stop_signal is not None:
+                    log.info("signal %d: stopping", self.stop_signal)
                 self.state = "stopping"
                 systemd.notify("STOPPING=1")
                 self.ports.stop()
@@ -506,8 +518,7 @@ def main(argv: list[str] | None = None) -> int:
         return cfgmod.EX_CONFIG
 
     def on_signal(signum, frame):
-        log.info("signal %d: stopping", signum)
-        daemon.stop_event.set()
+        daemon.request_stop(signum)
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:

@@ -383,3 +383,21 @@ def test_the_automatic_delay_covers_what_a_bursty_adapter_delivers(tmp_path):
         d.wait(15)
         sim.send_signal(signal.SIGTERM)
         sim.wait(10)
+
+
+def test_a_stop_request_takes_no_lock(tmp_path, monkeypatch):
+    # SIGTERM's handler runs in the main thread between two bytecodes, possibly while that thread holds
+    # the loop's stop Event's lock on its way into a wait; a handler that set the Event then waited for
+    # that lock for ever (a daemon hung on SIGTERM). Here the lock is held as the loop holds it.
+    import threading
+
+    from isptrack import config as cfgmod
+    from service.daemon import Daemon
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
+    d = Daemon(cfgmod.load(ROOT / "config.toml"), "config.toml")
+    with d.stop_event._cond:
+        t = threading.Thread(target=d.request_stop, args=(15,), daemon=True)
+        t.start()
+        t.join(2.0)
+        assert not t.is_alive(), "the stop request waited for the loop's lock"
+    assert d.stop_requested and d.stop_signal == 15
