@@ -10,7 +10,6 @@ isptrack/avatar.py; the addresses are in docs/bridges.md. OSC encoding is python
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 import time
 
@@ -19,6 +18,7 @@ import numpy as np
 from isptrack import messages
 from isptrack.avatar import Avatar
 from isptrack.body import BodyModel, Geometry
+from service.signals import StopFlag, stop_on_signals
 
 log = logging.getLogger("isptrack.bridge")
 
@@ -171,9 +171,7 @@ def run(args) -> int:
         print("isptrack bridge: needs python-osc (pip install 'isptrack[bridge]')", file=sys.stderr)
         return 69
     br = Bridge(enc, target, args.rate)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(StopFlag())
     deadline = time.monotonic() + args.duration if args.duration else None
     s = open_when_available(args, stop, "bridge", deadline)
     if s is not None:

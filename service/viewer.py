@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 import threading
 import time
 from importlib import resources
 
 from isptrack import messages
+from service.signals import StopFlag, stop_on_signals
 
 log = logging.getLogger("isptrack.view")
 
@@ -270,9 +270,7 @@ def run(args) -> int:
         print("isptrack view: needs websockets (pip install 'isptrack[view]')", file=sys.stderr)
         return 69
     hub = Hub()
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(StopFlag())
     try:
         server = make_server(hub, host, port, args.max_hz)
     except OSError as e:

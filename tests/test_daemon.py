@@ -401,3 +401,21 @@ def test_a_stop_request_takes_no_lock(tmp_path, monkeypatch):
         t.join(2.0)
         assert not t.is_alive(), "the stop request waited for the loop's lock"
     assert d.stop_requested and d.stop_signal == 15
+
+
+def test_the_tools_stop_flag_takes_no_lock():
+    # isptrack view and bridge stop on SIGTERM through service.signals.StopFlag: setting it takes no
+    # lock, and a wait sees it within its slice
+    import threading
+
+    from service.signals import StopFlag
+    f = StopFlag(slice_s=0.02)
+    with f._sleep._cond:                       # whatever a waiter holds
+        t = threading.Thread(target=f.set, daemon=True)
+        t.start()
+        t.join(2.0)
+        assert not t.is_alive()
+    t0 = time.monotonic()
+    assert f.wait(5.0) and f.is_set() and time.monotonic() - t0 < 1.0
+    g = StopFlag(slice_s=0.02)
+    assert not g.wait(0.1)                       # times out unset
