@@ -1,25 +1,30 @@
 """The body through the room (isptrack/locomotion.py) against the simulator's truth: a 21 m walk with three
-turns, a flight of six stairs, six forward jumps; every pack askew (the lower trunk's too), the subject
-facing anywhere, realistic sensor errors, 3 seeds. Prints, per case, mean / worst over the seeds: the
-root's final horizontal error (% of the path), vertical RMS, foot skating in stance, contact agreement,
-floors, flights, the centre of mass. `python bench/bench_locomotion.py [--seeds N] [--ideal]`."""
+turns, a flight of six stairs, six forward jumps, by a 1.68 m body of its own dimensions; every pack
+askew (the lower trunk's too), the subject facing anywhere, realistic sensor errors, 3 seeds. Prints,
+per case, mean / worst over the seeds: the root's final horizontal error (% of the path), vertical RMS,
+foot skating in stance, contact agreement, floors, flights, the centre of mass.
+`python bench/bench_locomotion.py [--seeds N] [--ideal]`."""
 
 import argparse
 import time
 
 import numpy as np
 
+from isptrack.body import Geometry
 from isptrack.sim.gait import Course, ForwardJumps
 from isptrack.sim.locoscore import score
 from isptrack.sim.sensors import SensorParams
 from isptrack.sim.session import run_body
 
+# a body of its own dimensions (tape measurements configured as body.dimensions), not the height ratios
+BODY = Geometry.from_dimensions(1.68, {"hip_height": 0.87, "knee_height": 0.47, "shoulder_width": 0.37,
+                                       "foot_length": 0.25})
 CASES = {
-    "walk 21 m, turns": lambda seed, h: Course(hold_s=2.0, heading_deg=h, seed=seed),
-    "stairs 6 x 0.15 m": lambda seed, h: Course(hold_s=2.0, heading_deg=h, seed=seed,
+    "walk 21 m, turns": lambda seed, h: Course(hold_s=2.0, heading_deg=h, seed=seed, geometry=BODY),
+    "stairs 6 x 0.15 m": lambda seed, h: Course(hold_s=2.0, heading_deg=h, seed=seed, geometry=BODY,
                                                 legs=(("straight", 2.0), ("stairs", 6, 0.15, 0.3),
                                                       ("straight", 1.5))),
-    "6 forward jumps": lambda seed, h: ForwardJumps(hold_s=2.0, heading_deg=h, seed=seed),
+    "6 forward jumps": lambda seed, h: ForwardJumps(hold_s=2.0, heading_deg=h, seed=seed, geometry=BODY),
 }
 
 
