@@ -27,7 +27,6 @@ from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004Params
-from isptrack.locomotion import FEET as LOCO_FEET
 from isptrack.locomotion import Locomotion, LocomotionParams
 from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 
@@ -138,8 +137,9 @@ class Tracker:
         # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
         self.locomotion = (Locomotion(self.body, locomotion_params, locomotion) if locomotion is not None
                            else None)
-        feet = [self.segments.index(f) for f in LOCO_FEET if f in self.segments]
-        self._feet = np.array(feet if len(feet) == 2 else [], dtype=np.int64)
+        # the feet's rows (the body model's order is the tracker's): none unless both are there
+        lo = self.locomotion
+        self._feet = lo.feet.astype(np.int64) if lo is not None and lo.has_feet else np.zeros(0, dtype=np.int64)
         self._foot_gyr = np.full(2, np.nan)     # the tick's largest foot gyro rate, rad/s
         self._foot_acc = np.full(2, np.nan)     # and accelerometer departure from 1 g, m/s^2
         self._tick_s = 1.0 / loop_hz

@@ -148,14 +148,20 @@ C3D_DISTAL = {"head": "HEAD_TOP", "hand_r": "R_FINGERTIP", "hand_l": "L_FINGERTI
               "foot_l": "L_TOE"}
 
 
+def _chain_ends(segs: list[str]) -> list[int]:
+    """The indices of the segments whose distal end is a C3D marker (head, hands, feet)."""
+    return [i for i, s in enumerate(segs) if s in C3D_DISTAL]
+
+
 def c3d_markers(frames) -> tuple[list[str], np.ndarray, float]:
     """(labels, positions (N, M, 3) m, frame rate Hz): every segment's proximal end (its joint), the distal
     ends of the chains (head top, fingertips, toes), and the centre of mass where the frames carry it."""
     f0 = frames[0]
     segs = f0["segments"]
     t, _, prox, dist = _arrays(frames)
-    labels = [C3D_PROXIMAL[s] for s in segs] + [C3D_DISTAL[s] for s in segs if s in C3D_DISTAL]
-    pts = [prox] + [dist[:, [segs.index(s) for s in segs if s in C3D_DISTAL]]]
+    ends = _chain_ends(segs)
+    labels = [C3D_PROXIMAL[s] for s in segs] + [C3D_DISTAL[segs[i]] for i in ends]
+    pts = [prox] + [dist[:, ends]]
     if all(f.get("com") is not None for f in frames):
         labels.append("COM")
         pts.append(np.array([f["com"] for f in frames])[:, None, :])
@@ -174,7 +180,7 @@ def to_c3d(frames, out: str) -> None:
     labels, P, rate = c3d_markers(frames)
     segs = frames[0]["segments"]
     valid = np.array([f["valid"] for f in frames], dtype=bool)                      # (N, S)
-    vm = np.concatenate([valid, valid[:, [segs.index(s) for s in segs if s in C3D_DISTAL]]], axis=1)
+    vm = np.concatenate([valid, valid[:, _chain_ends(segs)]], axis=1)
     if len(labels) > vm.shape[1]:
         vm = np.concatenate([vm, valid.all(1, keepdims=True)], axis=1)
     c = ezc3d.c3d()
