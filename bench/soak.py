@@ -65,14 +65,16 @@ class Pack:
         self.junk = b""
         self.t_next_info = 0.0
         self.port = PtyPort(path)               # the simulator's pty (plug, unplug, non-blocking writes)
+        self.unplug_for: float | None = None    # an unplug asked for, of this many seconds
 
     @property
     def up(self) -> bool:
-        return self.port.master is not None
+        return self.port.master is not None and self.unplug_for is None
 
     def unplug(self, dur: float):
-        self.port.unplug()
-        self.down_until = time.monotonic() + dur
+        # done by the writer thread (write()): the port is its own, and unplugging it here raced its
+        # os.write of the pending buffer (BufferError)
+        self.unplug_for = dur
 
     def swap(self):
         self.serial = f"SWAP{random.randrange(10000):04d}"
@@ -80,6 +82,10 @@ class Pack:
         self.t_next_info = 0.0
 
     def write(self, now: float, t: float):
+        if self.unplug_for is not None:
+            self.port.unplug()
+            self.down_until = now + self.unplug_for
+            self.unplug_for = None
         if not self.up:
             if now < self.down_until:
                 self.k = int(t * RATE)          # the pack goes on sampling while unplugged
