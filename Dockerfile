@@ -6,6 +6,9 @@
 #     --config /etc/isptrack/config-tls.toml
 # Real ISPs: add --device /dev/isp/ABC123 --group-add dialout -v $PWD/config.toml:/etc/isptrack/config.toml:ro
 FROM python:3.11-slim AS build
+# a C compiler for the kernels' ahead-of-time build (install.sh; only the built module reaches the image)
+RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends gcc libc6-dev >/dev/null \
+ && rm -rf /var/lib/apt/lists/*
 COPY . /src
 RUN NO_SYSTEMD=1 /src/deploy/install.sh
 

@@ -8,7 +8,8 @@ report, the share of frames the worst consumer received (counted by tick number)
 from the instant a frame describes to its receipt, p50/p99. Targets (#20): at 240 Hz, 0 skipped ticks,
 jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, latency p99 < 10 ms, CPU
 < 35 % (compiled), RSS < 150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR
-first: the same-run baseline.
+first: the same-run baseline. ``--kernels aot,jit,numpy`` runs them with each way of running the kernels
+(isptrack.kernels), in that order, in the same run.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def daemon_cmd(base: Path | None):
 
 def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto", subs: int = 1,
          key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0,
-         nice: int = 0):
+         nice: int = 0, kenv: dict | None = None):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}"]
@@ -74,7 +75,7 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     for s in SEGMENTS:
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp}/ports/{s}"', "baud = 921600"]
     cfg.write_text("\n".join(lines) + "\n")
-    env = dict(os.environ, STATE_DIRECTORY=str(tmp))
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp), **(kenv or {}))
     cmd, cwd = daemon_cmd(base)
     if cwd:
         env["PYTHONPATH"] = cwd
@@ -158,7 +159,10 @@ def main():
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--only", help="run only the cases whose label contains this")
     ap.add_argument("--nice", type=int, default=0, help="run the daemon at this niceness (-10: the unit's)")
+    ap.add_argument("--kernels", default="default",
+                    help="comma-separated: the cases with each of aot, jit, numpy (default: what loads)")
     a = ap.parse_args()
+    kenvs = {"default": {}, "aot": {"ISPTRACK_AOT": "1"}, "jit": {"ISPTRACK_AOT": "0"}, "numpy": {"ISPTRACK_JIT": "0"}}
     print(__doc__.strip().splitlines()[0])
     cases = [c for c in CASES if a.only is None or a.only in c[-1]]
     with tempfile.TemporaryDirectory() as td:
@@ -172,9 +176,12 @@ def main():
                   f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} {'overrun':>10} "
                   f"{'skip':>4} | {'frames':>7} {'per s':>6} "
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
-            for tree in (("base", a.base), ("this", None)) if a.base else (("this", None),):
+            trees = [("base", a.base, {})] if a.base else []
+            trees += [("this" if k == "default" else k, None, kenvs[k]) for k in a.kernels.split(",")]
+            for tree in trees:
                 for loop_hz, delay, per_key, reader, subs, key, slow, label in cases:
-                    r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow, a.nice)
+                    r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow, a.nice,
+                             tree[2])
                     where = config.LoopConfig(rate_hz=loop_hz, io_reader=reader).io_in_process
                     slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
                     print(f"{tree[0]:>5} {label:<17} {loop_hz:5.0f} {str(r['delay'] or delay):>6} "

@@ -2,7 +2,8 @@
 # Install isptrackd as a system service. Idempotent; honours DESTDIR (a scratch root for packaging/tests).
 #   sudo deploy/install.sh            # then: systemctl enable --now isptrackd
 # Options (environment): DESTDIR, PREFIX (default /opt/isptrack), PYTHON (default python3),
-#   NO_SYSTEMD=1 (containers: skip unit, udev and systemctl), LISTEN (endpoint written into a new config)
+#   NO_SYSTEMD=1 (containers: skip unit, udev and systemctl), LISTEN (endpoint written into a new config),
+#   KERNELS=0 (do not build the compiled kernels; by default they are built where a C compiler is found)
 set -euo pipefail
 src=$(cd "$(dirname "$0")/.." && pwd)
 DESTDIR=${DESTDIR:-}
@@ -32,6 +33,20 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/pip" install --quiet --upgrade "$src"
 say "installed isptrack $("$venv/bin/python" -c 'import isptrack; print(isptrack.__version__)') into $venv"
+
+# 2b. the compiled kernels, built ahead of time (docs/deployment.md): numba and a C compiler are needed to
+# build them, not to run them, so numba is installed for the build and removed after it. Without them the
+# daemon runs its numpy kernels.
+if [ "${KERNELS:-auto}" != 0 ]; then
+  if command -v cc >/dev/null 2>&1 || command -v gcc >/dev/null 2>&1; then
+    "$venv/bin/pip" install --quiet 'numba>=0.59' &&
+      "$venv/bin/isptrack" kernels --build --if-possible | sed 's/^/install: /'
+    "$venv/bin/pip" uninstall --quiet --yes numba llvmlite >/dev/null 2>&1 || true
+    say "kernels: $("$venv/bin/isptrack" kernels 2>&1 || true)"
+  else
+    say "kernels: no C compiler, not built (the daemon runs numpy kernels; docs/deployment.md)"
+  fi
+fi
 
 # 3. configuration: never overwrite what the operator has
 install -d -m 0755 "$etc"

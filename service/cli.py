@@ -15,6 +15,7 @@
     isptrack watch                  live terminal view of joint angles, rates and validity
     isptrack view                   live view in the browser: the body in 3D, joint angles, health
     isptrack bridge vmc|osc         frames to OSC over UDP: avatars (VMC) or plain OSC
+    isptrack kernels [--build]      which compiled kernels run; build them ahead of time (no numba at run time)
 
 Each tool is a module with ``add_arguments(parser)`` and ``run(args)`` (service/tools/, and the bridge and
 the viewer); :data:`TOOLS` lists them, with their help, in the order of the help. Zenoh tools take
@@ -44,6 +45,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "watch": ("service.tools.watch", "live view of joint angles, rates and validity"),
     "view": ("service.viewer", "live view in the browser: the body in 3D, joint angles, health"),
     "bridge": ("service.bridge", "frames to OSC over UDP: VMC for avatars (vmc) or plain OSC (osc)"),
+    "kernels": ("service.tools.kernels", "which compiled kernels run; --build compiles them ahead of time"),
 }
 
 

@@ -441,8 +441,7 @@ class Daemon:
         t = time.monotonic()
         self.tracker.warm_up()          # the compiled kernels, before READY and the watchdog
         k = kernels.status()
-        log.info("fusion kernels: %s (%.1f s)", "compiled (numba %s)" % k["numba"] if k["compiled"] else
-                 f"numpy ({k['reason']})", time.monotonic() - t)
+        log.info("fusion kernels: %s (%.1f s)", kernels.describe(k), time.monotonic() - t)
         with zenoh.open(self._zenoh_config()) as s:
             self.session = s
             self.api = ZenohApi(self, s)

@@ -60,7 +60,8 @@ def test_udev_rule_names_isps_by_serial():
 
 def test_install_into_a_scratch_root_is_idempotent(tmp_path):
     root = tmp_path / "root"
-    env = dict(os.environ, DESTDIR=str(root), PIP_DISABLE_PIP_VERSION_CHECK="1")
+    # KERNELS=0: the kernels' build (half a minute) is make's and is tested through it (tests/test_kernels.py)
+    env = dict(os.environ, DESTDIR=str(root), PIP_DISABLE_PIP_VERSION_CHECK="1", KERNELS="0")
     r = subprocess.run(["bash", str(ROOT / "deploy" / "install.sh")], env=env, capture_output=True, text=True,
                        timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -108,8 +108,12 @@ def test_compiled_kalman_step_follows_the_reference_over_a_walk(method):
     np.testing.assert_array_equal(fl_a, fl_b)
 
 
-def test_without_executable_memory_the_numpy_reference_runs():
-    # systemd's MemoryDenyWriteExecute, as the kernel's PR_SET_MDWE: numba cannot run, the daemon must
+@pytest.mark.parametrize("aot", [True, False])
+def test_without_executable_memory_the_ahead_of_time_kernels_or_the_numpy_reference_run(aot):
+    # systemd's MemoryDenyWriteExecute, as the kernel's PR_SET_MDWE: the ahead-of-time module needs no
+    # executable memory and runs; numba's JIT cannot, and the tracker falls back to numpy by itself
+    if aot and kernels.BACKEND != "aot":
+        pytest.skip(f"no ahead-of-time module: {kernels.REASON}")
     code = (
         "import ctypes, numpy as np\n"
         "libc = ctypes.CDLL(None, use_errno=True)\n"
@@ -120,13 +124,19 @@ def test_without_executable_memory_the_numpy_reference_runs():
         "rows = np.zeros((3, 10)); rows[:, 0] = [1e7, 1.5e7, 2e7]; rows[:, 6] = 9.8; rows[:, 8:] = [21, -45]\n"
         "tr.push(0, rows); tr.push(1, rows)\n"
         "valid = [tr.tick(int(2.5e7) + k * 1000000).valid.all() for k in range(10)][-1]\n"
-        "print(kernels.status()['compiled'], kernels.status()['reason'], valid)\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+        "print(kernels.status()['backend'], valid, kernels.status()['reason'])\n")
+    import os
+    env = dict(os.environ, ISPTRACK_AOT="1" if aot else "0")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60, env=env)
     if "no PR_SET_MDWE" in r.stderr:
         pytest.skip(r.stderr.strip())
     assert r.returncode == 0, r.stderr
-    compiled, reason, valid = r.stdout.split(" ", 1)[0], r.stdout, r.stdout.split()[-1]
-    assert compiled == "False" and "executable memory" in reason and valid == "True"
+    backend, valid, reason = r.stdout.split(" ", 2)
+    assert valid == "True"
+    if aot:
+        assert backend == "aot"
+    else:
+        assert backend == "None" and "executable memory" in reason
 
 
 @pytest.mark.parametrize("correct_hz", [None, 100.0])
@@ -252,3 +262,80 @@ def test_the_compiled_batch_run_equals_the_reference_sample_by_sample(method):
     np.testing.assert_array_equal(fa, fb)
     q = fusion.estimate(gyr, acc, mag, 100.0, method)
     np.testing.assert_allclose(np.abs((q * qa[:, 0]).sum(-1)), 1.0, atol=1e-9)
+
+
+_RUN_BOTH = '''
+import sys
+import numpy as np
+from isptrack import fusion, kernels
+from isptrack.body import SEGMENTS
+from isptrack.rows import ACC, GYR, MAG, T, WIDTH
+from isptrack.tracker import Tracker
+rng = np.random.default_rng(3)
+out = {}
+for method, loop_hz, correct_hz in (("zhu2004_robust", 1000.0, 100.0), ("zhu2004_fading", 100.0, None)):
+    tr = Tracker(list(SEGMENTS), method=method, loop_hz=loop_hz, correct_hz=correct_hz)
+    S = tr.S
+    rows = np.zeros((S, 6, WIDTH))
+    t, poses = 1_000_000, []
+    for k in range(300):
+        n = rng.integers(0, 6, S)
+        rows[:, :, T] = t + np.arange(1, 7) * 1_000_000
+        rows[:, :, GYR] = rng.normal(0, 0.5, (S, 6, 3))
+        rows[:, :, ACC] = [0.3, -0.2, 9.81] + rng.normal(0, 0.3, (S, 6, 3))
+        rows[:, :, MAG] = [1.0, 21.0, -45.0] + rng.normal(0, 0.5, (S, 6, 3))
+        tr.push_many(rows, n)
+        t += 3_000_000
+        r = tr.tick(t - 2_000_000)
+        poses.append(np.concatenate([r.pose.quat.ravel(), r.pose.p_dist.ravel(), r.pose.joint_angle,
+                                     r.pose.joint_axis.ravel(), r.flags.astype(float)]))
+    out[method] = np.array(poses)
+g = rng.normal(0, 1, (2000, 3)); a = [0, 0, 9.81] + rng.normal(0, 1, (2000, 3))
+m = [20, 0, -40] + rng.normal(0, 1, (2000, 3))
+out["estimate"] = fusion.estimate(g, a, m, 100.0)
+f = fusion.make_filter("zhu2004", 3)
+out["transition"] = f.transition(rng.normal(0, 1, (3, 4, 3)), np.full((3, 4), 0.01), np.array([4, 2, 0]))
+np.savez(sys.argv[1], backend=np.array(kernels.BACKEND or "numpy"), **out)
+'''
+
+
+def test_the_ahead_of_time_kernels_are_the_jit_kernels_bit_for_bit(tmp_path):
+    # the module `isptrack kernels --build` makes runs the same machine code's arithmetic as numba's JIT:
+    # trackers of two filter variants (one and several samples a tick, uneven arrivals), the batch API and
+    # the gyro prediction, each in a fresh process, compared exactly
+    import os
+    if kernels.BACKEND != "aot":
+        pytest.skip(f"no ahead-of-time module: {kernels.REASON}")
+    res = {}
+    for aot in ("1", "0"):
+        path = tmp_path / f"aot{aot}.npz"
+        r = subprocess.run([sys.executable, "-c", _RUN_BOTH, str(path)], capture_output=True, text=True, cwd=ROOT,
+                           timeout=300, env=dict(os.environ, ISPTRACK_AOT=aot))
+        assert r.returncode == 0, r.stderr
+        res[aot] = np.load(path)
+    assert str(res["1"]["backend"]) == "aot" and str(res["0"]["backend"]) == "jit"
+    for key in ("zhu2004_robust", "zhu2004_fading", "estimate", "transition"):
+        assert np.isfinite(res["1"][key]).all(), key
+        np.testing.assert_array_equal(res["1"][key], res["0"][key], err_msg=key)
+
+
+def test_a_module_built_from_other_sources_is_never_loaded(tmp_path):
+    # the module's name is a hash of the kernels' sources and numpy's version: a copy of the package whose
+    # kernel source changed finds no module of its own, says so, and runs the JIT (or numpy)
+    import os
+    import shutil
+    if kernels.BACKEND != "aot":
+        pytest.skip(f"no ahead-of-time module: {kernels.REASON}")
+    pkg = tmp_path / "isptrack"
+    shutil.copytree(ROOT / "isptrack", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    code = "from isptrack import kernels; print(kernels.BACKEND, kernels.aot_module_name(), kernels.REASON, sep='|')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    assert r.stdout.split("|")[0] == "aot", r.stdout + r.stderr          # the copy as it is: its module loads
+    with open(pkg / "kernels" / "zhu2004.py", "a") as f:
+        f.write("\n# changed\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    backend, name, reason = r.stdout.strip().split("|")
+    assert backend != "aot" and name != kernels.aot_module_name()
+    assert "other sources" in reason and "isptrack kernels --build" in reason

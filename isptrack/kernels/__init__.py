@@ -15,12 +15,22 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 Each is the numpy reference's arithmetic written out per segment, in a module named after the one it
 mirrors (``kernels.rotations``, ``kernels.zhu2004``, ``kernels.body``, ``kernels.tracker``); the tests hold
 the two to 1e-12, over every tunable of the filter.
-``ENABLED`` says whether the compiled kernels are used: numba is installed, ``ISPTRACK_JIT`` is not
-``0``, memory may be made executable (not under systemd's ``MemoryDenyWriteExecute``: numba checks at
-import, see docs/deployment.md). :func:`status` says why not. Each object (filter, body model,
-tracker) chooses once, when it is made: its ``compiled`` argument, by default ``ENABLED`` at that moment,
-so a test may build one of each. Functions compile on first use (about a second each) and are cached on
-disk next to these files or in ``NUMBA_CACHE_DIR``.
+Three ways to run them, chosen once at import (:data:`BACKEND`):
+
+- ``"aot"``: compiled ahead of time into an extension module next to these files (``isptrack kernels
+  --build``, which ``make`` and ``deploy/install.sh`` run; service/tools/kernels.py). It needs numpy only:
+  numba is not imported, so the process saves about 100 MB and a second at start, calls cost no dispatch,
+  and no memory is made executable (it runs under systemd's ``MemoryDenyWriteExecute``). Its name carries
+  a hash of these sources and of numpy's version (:func:`aot_module_name`): a module built from other
+  sources is never loaded.
+- ``"jit"``: numba compiles them at first use (about a second each) and caches them on disk next to these
+  files or in ``NUMBA_CACHE_DIR``; numba checks at import that memory may be made executable.
+- ``None``: the numpy reference (numba missing or refused, or ``ISPTRACK_JIT=0``).
+
+``ISPTRACK_AOT=0`` skips the ahead-of-time module (the JIT then runs). :data:`ENABLED` says whether
+compiled kernels are used, :func:`status` which and why not. Each object (filter, body model, tracker)
+chooses once, when it is made: its ``compiled`` argument, by default ``ENABLED`` at that moment, so a test
+may build one of each.
 """
 
 from __future__ import annotations
@@ -29,31 +39,86 @@ import os
 
 import numpy as np
 
+_OFF = ("0", "no", "false", "off")
+#: the kernels, by name: the functions this package exports (every backend has each)
+KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
+           "zhu_step")
+_SOURCES = ("body.py", "rotations.py", "tracker.py", "zhu2004.py")
+
+
+def aot_module_name() -> str:
+    """The ahead-of-time module these sources make, with this numpy: ``_aot_<12 hex digits>``."""
+    import hashlib
+    h = hashlib.sha256(np.__version__.encode())
+    here = os.path.dirname(os.path.abspath(__file__))
+    for name in _SOURCES:
+        with open(os.path.join(here, name), "rb") as f:
+            h.update(f.read())
+    return "_aot_" + h.hexdigest()[:12]
+
+
+def _load_aot():
+    """(module, None), or (None, why not)."""
+    import glob
+    import importlib
+    name = aot_module_name()
+    try:
+        return importlib.import_module(f"{__name__}.{name}"), None
+    except ImportError as e:
+        here = os.path.dirname(os.path.abspath(__file__))
+        if not glob.glob(os.path.join(here, name + ".*")):
+            built = glob.glob(os.path.join(here, "_aot_*"))
+            return None, ("built from other sources: run isptrack kernels --build" if built else
+                          "not built ahead of time (isptrack kernels --build)")
+        return None, f"ahead-of-time module unusable: {e}"
+
+
 REASON = ""
 numba = None
-if os.environ.get("ISPTRACK_JIT", "1").lower() in ("0", "no", "false", "off"):
+BACKEND: str | None = None
+_aot = None
+if os.environ.get("ISPTRACK_JIT", "1").lower() in _OFF:
     REASON = "disabled by ISPTRACK_JIT"
 else:
-    try:
-        import numba
-    except ImportError:            # the numpy reference runs instead
-        REASON = "numba is not installed (pip install 'isptrack[jit]')"
-    except OSError as e:           # numba checks at import that it may make memory executable
-        REASON = f"no executable memory for compiled code (systemd's MemoryDenyWriteExecute?): {e.strerror or e}"
+    aot_why = "skipped (ISPTRACK_AOT=0)"
+    if os.environ.get("ISPTRACK_AOT", "1").lower() not in _OFF:
+        _aot, aot_why = _load_aot()
+    if _aot is not None:
+        BACKEND = "aot"
+    else:
+        try:
+            import numba
+            BACKEND = "jit"
+            REASON = f"ahead-of-time module {aot_why}"
+        except ImportError:            # the numpy reference runs instead
+            REASON = f"numba is not installed (pip install 'isptrack[jit]'); ahead-of-time module {aot_why}"
+        except OSError as e:           # numba checks at import that it may make memory executable
+            REASON = (f"no executable memory for compiled code (systemd's MemoryDenyWriteExecute?): "
+                      f"{e.strerror or e}; ahead-of-time module {aot_why}")
 
-ENABLED = numba is not None
+ENABLED = BACKEND is not None
 _EPS = 1e-12
 
 
+def describe(st: dict) -> str:
+    """One line for the log, from a :func:`status` (``isptrack health`` prints the same from a report)."""
+    if st.get("backend") == "aot":
+        return "compiled ahead of time"
+    if st.get("compiled"):
+        return f"compiled at run time (numba {st.get('numba')}; {st.get('reason')})"
+    return f"numpy ({st.get('reason') or 'unknown'})"
+
+
 def status() -> dict:
-    """For health reports: whether the compiled kernels run, and why not."""
-    return {"compiled": ENABLED, "numba": getattr(numba, "__version__", None), "reason": REASON or None}
+    """For health reports: whether compiled kernels run, which (``backend``), and why not the better one."""
+    return {"compiled": ENABLED, "backend": BACKEND, "numba": getattr(numba, "__version__", None),
+            "reason": REASON or None}
 
 
 def use(compiled: bool | None = None) -> bool:
     """Whether an object being made runs the compiled kernels: ``compiled`` if given (never where numba
     cannot run), else :data:`ENABLED` now."""
-    return ENABLED if compiled is None else bool(compiled) and numba is not None
+    return ENABLED if compiled is None else bool(compiled) and ENABLED
 
 
 def arg(a, dtype=np.float64) -> np.ndarray:
@@ -72,10 +137,14 @@ def _jit(f):
         return numba.njit(cache=False, nogil=True)(f)
 
 
-# the kernels, by the module they mirror (imported after _jit, which they use)
+# the kernels, by the module they mirror (imported after _jit, which they use); the ahead-of-time module's
+# functions take their place when it is loaded
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.tracker import queue_push, queue_take  # noqa: E402
 from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
 
-__all__ = ["ENABLED", "REASON", "status", "use", "arg", "pose", "queue_push", "queue_take", "chain_transitions",
-           "zhu_batch", "zhu_gather", "zhu_orientation", "zhu_step"]
+if _aot is not None:
+    pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step = (
+        getattr(_aot, n) for n in KERNELS)
+
+__all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -32,8 +32,13 @@ def run(args) -> int:
             print(f"delay {lp['delay_ms']:.1f} ms" + (f" (auto, target {lp['delay_target_ms']:.1f} ms)"
                                                       if lp.get("delay_auto") else " (fixed)"))
         k = lp.get("kernels") or {}
-        print("kernels: " + (f"compiled (numba {k.get('numba')})" if k.get("compiled") else
-                             f"numpy ({k.get('reason') or 'unknown'})"))
+        # as isptrack.kernels.describe, which this tool does not import (it would load numba where it runs)
+        if k.get("backend") == "aot":
+            print("kernels: compiled ahead of time")
+        elif k.get("compiled"):
+            print(f"kernels: compiled at run time (numba {k.get('numba')}; {k.get('reason')})")
+        else:
+            print(f"kernels: numpy ({k.get('reason') or 'unknown'})")
         print(f"calibration: {h['calibration'].get('state')}")
         print(f"{'segment':<12} {'ok':<3} {'rate':>7} {'lost':>6} {'bad':>5} {'drift':>8} {'age':>7} {'arrive':>7}"
               f"  ignoring")
