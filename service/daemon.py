@@ -355,6 +355,7 @@ class Daemon:
                 if wait > 0 and self.stop_event.wait(wait):
                     break
             start = time.monotonic_ns()
+            self.ports.tick_begins()
             store.drain_into(self.tracker.push_many)
             if auto is not None:
                 delay = self.delay_ns = auto.step()
@@ -392,6 +393,7 @@ class Daemon:
                 systemd.notify(f"STATUS={health['state']}: {sum(x['valid'] for x in health['isp'])}/"
                                f"{len(health['isp'])} ISPs, loop {health['loop']['measured_hz']:.0f} Hz")
             end = time.monotonic_ns()
+            self.ports.tick_ends()
             ls.late_us.append((start - deadline) / 1e3)
             ls.work_us.append((end - start) / 1e3)
             ls.ticks += 1

@@ -174,6 +174,11 @@ class PortManager(Reader):
         self._devs = {d.segment: d for _, d in self.device_stats()}
         self.next_tick_ns = 0              # the loop's next deadline (monotonic ns), set by the loop ...
         self.tick_guard_ns = 200_000       # ... which no read starts this close before
+        # set between the loop's ticks: the I/O thread decodes nothing while a tick runs, because each call
+        # the tick makes into zenoh or a kernel lets this thread take the interpreter lock, and the tick
+        # then waits for it (up to the 5 ms switch interval) in the middle of its work
+        self._loop_idle = threading.Event()
+        self._loop_idle.set()
         self._sel = selectors.DefaultSelector()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -306,10 +311,19 @@ class PortManager(Reader):
             # floor, and one such point turns its line)
             self._read(p, time.monotonic_ns())
 
+    def tick_begins(self) -> None:
+        self._loop_idle.clear()
+
+    def tick_ends(self) -> None:
+        self._loop_idle.set()
+
     def _yield_to_loop(self) -> bool:
-        """Just before the loop's next deadline (``next_tick_ns``), wait until it has begun its tick: a read
-        holds the interpreter lock for tens of microseconds, and the tick should not wait for it. True if
-        it waited."""
+        """While the loop runs a tick, and just before its next deadline (``next_tick_ns``), wait until the
+        tick is over: a read holds the interpreter lock for tens of microseconds, and the tick should not
+        wait for it. True if it waited."""
+        if not self._loop_idle.is_set():
+            self._loop_idle.wait(0.25)          # a loop stuck in a tick does not stop the reading
+            return True
         d = self.next_tick_ns - time.monotonic_ns()
         if 0 < d <= self.tick_guard_ns:
             time.sleep(d / 1e9 + 50e-6)

@@ -53,6 +53,14 @@ class Reader(ABC):
     store: object
     next_tick_ns: int = 0
 
+    def tick_begins(self) -> None:
+        """The loop begins a tick: a reader that shares its interpreter lock holds back until it ends."""
+        return None
+
+    def tick_ends(self) -> None:
+        """The loop's tick has ended."""
+        return None
+
     @abstractmethod
     def start(self) -> None:
         """Open the ports and begin reading."""

@@ -4,6 +4,7 @@ parameters one way (:func:`params_of`) and answer errors as error replies."""
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import threading
@@ -71,8 +72,12 @@ class ZenohApi:
     control DROP (a slow consumer never slows the loop); frames are express and REAL_TIME, the per-key
     joint and segment messages batched. ``close`` undeclares it all (before the session closes: ZENOH-NOTES.md)."""
 
+    joints_on: tuple[int, ...] = ()       # the joints and segments whose key somebody subscribes to
+    segments_on: tuple[int, ...] = ()
+
     def __init__(self, d, s: zenoh.Session):
         self.d = d
+        self._lock = threading.Lock()
         sub = d.subject
         kw = dict(encoding=msg.MSGPACK, congestion_control=zenoh.CongestionControl.DROP)
         st = d.frame_static
@@ -88,6 +93,27 @@ class ZenohApi:
                            for j in st["joints"]} if d.cfg.publish.joints else {})
         self.pub_segment = ({g: s.declare_publisher(msg.key(sub, "segment", g), **kw)
                              for g in st["segments"]} if d.cfg.publish.segments else {})
+        self._joint_list, self._segment_list = list(self.pub_joint.values()), list(self.pub_segment.values())
+        # who listens to which per-key message: zenoh calls back when it changes (asking every publisher's
+        # matching_status every tick took 3.6 us each, and each call let the reader thread take the GIL)
+        self._matching = {}
+        self._listeners = []
+        for kind, pubs in (("joint", self.pub_joint), ("segment", self.pub_segment)):
+            for k, pub in enumerate(pubs.values()):
+                self._listeners.append(pub.declare_matching_listener(
+                    lambda st, key=(kind, k): self._on_matching(key, st.matching)))
+                if pub.matching_status.matching:
+                    self._on_matching((kind, k), True)
+        # the per-key messages are packed and put by a thread of their own, after the frame: the loop's tick
+        # hands it the frame's dict and goes on (29 puts were half of a tick's work at 240 Hz)
+        self._perkey = collections.deque(maxlen=8)     # the frames still to split; a full queue drops the oldest
+        self._perkey_cv = threading.Condition()
+        self._perkey_stop = False
+        self.perkey_dropped = 0
+        self._perkey_thread = None
+        if self._joint_list or self._segment_list:
+            self._perkey_thread = threading.Thread(target=self._perkey_run, name="isptrack-perkey", daemon=True)
+            self._perkey_thread.start()
         self.q_health = s.declare_queryable(msg.key(sub, "health"), self.on_health)
         self.q_calib = (s.declare_queryable(msg.key(sub, "calibrate"), self.on_calibrate)
                         if d.cfg.calibration.queryable else None)
@@ -96,9 +122,24 @@ class ZenohApi:
                         if d.ports.raw_tap is not None else {})
         self.token = s.liveliness().declare_token(msg.key(sub, "alive"))
 
+    def _on_matching(self, key: tuple[str, int], matching: bool) -> None:
+        """A zenoh thread: the per-key publishers somebody subscribes to, as tuples the loop reads whole."""
+        with self._lock:
+            if matching:
+                self._matching[key] = True
+            else:
+                self._matching.pop(key, None)
+            self.joints_on = tuple(k for kind, k in sorted(self._matching) if kind == "joint")
+            self.segments_on = tuple(k for kind, k in sorted(self._matching) if kind == "segment")
+
     def close(self) -> None:
-        for e in ([self.token, self.q_health, self.q_calib, self.q_record, self.pub_frame, self.pub_status,
-                   self.pub_progress] + list(self.pub_joint.values()) + list(self.pub_segment.values())
+        if self._perkey_thread is not None:      # no put may run while its publisher is undeclared
+            with self._perkey_cv:
+                self._perkey_stop = True
+                self._perkey_cv.notify()
+            self._perkey_thread.join(2.0)
+        for e in (self._listeners + [self.token, self.q_health, self.q_calib, self.q_record, self.pub_frame,
+                                     self.pub_status, self.pub_progress] + self._joint_list + self._segment_list
                   + list(self.pub_raw.values())):
             if e is None:
                 continue
@@ -110,7 +151,7 @@ class ZenohApi:
     # --- streams
     def publish(self, res, t_wall_ns: int) -> bytes:
         """The tick's frame, and the per-joint and per-segment messages where somebody subscribes to them
-        (zenoh's matching status, 0.5 us a check: the packing is the cost, most consumers take frames).
+        (as zenoh's matching listeners last said: the packing is the cost, most consumers take frames).
         Returns the packed frame."""
         d, st, p = self.d, self.static, res.pose
         body = d.tracker.body
@@ -121,13 +162,32 @@ class ZenohApi:
                             res.com)
         data = msg.pack(fr)
         self.pub_frame.put(data)
-        for j, pub in enumerate(self.pub_joint.values()):
-            if pub.matching_status.matching:
-                pub.put(msg.pack(msg.joint_dict(fr, j)))
-        for i, pub in enumerate(self.pub_segment.values()):
-            if pub.matching_status.matching:
-                pub.put(msg.pack(msg.segment_dict(fr, i)))
+        if self.joints_on or self.segments_on:
+            with self._perkey_cv:
+                if len(self._perkey) == self._perkey.maxlen:
+                    self.perkey_dropped += 1
+                self._perkey.append(fr)
+                self._perkey_cv.notify()
         return data
+
+    def _perkey_run(self) -> None:
+        """The thread that splits each frame into its per-joint and per-segment messages, in tick order."""
+        while True:
+            with self._perkey_cv:
+                while not self._perkey and not self._perkey_stop:
+                    self._perkey_cv.wait()
+                if self._perkey_stop:
+                    return
+                fr = self._perkey.popleft()
+            try:
+                pubs = self._joint_list
+                for j in self.joints_on:
+                    pubs[j].put(msg.pack(msg.joint_dict(fr, j)))
+                pubs = self._segment_list
+                for i in self.segments_on:
+                    pubs[i].put(msg.pack(msg.segment_dict(fr, i)))
+            except Exception as e:  # zenoh refusing a put must not stop the thread
+                log.warning("per-key publish failed: %s", e)
 
     def status(self, health: dict, t_wall_ns: int) -> None:
         self.pub_status.put(msg.pack(msg.status_dict(self.d.subject, health, t_wall_ns)))

@@ -316,3 +316,29 @@ def test_a_read_is_never_stamped_before_its_bytes_were_written(tmp_path):
     early = [d for d in (r["rx"] - base_ns - 1000 * max(r["t_us"]) for r in recs) if d < -200_000]
     assert len(early) < 0.01 * len(recs), \
         f"{len(early)} of {len(recs)} reads stamped up to {-min(early) / 1e3:.0f} us early"
+
+
+def test_the_io_thread_reads_nothing_while_the_loop_runs_a_tick():
+    # the reading thread shares the interpreter lock with the loop: while a tick runs it must not decode
+    # (each call the tick makes into zenoh or a kernel would let it take the lock, and the tick waited
+    # for it), and it reads what came meanwhile once the tick is over
+    pm = PortManager([IspConfig(segment="head", port="sim://head?motion=walk&rate=1000")], segments=["head"])
+    pm.start()
+    try:
+        deadline = time.monotonic() + 10
+        while len(pm.store) == 0:
+            assert time.monotonic() < deadline, "no samples"
+            time.sleep(0.02)
+        pm.tick_begins()
+        time.sleep(0.03)                   # a read already under way ends
+        pm.store.drain()
+        time.sleep(0.15)
+        during = len(pm.store)
+        pm.tick_ends()
+        deadline = time.monotonic() + 5
+        while len(pm.store) == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        after = len(pm.store)
+    finally:
+        pm.stop()
+    assert during == 0 and after >= 100           # 150 ms of 1 kHz samples, read at once after the tick
