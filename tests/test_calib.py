@@ -87,11 +87,12 @@ def test_calibration_round_trip_and_application():
     np.testing.assert_allclose(out[0, 7:10], [0, 19.6, -44.1])
 
 
-@pytest.mark.parametrize("reader", ["thread", "process"])
-def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path, reader):
+def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
     """The daemon runs magnetometer and gyro procedures started by `isptrack calibrate`, stores the
     results per serial number, applies them, and loads them again after a restart; with the ports read in
-    a thread of the daemon or in its I/O process (captures and results cross the pipe)."""
+    the daemon's I/O process, whose pipe the captures and results cross (the reading thread's captures:
+    test_accelerometer_procedure_over_zenoh)."""
+    reader = "process"
     import json
     import os
     import socket
@@ -139,13 +140,11 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path, reader):
                                 *ep], capture_output=True, text=True, timeout=200)
             assert r.returncode == 0, r.stdout + r.stderr
             assert "upper_trunk: ok" in r.stdout and "%" in r.stdout          # progress was shown
-        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "head", *ep],
+        # one gyro procedure on two packs: the still one is calibrated and saved, the tumbling one's is
+        # refused with the reason (and the command says that not all went well)
+        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "head,upper_trunk", *ep],
                            capture_output=True, text=True, timeout=60)
-        assert r.returncode == 0, r.stdout + r.stderr
-        # a procedure on the tumbling pack's gyro is refused with the reason
-        r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "upper_trunk", *ep],
-                           capture_output=True, text=True, timeout=60)
-        assert r.returncode == 1 and "moved" in r.stdout
+        assert r.returncode == 1 and "head: ok" in r.stdout and "moved" in r.stdout, r.stdout + r.stderr
         r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "tail", *ep],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 1 and "no ISP on segment" in r.stderr
