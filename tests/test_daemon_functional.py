@@ -36,7 +36,7 @@ def test_functional_procedure_over_zenoh(tmp_path):
             time.sleep(0.05)
         lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "delay_ms = 20", "[zenoh]", 'mode = "router"',
                  f'listen = ["{endpoint}"]', "[calibration]", "on_start = false", "still_s = 1.0",
-                 "functional_timeout_s = 20"]
+                 "functional_timeout_s = 16"]
         for s in SEGMENTS:
             lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp_path}/ports/{s}"']
         (tmp_path / "config.toml").write_text("\n".join(lines) + "\n")

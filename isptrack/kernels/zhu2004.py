@@ -84,20 +84,55 @@ def _chol_solve(L, n, b):
 
 
 @_jit
-def _sandwich(A, P, n, T, out):
-    """out = A P A^T over the leading n x n blocks; T is scratch (n, n)."""
+def _predict_cov(F, P, n, T, out):
+    """out = F P F^T for the transition's structure, P symmetric: F is [[Phi, 0, A_g], [0, Phi, A_H],
+    [0, 0, I]] (n = 9; n = 6 without the bias column), so each row of F has 3 or 6 terms and the bias rows
+    are the identity's; the result is symmetric, its upper triangle computed and mirrored. T is scratch
+    (n, n). A third of a dense product's arithmetic."""
+    for r in range(n):
+        if r >= 6:
+            for c in range(n):
+                T[r, c] = P[r, c]
+            continue
+        b = 3 * (r // 3)
+        for c in range(n):
+            s = F[r, b] * P[b, c] + F[r, b + 1] * P[b + 1, c] + F[r, b + 2] * P[b + 2, c]
+            if n == 9:
+                s += F[r, 6] * P[6, c] + F[r, 7] * P[7, c] + F[r, 8] * P[8, c]
+            T[r, c] = s
+    for c in range(n):
+        if c >= 6:
+            for r in range(c + 1):
+                out[r, c] = T[r, c]
+                out[c, r] = T[r, c]
+            continue
+        b = 3 * (c // 3)
+        for r in range(c + 1):
+            s = T[r, b] * F[c, b] + T[r, b + 1] * F[c, b + 1] + T[r, b + 2] * F[c, b + 2]
+            if n == 9:
+                s += T[r, 6] * F[c, 6] + T[r, 7] * F[c, 7] + T[r, 8] * F[c, 8]
+            out[r, c] = s
+            out[c, r] = s
+
+
+@_jit
+def _joseph(K, P, r2, n, T, out):
+    """out = (I - K H) P (I - K H)^T + K R K^T with H = [I_6 0] and R = diag(r2), P symmetric: the first
+    six columns of K H are K's, and the result is symmetric (its upper triangle computed and mirrored).
+    T is scratch (n, n)."""
     for r in range(n):
         for c in range(n):
-            s = 0.0
-            for k in range(n):
-                s += A[r, k] * P[k, c]
+            s = P[r, c]
+            for k in range(6):
+                s -= K[r, k] * P[k, c]
             T[r, c] = s
     for r in range(n):
-        for c in range(n):
-            s = 0.0
-            for k in range(n):
-                s += T[r, k] * A[c, k]
+        for c in range(r, n):
+            s = T[r, c]
+            for k in range(6):
+                s += K[c, k] * (K[r, k] * r2[k] - T[r, k])
             out[r, c] = s
+            out[c, r] = s
 
 
 @_jit
@@ -244,7 +279,7 @@ def _step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge, x, P, acc_lpf
                     for c in range(3):
                         F[3 * h + r, 6 + c] = -d * (ph[r, 0] * sk[0, c] + ph[r, 1] * sk[1, c] + ph[r, 2] * sk[2, c])
         Pi = P[i]
-        _sandwich(F, Pi, ns, FP, FPF)
+        _predict_cov(F, Pi, ns, FP, FPF)
         # Q = s^2 dt V V^T, V = [[g]x; [H]x]: blocks (a.b) I - b a^T of the predicted vectors
         Pp[:, :] = 0.0
         for k in range(2):
@@ -387,14 +422,7 @@ def _step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge, x, P, acc_lpf
             xp[r] = s
         if heading:
             # Joseph form: (I - K H) P (I - K H)^T + K R K^T
-            for r in range(ns):
-                for c in range(ns):
-                    IKH[r, c] = (1.0 if r == c else 0.0) - (Kg[r, c] if c < 6 else 0.0)
-            _sandwich(IKH, Pp, ns, Tn, Pn)
-            for r in range(ns):
-                for c in range(ns):
-                    for k in range(6):
-                        Pn[r, c] += Kg[r, k] * r2[k] * Kg[c, k]
+            _joseph(Kg, Pp, r2, ns, Tn, Pn)
         else:
             for r in range(ns):
                 for c in range(ns):
