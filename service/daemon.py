@@ -380,9 +380,10 @@ class Daemon:
                 except Exception as e:
                     log.warning("raw publish failed: %s", e)
             if k % status_every == 0:
-                if auto is not None:
-                    auto.set_target([d.arrival_ms_p999 for d in self.ports.status()], extra_ms)
                 health = self.health(res)
+                if auto is not None:       # from the arrivals this report shows (read once: they move)
+                    auto.set_target([x["arrival_ms_p999"] for x in health["isp"]], extra_ms)
+                    health["loop"]["delay_target_ms"] = round(auto.target_ns / 1e6, 3)
                 self.health_snapshot = health
                 if self.health_file:
                     self._write_health_file(health)
