@@ -25,7 +25,8 @@ def errors(pm: PortManager) -> tuple[float, float, float]:
             if a._a is None:
                 continue
             dev = [s for _, ss in hub.bodies.values() for s in ss if s.isp.segment == d.segment][0].isp.dev
-            tus = np.arange(a._last_raw - 1_000_000, a._last_raw, 10_000, dtype=np.float64)
+            last = a._last_raw + a._wraps * 2**32        # unwrapped, as the aligner counts
+            tus = np.arange(last - 1_000_000, last, 10_000, dtype=np.float64)
             td = tus * 1e3
             est = td + a._a + a._d * (td - a._t_ref)
             true = hub.t0_ns + (tus - dev.clock0_us) / (1 + dev.drift_ppm * 1e-6) * 1e3
@@ -40,9 +41,11 @@ def main():
     ap.add_argument("--burst-ms", type=float, default=2.0)
     ap.add_argument("--seconds", type=float, default=61.0)
     ap.add_argument("--io-ms", type=float, default=8.0)
+    ap.add_argument("--wrap-at", type=float, default=None, help="every pack's t_us wraps this many s in")
     a = ap.parse_args()
+    wrap = f"&clock0_us={2**32 - int(a.wrap_at * 1e6)}" if a.wrap_at is not None else ""
     isps = [IspConfig(segment=s, port=f"sim://{s}?rate={a.rate:g}&drift_ppm=0&burst_ms={a.burst_ms:g}"
-                                       "&noise=0&motion=npose") for s in SEGMENTS]
+                                       "&noise=0&motion=npose" + wrap) for s in SEGMENTS]
     pm = PortManager(isps, io_period_s=a.io_ms / 1e3, segments=list(SEGMENTS))
     pm.start()
     t0 = time.monotonic()
@@ -54,7 +57,7 @@ def main():
                 time.sleep(0.25)
                 pm.store.drain()
             mx, med, dr = errors(pm)
-            print(f"{a.rate:g} Hz, {a.burst_ms:g} ms bursts, {a.io_ms:g} ms I/O cycle, {mark:.0f} s: instants "
+            print(f"{a.rate:g} Hz, {a.burst_ms:g} ms bursts{'' if a.wrap_at is None else f', wrap at {a.wrap_at:g} s'}, {a.io_ms:g} ms I/O cycle, {mark:.0f} s: instants "
                   f"max {mx:.3f} ms, median {med:.3f} ms; drift error max {dr:.1f} ppm", flush=True)
     finally:
         pm.stop()

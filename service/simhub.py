@@ -45,6 +45,8 @@ class SimOptions:
     unplug_s: float = 3.0
     dev: int = 0
     askew: bool = False                # every pack askew on its segment, the lower trunk's too
+    clock0_us: int = -1                # the device clock at the start (-1: drawn from the seed; near 2**32
+                                       # to see the 32-bit t_us wrap soon)
     unreachable_s: float = 0.0         # >0: opening blocks this long, then fails (a socket:// port whose
                                        # host does not answer: pyserial's connect waits 5 s)
     extra: dict = field(default_factory=dict)
@@ -77,7 +79,7 @@ def make_isp(segment: str, o: SimOptions, motion) -> EmulatedIsp:
     rng = np.random.default_rng(o.seed * 31 + i)
     drift = o.drift_ppm if o.drift_ppm is not None else float(rng.uniform(-100, 100))
     dev = DeviceParams(dev=o.dev, serial=f"SIM{o.seed:02d}{i:02d}{o.dev:03d}"[:12], rate_hz=o.rate,
-                       drift_ppm=drift, clock0_us=int(rng.integers(0, 2**32)), jitter_us=o.jitter_us,
+                       drift_ppm=drift, clock0_us=int(rng.integers(0, 2**32)) if o.clock0_us < 0 else o.clock0_us, jitter_us=o.jitter_us,
                        protocol=o.protocol)
     sensors = SensorParams() if o.noise else SensorParams.ideal()
     faults = Faults(frame_loss=o.loss, byte_corruption=o.corrupt, burst_ms=o.burst_ms,
