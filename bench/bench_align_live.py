@@ -57,7 +57,8 @@ def main():
                 time.sleep(0.25)
                 pm.store.drain()
             mx, med, dr = errors(pm)
-            print(f"{a.rate:g} Hz, {a.burst_ms:g} ms bursts{'' if a.wrap_at is None else f', wrap at {a.wrap_at:g} s'}, {a.io_ms:g} ms I/O cycle, {mark:.0f} s: instants "
+            w = "" if a.wrap_at is None else f", wrap at {a.wrap_at:g} s"
+            print(f"{a.rate:g} Hz, {a.burst_ms:g} ms bursts{w}, {a.io_ms:g} ms I/O cycle, {mark:.0f} s: instants "
                   f"max {mx:.3f} ms, median {med:.3f} ms; drift error max {dr:.1f} ppm", flush=True)
     finally:
         pm.stop()

@@ -53,15 +53,19 @@ class LoopConfig(_Model):
 
     io_reader: Literal["auto", "process", "thread"] = Field(
         "auto", description="read the ports in a process of their own or in a thread of the daemon (which "
-                            "shares the interpreter lock with the loop); auto: a process above 250 Hz")
+                            "shares the interpreter lock with the loop); auto: a process above 150 Hz")
     io_spare: bool = Field(True, description="with the I/O process: keep a spare one started, imports done, "
                                              "so that a restart only opens the ports (about 30 MB)")
+    realtime_priority: int = Field(0, ge=0, le=99,
+                                   description="run the loop's thread under SCHED_FIFO at this priority (1-99; "
+                                               "0: not); needs CAP_SYS_NICE or an RLIMIT_RTPRIO this high, and "
+                                               "runs at normal priority, saying why, without")
 
     @property
     def io_in_process(self) -> bool:
         """Whether the ports are read in a process of their own: ``io_reader``, or with ``auto`` above a
-        250 Hz loop, where a thread's hold on the interpreter lock makes ticks late (docs/daemon.md)."""
-        return self.io_reader == "process" or (self.io_reader == "auto" and self.rate_hz > 250.0)
+        150 Hz loop, where a thread's hold on the interpreter lock makes ticks late (docs/daemon.md)."""
+        return self.io_reader == "process" or (self.io_reader == "auto" and self.rate_hz > 150.0)
 
     @property
     def io_period_s(self) -> float:

@@ -31,7 +31,7 @@ from isptrack.body import BodyModel, CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
 from isptrack.protocol import REFERENCE_LSB
 from isptrack.tracker import Tracker
-from service import sensorcal, systemd
+from service import realtime, sensorcal, systemd
 from service.fsutil import atomic_write_text
 from service.health import LoopStats
 from service.health import health as health_report
@@ -79,6 +79,7 @@ class Daemon:
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
         self.replay_path = replay
+        self.realtime, self.realtime_reason = False, "not started"     # the loop's scheduling (health)
         cal = self._load_calibration() if replay is None else None
         self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
@@ -94,6 +95,7 @@ class Daemon:
         else:
             self.ports = PortManager(cfg.isp, io_period_s=cfg.loop.io_period_s, calstore=self.calstore,
                                      segments=segs)
+        self.ports.rt_priority = cfg.loop.realtime_priority if replay is None else 0
         self.procedure: sensorcal.Procedure | None = None
         self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):
@@ -313,8 +315,21 @@ class Daemon:
     def health(self, res=None) -> dict:
         return health_report(self, res)
 
+    def _set_realtime(self) -> None:
+        """The loop's thread under SCHED_FIFO at ``loop.realtime_priority`` (service/realtime.py; the
+        reading and publishing threads set themselves); where not permitted, health says why."""
+        prio = self.cfg.loop.realtime_priority
+        self.realtime_reason = realtime.set_fifo(prio)
+        self.realtime = self.realtime_reason is None
+        if self.realtime:
+            log.info("the loop runs under SCHED_FIFO at priority %d", prio)
+        elif prio > 0:
+            log.info("real-time priority %d for the loop %s", prio, self.realtime_reason)
+
     def run_loop(self) -> None:
         cfg = self.cfg
+        if self.replay is None:
+            self._set_realtime()
         period = int(round(1e9 / cfg.loop.rate_hz))
         mx = cfg.loop.delay_max_ms
         auto = self.auto_delay = (AutoDelay(period, AutoDelayParams(max_ms=mx, start_ms=mx))

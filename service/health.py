@@ -95,6 +95,7 @@ def health(daemon, res=None) -> dict:
     return {"v": 1, "subject": daemon.subject, "state": state, "reasons": reasons, "version": isptrack.__version__,
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
+                     "realtime": daemon.realtime, "realtime_reason": daemon.realtime_reason,
                      "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},

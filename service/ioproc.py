@@ -40,6 +40,7 @@ from isptrack import calib
 from isptrack.config import IspConfig
 from isptrack.rows import WIDTH
 from isptrack.rows import empty as empty_rows
+from service import realtime
 from service.ports import PortManager, SampleStore, by_port
 from service.reader import DeviceStatus, Reader
 
@@ -401,6 +402,8 @@ class IoProcess(Reader):
 
     # --- the receiving thread
     def _run(self) -> None:
+        if self.rt_priority > 0:
+            realtime.set_fifo(self.rt_priority)
         backoff = RESTART_MIN_S
         deaths: list[float] = []
         while not self._stop.is_set():

@@ -26,6 +26,7 @@ from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
 from isptrack.rows import empty as empty_rows
 from isptrack.rows import make as make_rows
+from service import realtime
 from service.reader import DeviceStatus, Reader
 
 log = logging.getLogger("isptrack.ports")
@@ -274,6 +275,8 @@ class PortManager(Reader):
         return time.monotonic() - self.last_cycle
 
     def _run(self) -> None:
+        if self.rt_priority > 0:
+            realtime.set_fifo(self.rt_priority)
         while not self._stop.is_set():
             t0 = self.last_cycle = time.monotonic()
             try:

@@ -52,6 +52,7 @@ class Reader(ABC):
 
     store: object
     next_tick_ns: int = 0
+    rt_priority: int = 0        # the thread that takes the interpreter lock per read: SCHED_FIFO (service/realtime.py)
 
     def tick_begins(self) -> None:
         """The loop begins a tick: a reader that shares its interpreter lock holds back until it ends."""

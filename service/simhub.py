@@ -79,7 +79,8 @@ def make_isp(segment: str, o: SimOptions, motion) -> EmulatedIsp:
     rng = np.random.default_rng(o.seed * 31 + i)
     drift = o.drift_ppm if o.drift_ppm is not None else float(rng.uniform(-100, 100))
     dev = DeviceParams(dev=o.dev, serial=f"SIM{o.seed:02d}{i:02d}{o.dev:03d}"[:12], rate_hz=o.rate,
-                       drift_ppm=drift, clock0_us=int(rng.integers(0, 2**32)) if o.clock0_us < 0 else o.clock0_us, jitter_us=o.jitter_us,
+                       drift_ppm=drift, clock0_us=int(rng.integers(0, 2**32)) if o.clock0_us < 0 else o.clock0_us,
+                       jitter_us=o.jitter_us,
                        protocol=o.protocol)
     sensors = SensorParams() if o.noise else SensorParams.ideal()
     faults = Faults(frame_loss=o.loss, byte_corruption=o.corrupt, burst_ms=o.burst_ms,

@@ -14,7 +14,7 @@ import numpy as np
 import zenoh
 
 from isptrack import messages as msg
-from service import sensorcal
+from service import realtime, sensorcal
 
 log = logging.getLogger("isptrackd")
 
@@ -172,6 +172,8 @@ class ZenohApi:
 
     def _perkey_run(self) -> None:
         """The thread that splits each frame into its per-joint and per-segment messages, in tick order."""
+        if self.d.cfg.loop.realtime_priority > 0:
+            realtime.set_fifo(self.d.cfg.loop.realtime_priority)
         while True:
             with self._perkey_cv:
                 while not self._perkey and not self._perkey_stop:

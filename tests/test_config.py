@@ -102,8 +102,9 @@ def test_daemon_exits_78_on_bad_config(tmp_path):
     assert r.returncode == 78 and "cannot read" in r.stderr
 
 
-def test_the_reader_runs_in_a_process_above_250_hz_unless_told():
+def test_the_reader_runs_in_a_process_above_150_hz_unless_told():
     from isptrack.config import LoopConfig
-    assert [LoopConfig(rate_hz=r).io_in_process for r in (100, 250, 251, 1000)] == [False, False, True, True]
+    assert [LoopConfig(rate_hz=r).io_in_process for r in (100, 150, 151, 240, 1000)] == [False, False, True, True,
+                                                                                         True]
     assert LoopConfig(rate_hz=100, io_reader="process").io_in_process
     assert not LoopConfig(rate_hz=1000, io_reader="thread").io_in_process

@@ -419,3 +419,57 @@ def test_the_tools_stop_flag_takes_no_lock():
     assert f.wait(5.0) and f.is_set() and time.monotonic() - t0 < 1.0
     g = StopFlag(slice_s=0.02)
     assert not g.wait(0.1)                       # times out unset
+
+
+def test_the_loop_and_its_lock_sharing_threads_run_under_real_time_priority(tmp_path):
+    # loop.realtime_priority: the loop's thread (the main one), the I/O process's receiver and the per-key
+    # publisher (the threads that take the interpreter lock every tick) under SCHED_FIFO where permitted;
+    # zenoh's threads, the I/O processes and everything else at normal priority; where not permitted,
+    # health says why
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", 'io_reader = "process"', "realtime_priority = 5",
+             "[zenoh]", 'mode = "router"', f'listen = ["{ep}"]', "[calibration]", "on_start = false"]
+    for s in ("upper_trunk", "head"):
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=walk&rate=100"']
+    (tmp_path / "config.toml").write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    env.pop("NOTIFY_SOCKET", None)
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")], env=env,
+                         stderr=subprocess.DEVNULL)
+    sess = None
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert time.monotonic() < deadline and d.poll() is None
+            try:
+                sess = sess or client(ep)
+                r = list(sess.get("body/s1/health", timeout=3.0))
+                h = json.loads(r[0].ok.payload.to_bytes()) if r and r[0].ok is not None else None
+            except zenoh.ZError:
+                h = None
+            if h and h["state"] == "running" and h["io"]["spare"]:
+                break
+            time.sleep(0.3)
+        lp = h["loop"]
+
+        def policy(tid):
+            return os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK
+
+        if not lp["realtime"]:
+            assert "not permitted" in lp["realtime_reason"], lp
+            assert policy(d.pid) == os.SCHED_OTHER
+            return
+        assert lp["realtime_reason"] is None
+        tids = [int(t) for t in os.listdir(f"/proc/{d.pid}/task")]
+        fifo = [t for t in tids if policy(t) == os.SCHED_FIFO]
+        assert policy(d.pid) == os.SCHED_FIFO and os.sched_getparam(d.pid).sched_priority == 5
+        assert len(fifo) == 3, fifo           # the loop (the main thread), the I/O receiver, the publisher
+        others = [policy(t) for t in tids if t not in fifo]
+        assert len(others) >= 3 and set(others) == {os.SCHED_OTHER}, others
+        for pid in (h["io"]["process"], h["io"]["spare"]):
+            assert policy(pid) == os.SCHED_OTHER
+    finally:
+        if sess is not None:
+            sess.close()
+        d.terminate()
+        assert d.wait(10) == 0

@@ -27,7 +27,10 @@ def run(args) -> int:
         lp = h["loop"]
         print(f"{h['subject']}: {h['state']}  (isptrack {h['version']}, up {h['uptime_s']:.0f} s)")
         print(f"loop {lp['measured_hz']:.1f}/{lp['rate_hz']:.0f} Hz  jitter p50 {lp['jitter_us_p50']:.0f} us "
-              f"p99 {lp['jitter_us_p99']:.0f} us  overruns {lp['overruns']}")
+              f"p99 {lp['jitter_us_p99']:.0f} us  overruns {lp['overruns']}"
+              + ("  SCHED_FIFO" if lp.get("realtime") else ""))
+        if not lp.get("realtime") and lp.get("realtime_reason"):
+            print(f"real-time priority: {lp['realtime_reason']}")
         if "delay_ms" in lp:
             print(f"delay {lp['delay_ms']:.1f} ms" + (f" (auto, target {lp['delay_target_ms']:.1f} ms)"
                                                       if lp.get("delay_auto") else " (fixed)"))
