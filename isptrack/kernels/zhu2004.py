@@ -212,7 +212,6 @@ def _scratch(ns):
     Pp = np.empty((ns, ns))
     Kg = np.empty((ns, 6))
     Pn = np.empty((ns, ns))
-    IKH = np.empty((ns, ns))
     Tn = np.empty((ns, ns))
     L = np.empty((6, 6))
     col = np.empty(6)
@@ -225,7 +224,7 @@ def _scratch(ns):
     ph = np.empty((3, 3))
     MtM = np.empty((3, 3))
     rhs = np.empty(3)
-    return F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs
+    return F, FP, FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs
 
 
 @_jit
@@ -238,16 +237,16 @@ def zhu_step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge,
     coefficients (``Zhu2004Coefficients``, read by name), ridge (3, 3) the lever fit's regularisation. The
     arguments from ``x`` on are the fields of ``Zhu2004State`` in their order (``last_gyr`` and
     ``initialised`` are not touched here)."""
-    F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
+    F, FP, FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
     _step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate, lever, lever_A,
           lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam, flags, F, FP, FPF,
-          Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
+          Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
 
 
 @_jit
 def _step(Phi, dt, acc, mag, run, navg, gyr, M, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate, lever, lever_A,
           lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam, flags, F, FP, FPF,
-          Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs):
+          Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs):
     """The step itself, on the working arrays of :func:`_scratch` (which it leaves as it needs them)."""
     B, ns = x.shape
     s2, bias2 = prm.gyr2, prm.bias2
@@ -502,7 +501,7 @@ def zhu_batch(gyr, acc, mag, dt, use_M, prm, ridge, eye3, x, P, acc_lpf, acc_lpf
     bias = np.zeros((B, 3))
     za = np.empty((B, 3))
     zm = np.empty((B, 3))
-    F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
+    F, FP, FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
     for k in range(N):
         if x.shape[1] == 9:
             bias[:, :] = x[:, 6:9]
@@ -514,7 +513,7 @@ def zhu_batch(gyr, acc, mag, dt, use_M, prm, ridge, eye3, x, P, acc_lpf, acc_lpf
         Mk = M if use_M else eye3
         _step(C, T, za, zm, run, nz, gm, Mk, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate,
               lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam,
-              flags, F, FP, FPF, Pp, Kg, Pn, IKH, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
+              flags, F, FP, FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
         for i in range(B):
             _triad(x[i, 0], x[i, 1], x[i, 2], x[i, 3], x[i, 4], x[i, 5], R)
             _quat(R, out_q[k, i])
