@@ -24,7 +24,8 @@ run: $(STAMP) $(KERNELS)
 	$(BIN)/isptrackd --config config.toml
 
 test: $(STAMP) $(KERNELS)
-	$(BIN)/python -m pytest -q -n 2 tests
+	$(BIN)/python -m pytest -q -n 2 -m 'not serial' tests
+	$(BIN)/python -m pytest -q -m serial tests
 
 bench: $(STAMP) $(KERNELS)
 	@for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

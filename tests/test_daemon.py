@@ -22,6 +22,9 @@ from isptrack.sim.motion import make_motion
 from service.simpty import read_truth
 from tests.conftest import ROOT, tool
 
+# timing-sensitive (real-time streams, recovery times): run in one worker after the others (Makefile)
+pytestmark = pytest.mark.serial
+
 RATES = {s: (50, 100, 200)[i % 3] for i, s in enumerate(SEGMENTS)}
 LOOP_HZ = 50
 UNPLUG = ("hand_l", 16.0, 3.0)

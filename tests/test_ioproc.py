@@ -5,8 +5,13 @@ import logging
 import re
 import time
 
+import pytest
+
 from isptrack.config import IspConfig
 from service.ioproc import IoProcess
+
+# timing-sensitive (real-time streams, recovery times): run in one worker after the others (Makefile)
+pytestmark = pytest.mark.serial
 
 
 def test_a_child_that_crashes_at_once_is_restarted_ever_more_slowly(caplog):

@@ -13,6 +13,9 @@ from isptrack.config import IspConfig
 from service.ports import PortManager, SampleStore
 from tests.conftest import ROOT
 
+# timing-sensitive (real-time streams, recovery times): run in one worker after the others (Makefile)
+pytestmark = pytest.mark.serial
+
 
 def start_writer(tmp_path, *extra):
     p = subprocess.Popen([sys.executable, str(ROOT / "tests" / "ptywriter.py"), str(tmp_path),

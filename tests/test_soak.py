@@ -6,7 +6,12 @@ while. The 30-minute run is `python bench/soak.py`."""
 import subprocess
 import sys
 
+import pytest
+
 from tests.conftest import ROOT
+
+# timing-sensitive (real-time streams, recovery times): run in one worker after the others (Makefile)
+pytestmark = pytest.mark.serial
 
 
 def test_a_short_soak_keeps_every_invariant():
