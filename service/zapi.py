@@ -172,8 +172,8 @@ class ZenohApi:
 
     def _perkey_run(self) -> None:
         """The thread that splits each frame into its per-joint and per-segment messages, in tick order."""
-        if self.d.cfg.loop.realtime_priority > 0:
-            realtime.set_fifo(self.d.cfg.loop.realtime_priority)
+        if self.d.ports.rt_priority > 0:          # as the reader's (none in a replay)
+            realtime.set_fifo(self.d.ports.rt_priority)
         while True:
             with self._perkey_cv:
                 while not self._perkey and not self._perkey_stop:

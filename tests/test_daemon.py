@@ -43,6 +43,23 @@ def client(endpoint):
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     return zenoh.open(conf)
 
+def poll_health(ep, proc, done, box, log=lambda: "", every=0.5, timeout=60.0) -> dict:
+    """The daemon's health over zenoh, asked every ``every`` s until ``done(health)``; the session is left
+    in ``box["session"]`` (for the caller to close, whatever happens here)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        assert time.monotonic() < deadline and proc.poll() is None, log()
+        try:
+            box["session"] = box.get("session") or client(ep)
+            r = list(box["session"].get("body/s1/health", timeout=3.0))
+            h = json.loads(r[0].ok.payload.to_bytes()) if r and r[0].ok is not None else None
+        except zenoh.ZError:
+            h = None
+        if h and done(h):
+            return h
+        time.sleep(every)
+
+
 
 def write_config(path, portdir, endpoint, **loop):
     # the ports read in a process of their own, as above 250 Hz (the other modules' daemons use a thread)
@@ -360,20 +377,10 @@ def test_the_automatic_delay_covers_what_a_bursty_adapter_delivers(tmp_path):
         time.sleep(0.05)
     d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")], env=env,
                          stderr=open(tmp_path / "daemon.log", "wb"))
-    sess = None
+    box = {}
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert time.monotonic() < deadline and d.poll() is None, (tmp_path / "daemon.log").read_text()[-2000:]
-            try:
-                sess = sess or client(ep)
-                r = list(sess.get("body/s1/health", timeout=3.0))
-                h = json.loads(r[0].ok.payload.to_bytes()) if r and r[0].ok is not None else None
-            except zenoh.ZError:
-                h = None
-            if h and all(x["arrival_ms_p999"] for x in h["isp"]) and h["uptime_s"] > 6:
-                break
-            time.sleep(0.5)
+        h = poll_health(ep, d, lambda h: all(x["arrival_ms_p999"] for x in h["isp"]) and h["uptime_s"] > 6, box,
+                        log=lambda: (tmp_path / "daemon.log").read_text()[-2000:])
         lp = h["loop"]
         arrivals = [x["arrival_ms_p999"] for x in h["isp"]]
         # a chunk's oldest sample waited up to 12 ms (without the timer: 1-4 ms, the reader's own cycle),
@@ -382,8 +389,8 @@ def test_the_automatic_delay_covers_what_a_bursty_adapter_delivers(tmp_path):
         assert lp["delay_auto"] and all(6.0 <= a <= 1000.0 for a in arrivals), arrivals
         assert max(arrivals) <= lp["delay_target_ms"] <= 1000.0 and lp["delay_ms"] >= 6.0, lp
     finally:
-        if sess is not None:
-            sess.close()
+        if box.get("session") is not None:
+            box["session"].close()
         d.send_signal(signal.SIGTERM)
         d.wait(15)
         sim.send_signal(signal.SIGTERM)
@@ -441,20 +448,9 @@ def test_the_loop_and_its_lock_sharing_threads_run_under_real_time_priority(tmp_
     env.pop("NOTIFY_SOCKET", None)
     d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")], env=env,
                          stderr=subprocess.DEVNULL)
-    sess = None
+    box = {}
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert time.monotonic() < deadline and d.poll() is None
-            try:
-                sess = sess or client(ep)
-                r = list(sess.get("body/s1/health", timeout=3.0))
-                h = json.loads(r[0].ok.payload.to_bytes()) if r and r[0].ok is not None else None
-            except zenoh.ZError:
-                h = None
-            if h and h["state"] == "running" and h["io"]["spare"]:
-                break
-            time.sleep(0.3)
+        h = poll_health(ep, d, lambda h: h["state"] == "running" and h["io"]["spare"], box, every=0.3)
         lp = h["loop"]
 
         def policy(tid):
@@ -474,7 +470,7 @@ def test_the_loop_and_its_lock_sharing_threads_run_under_real_time_priority(tmp_
         for pid in (h["io"]["process"], h["io"]["spare"]):
             assert policy(pid) == os.SCHED_OTHER
     finally:
-        if sess is not None:
-            sess.close()
+        if box.get("session") is not None:
+            box["session"].close()
         d.terminate()
         assert d.wait(10) == 0
