@@ -22,6 +22,13 @@ class ClockParams:
     window_s: float = 0.5       # device-time window whose minimum delay is one envelope point
     history: int = 120          # envelope points kept for the line fit (60 s at the default window)
     min_points: int = 3         # below this, drift is taken as 0
+    drift_min_s: float = 5.0    # ... and below this span too: over a shorter one, the minima's scatter
+                                # (0.1 ms under a loaded host) gives drifts of +-100 ppm; until then the
+                                # offset is the lowest of the newest ``recent`` points (they follow a drift)
+    recent: int = 4
+    slew_ppm: float = 5000.0    # a new fit moves the mapping towards itself at this rate of device time
+                                # (1 ms in 0.2 s: 25 us between samples at 200 Hz),
+    slew_max_ms: float = 2.0    # ... not in one step; a change larger than this is applied at once
     max_drift_ppm: float = 150.0  # fitted drift is clipped to this (PROTOCOL.md: crystals within 100 ppm)
     converged_s: float = 30.0   # the fit spans this much device time: its drift is trustworthy
     arrival_reads: int = 2048   # reads whose arrival delay is kept for its quantiles (about 10-30 s)
@@ -64,6 +71,8 @@ class ClockAligner:
         self._d = 0.0
         self._t_ref = 0.0
         self._last_host = -np.inf
+        self._corr = 0.0                       # mapping minus the fitted line, slewing to 0 (ns)
+        self._prev_td: float | None = None     # device time of the newest mapped sample (ns)
         self.offset_ns = 0.0
         self.drift_ppm = 0.0
         self.points = 0
@@ -134,10 +143,16 @@ class ClockAligner:
         if changed:
             self._fit()
         a, d, tref, last = self._a, self._d, self._t_ref, self._last_host
+        corr, prev, slew = self._corr, self._prev_td, self.p.slew_ppm * 1e-6
         host = np.empty(n)
         late = 0.0
         for i in range(n):
-            h = tdev[i] + a + d * (tdev[i] - tref)
+            td = tdev[i]
+            if corr != 0.0:
+                step = slew * (td - prev)
+                corr = corr - step if corr > step else (corr + step if corr < -step else 0.0)
+            prev = td
+            h = td + a + d * (td - tref) + corr
             if h > rl[i]:       # a sample cannot be taken after it was received
                 h = rl[i]
             if h < last:
@@ -145,7 +160,7 @@ class ClockAligner:
             host[i] = last = h
             if rl[i] - h > late:
                 late = rl[i] - h
-        self._last_host = last
+        self._last_host, self._corr, self._prev_td = last, corr, prev
         self._arrival[self._arrival_i % len(self._arrival)] = late / 1e6
         self._arrival_i += 1
         self.offset_ns = last - tdev[-1]
@@ -164,8 +179,11 @@ class ClockAligner:
         self.span_s = float(t[-1] - t[0]) * 1e-9 if len(t) else 0.0
         if len(t) == 0:
             return
-        if len(self._pts_t) < self.p.min_points:
-            self._a, self._d, self._t_ref = float(y.min()), 0.0, 0.0
+        old = None
+        if self._a is not None and self._prev_td is not None:   # the mapping now, at the newest sample
+            old = self._a + self._d * (self._prev_td - self._t_ref) + self._corr
+        if len(self._pts_t) < self.p.min_points or self.span_s < self.p.drift_min_s:
+            self._a, self._d, self._t_ref = float(y[-self.p.recent:].min()), 0.0, 0.0
         else:
             t = np.array(self._pts_t)
             y = np.array(self._pts_y)
@@ -177,6 +195,9 @@ class ClockAligner:
                 a = float(np.min(y - d * (t - t_ref)))
             self._a, self._d, self._t_ref = a, d, t_ref
         self.drift_ppm = -self._d * 1e6
+        if old is not None:
+            c = old - (self._a + self._d * (self._prev_td - self._t_ref))
+            self._corr = c if abs(c) <= self.p.slew_max_ms * 1e6 else 0.0
 
 
 def lower_envelope_line(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:

@@ -90,3 +90,28 @@ def test_arrival_delays_follow_the_delivery_and_the_automatic_delay_follows_them
     capped = AutoDelay(period)            # the default cap: beyond it the gyro predicts
     capped.set_target([bursty])
     assert capped.target_ns == int(AutoDelayParams().max_ms * 1e6)
+
+
+def test_a_young_epoch_fits_no_drift_and_a_new_fit_moves_the_instants_gradually():
+    # 200 Hz, a pack with no drift read with up to 1 ms of scheduling delay (and one late first read):
+    # over a few seconds the window minima scatter by a tenth of a millisecond, and fitting a drift through
+    # them gave +-150 ppm; each new fit then moved the instants in one step (108 us here; 0.5 ms failed a
+    # CI run of tests/test_ports.py)
+    rng = np.random.default_rng(3)
+    rate = 200.0
+    n = int(8 * rate)
+    s = np.arange(n) / rate
+    t_us = 1_000_000 + np.floor(s * 1e6).astype(np.int64)
+    recv = s + rng.uniform(0, 1e-3, n)
+    recv[:5] += 3e-3
+    a = ClockAligner()
+    est = np.empty(n)
+    drifts = []
+    for k in range(0, n, 2):                               # reads of two samples
+        est[k:k + 2] = a.update(t_us[k:k + 2], 7e12 + recv[k + 1] * 1e9)
+        drifts.append((s[k], a.drift_ppm))
+    assert all(d == 0.0 for t, d in drifts if t < 5.0)    # drift_min_s: no drift fitted yet
+    step_us = (np.diff(est) - 5e6) / 1e3
+    assert np.abs(step_us[s[1:] > 0.5]).max() < 60        # the slew: 5000 ppm of 5 ms is 25 us
+    err_ms = (est - (7e12 + s * 1e9)) / 1e6
+    assert np.abs(err_ms[s > 2]).max() < 0.2
