@@ -15,13 +15,14 @@ import numpy as np
 
 from isptrack import kernels
 from isptrack.body import SEGMENTS
+from isptrack.locomotion import LocomotionParams
 from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 from isptrack.tracker import Tracker
 
 
-def run(correct_hz, compiled, ticks=3000, locomotion="contacts"):
+def run(correct_hz, compiled, ticks=3000, locomotion="contacts", lock=True):
     tr = Tracker(list(SEGMENTS), "zhu2004_robust", loop_hz=1000.0, correct_hz=correct_hz, compiled=compiled,
-                 locomotion=locomotion)
+                 locomotion=locomotion, locomotion_params=None if lock else LocomotionParams(lock_max_m=0.0))
     tr.warm_up()
     rng = np.random.default_rng(0)
     rows = np.zeros((15, 1, WIDTH))
@@ -51,6 +52,7 @@ def main():
         for compiled in ((False, True) if avail else (False,)):
             rows.append((label, "compiled" if compiled else "numpy", *run(correct_hz, compiled)))
     if avail:   # what the body's travel (contacts, root, centre of mass: isptrack.locomotion) costs
+        rows.append(("every 10th", "compiled, no foot lock", *run(100.0, True, lock=False)))
         rows.append(("every 10th", "compiled, no locomotion", *run(100.0, True, locomotion=None)))
     base = rows[0][2]
     print(f"  {'correction':<11} {'kernels':<9} {'mean us':>8} {'p99 us':>8} {'vs first':>9}")

@@ -126,6 +126,8 @@ class BodyConfig(_Model):
     anchor: Literal["contacts", "fixed", "stance_foot"] = Field(
         "contacts", description="world translation of the body: contacts (the feet pin it, ballistic in "
                                 "flight; docs/body.md), fixed (the pelvis stays), stance_foot (the lower foot)")
+    foot_lock: bool = Field(True, description="with anchor contacts, the legs' IK keeps each foot on the floor "
+                                              "where it landed (docs/body.md)")
 
     @field_validator("dimensions")
     @classmethod

@@ -14,6 +14,15 @@ foot pack's samples of that tick. Three stages:
    the velocity it had at take-off.
 3. **Floors**: a touch-down within ``floor_snap_m`` of a known floor lands on it; anywhere else it starts
    a new floor. Stairs keep each step's height; level ground stays at the height of the N-pose's floor.
+4. **Foot lock** (:meth:`Locomotion.lock`): with both feet down, the kinematics' foot-to-foot vector drifts
+   with the orientations' errors (about 1 deg of tilt makes 1-2 cm), and the weighted root leaves each
+   foot that share off its pin. Each foot in contact whose sole is within ``lock_max_m`` of its pin is
+   put back on it by two-bone inverse kinematics of its leg (hip fixed, the knee in the leg's plane,
+   the foot's orientation kept): the thigh and shank turn by the least rotation that does it, so the
+   published hip, knee and ankle angles change by a degree or so where the feet would slide. A straight
+   leg that cannot reach (a trailing leg on stairs) moves the whole body towards its pin by up to
+   ``lock_hip_m``, and the other leg bends to keep its own foot. When a foot lifts, its last correction
+   fades out over ``lock_release_s`` instead of letting the foot jump back by it.
 
 The centre of mass (:func:`centre_of_mass`) is the mass-weighted mean of the segments' centres, de Leva
 (1996) (docs/body.md has the table and how it maps onto these segments).
@@ -75,6 +84,51 @@ def com_points(segments: list[str], distal: np.ndarray) -> tuple[np.ndarray, np.
     return m / m.sum(), c
 
 
+def _leg_ik(H: list, K: list, A: list, e: list, shift: list):
+    """Two-bone IK of one leg: hip H, knee K, ankle A (3-lists, world m) moved by ``shift``; the ankle is
+    to move by ``e`` (its foot's sole to its pin). Returns (the thigh's turn (3, 3), the shank's, the part
+    of e - shift out of reach (3-list) or None); (None, None, None) where the leg is degenerate."""
+    hk = [K[k] - H[k] for k in range(3)]
+    ka = [A[k] - K[k] for k in range(3)]
+    ht = [A[k] + e[k] - H[k] - shift[k] for k in range(3)]
+    l1, l2, dt_ = _norm(hk), _norm(ka), _norm(ht)
+    if dt_ < 1e-9 or l1 < 1e-9 or l2 < 1e-9:
+        return None, None, None
+    d = min(max(dt_, abs(l1 - l2) + 1e-6), l1 + l2 - 1e-6)
+    u = [x / dt_ for x in ht]
+    uk = u[0] * hk[0] + u[1] * hk[1] + u[2] * hk[2]
+    v = [hk[k] - u[k] * uk for k in range(3)]      # the knee's side of the hip-to-target line
+    nv = _norm(v)
+    if nv < 1e-9:
+        return None, None, None
+    ca = (l1 * l1 + d * d - l2 * l2) / (2.0 * l1 * d)
+    sa = math.sqrt(max(0.0, 1.0 - ca * ca))
+    k2 = [l1 * (ca * u[k] + sa * v[k] / nv) for k in range(3)]          # new knee minus hip
+    t2 = [d * u[k] - k2[k] for k in range(3)]                             # new ankle minus new knee
+    short = [(dt_ - d) * u[k] for k in range(3)] if dt_ > d + 1e-5 else None
+    return _turn(hk, k2), _turn(ka, t2), short
+
+
+def _norm(a: list) -> float:
+    return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+
+
+def _turn(a: list, b: list) -> np.ndarray:
+    """The least rotation (3, 3) taking direction a to direction b (3-lists, any length): Rodrigues."""
+    na, nb = _norm(a), _norm(b)
+    ax, ay, az = a[0] / na, a[1] / na, a[2] / na
+    bx, by, bz = b[0] / nb, b[1] / nb, b[2] / nb
+    kx, ky, kz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    s, c = math.sqrt(kx * kx + ky * ky + kz * kz), ax * bx + ay * by + az * bz
+    if s < 1e-12:
+        return np.eye(3)
+    kx, ky, kz = kx / s, ky / s, kz / s
+    t = 1.0 - c
+    return np.array([[c + t * kx * kx, t * kx * ky - s * kz, t * kx * kz + s * ky],
+                     [t * kx * ky + s * kz, c + t * ky * ky, t * ky * kz - s * kx],
+                     [t * kx * kz - s * ky, t * ky * kz + s * kx, c + t * kz * kz]])
+
+
 def centre_of_mass(R_world_seg: np.ndarray, p_prox: np.ndarray, mass: np.ndarray, c_seg: np.ndarray) -> np.ndarray:
     """Centre of mass (..., 3), m, of segments with orientations R (..., S, 3, 3), proximal ends (..., S, 3),
     mass fractions (S,) and centres in their frames (S, 3) (:func:`com_points`)."""
@@ -99,6 +153,9 @@ class LocomotionParams:
     flight_max_s: float = 0.6    # no foot down for longer than any jump: the root's travel glides to a stop
     glide_tau_s: float = 0.3
     vel_ticks: int = 10           # the root's velocity (the take-off's): a quadratic through this many ticks
+    lock_max_m: float = 0.10      # a foot down this close to its pin is put on it by the leg's IK (0: off)
+    lock_hip_m: float = 0.03      # a straight leg short of its pin moves the hips by up to this
+    lock_release_s: float = 0.10  # a lifting foot's last correction fades out over this (no pop at lift-off)
 
 
 @dataclass
@@ -119,6 +176,9 @@ class LocomotionState:
     hist: list = field(default_factory=list)   # the last vel_ticks root positions, for the velocity
     flights: int = 0              # flight phases seen (no foot down after one was)
     air_s: float = 0.0            # time since the last foot lifted
+    w: list = field(default_factory=lambda: [0.0, 0.0])         # each foot's weight in the root last tick
+    corr: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # the root's fading offset after a lift, m
+    corr_w: float = 0.0
 
 
 class Locomotion:
@@ -137,12 +197,23 @@ class Locomotion:
         fi = np.maximum(self.feet, 0)
         self._pts = np.array([np.stack(foot_points(body.distal[i]), -1) for i in fi])   # (2, 3, [heel, toe])
         self._fi = fi
+        # the legs for the foot lock: (thigh, shank, foot) per foot, and the sole's centre in the foot's frame
+        par = body.parent_idx
+        legs = [(int(par[par[i]]), int(par[i]), int(i)) if i >= 0 and par[i] >= 0 and par[par[i]] >= 0 else None
+                for i in self.feet]
+        self._legs = legs if all(x is not None for x in legs) else None
+        self._sole_l = self._pts.mean(-1).tolist()          # (2, 3)
+        self.locked = 0                                     # ticks on which a foot was put on its pin
+        self._lock_e = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]   # each foot's last correction, m, and its weight
+        self._lock_w = [0.0, 0.0]
+        self._dt = 0.01
         self.mass, self.c_seg = com_points(body.segments, body.distal)
         self.state = LocomotionState()
 
     def reset(self) -> None:
         """Forget the root's travel and the floors (a new N-pose: the subject stands on floor 0)."""
         self.state = LocomotionState()
+        self._lock_w = [0.0, 0.0]
 
     def update(self, R_world_seg: np.ndarray, p_prox: np.ndarray, gyr_max: np.ndarray, acc_dev: np.ndarray,
                dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -154,6 +225,7 @@ class Locomotion:
         Per tick on the loop's path: one numpy product for the feet's points, the rest in Python floats
         (two feet: numpy's per-call cost would be most of it)."""
         st, p = self.state, self.p
+        self._dt = dt
         if not self.has_feet:
             return st.root, st.contact, st.conf
         e = (R_world_seg[self._fi] @ self._pts + p_prox[self._fi][:, :, None]).tolist()   # (2, 3, [heel, toe])
@@ -202,11 +274,27 @@ class Locomotion:
             w = [conf[j] * min(1.0, max(0.05, down_s[j] / p.blend_s)) if contact[j] else 0.0 for j in (0, 1)]
             sw = w[0] + w[1]
             rx, ry, rz = (sum(w[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / sw for k in range(3))
+            lifted = [was[j] and not contact[j] and st.w[j] > 0.0 for j in (0, 1)]
+            if (lifted[0] or lifted[1]) and p.lock_release_s > 0.0:
+                # a foot lifted while the other stands: the root would jump by the lifted foot's share of
+                # the feet's disagreement; that jump fades out over lock_release_s instead
+                wo = st.w
+                so = wo[0] + wo[1]
+                old = [sum(wo[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / so for k in range(3)]
+                c = st.corr
+                st.corr = [c[k] * st.corr_w + old[k] - (rx, ry, rz)[k] for k in range(3)]
+                st.corr_w = 1.0
+            if st.corr_w > 0.0:
+                st.corr_w = max(0.0, st.corr_w - dt / p.lock_release_s)
+                c, cw = st.corr, st.corr_w
+                rx, ry, rz = rx + c[0] * cw, ry + c[1] * cw, rz + c[2] * cw
+            st.w = w
             st.hist.append((rx, ry, rz))
             if len(st.hist) > p.vel_ticks:
                 del st.hist[0]
             st.vel = self._velocity(st.hist, dt)
         elif self.mode == "contacts":
+            st.w, st.corr_w = [0.0, 0.0], 0.0
             if any_was:
                 st.flights += 1
                 st.air_s = 0.0
@@ -240,6 +328,58 @@ class Locomotion:
             t = (np.arange(n) - (n - 1)) * dt
             w = cls._VW[(n, dt)] = np.linalg.pinv(np.stack([np.ones(n), t, t * t], -1))[1]
         return w @ np.array(hist)
+
+    def lock(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> tuple[np.ndarray, list] | None:
+        """The foot lock (module docstring, 4): orientations (S, 3, 3) and proximal ends (S, 3) in the
+        world (the root's offset added) of this tick. Returns (the orientations with each locked leg's
+        thigh and shank turned, a new array; the body's shift (3,) m, nonzero where a straight leg could not
+        reach its pin: the hips move towards it by up to ``lock_hip_m``, the other leg bends), or None when
+        no foot needs it (no contact, off, or too far). In Python floats (two legs of 3-vectors: numpy's
+        per-call cost would be nearly all of it)."""
+        st, p = self.state, self.p
+        lw = self._lock_w
+        if (self._legs is None or p.lock_max_m <= 0.0 or self.mode != "contacts"
+                or not (st.contact.any() or lw[0] > 0.0 or lw[1] > 0.0)):
+            return None
+        contact = st.contact.tolist()
+        legs = []
+        for j in (0, 1):
+            th, sh, ft = self._legs[j]
+            A = p_prox[ft].tolist()
+            if contact[j]:
+                Rf = R_world_seg[ft].tolist()
+                so = self._sole_l[j]
+                pin = st.pin[j].tolist()
+                e = [pin[k] - (A[k] + Rf[k][0] * so[0] + Rf[k][1] * so[1] + Rf[k][2] * so[2]) for k in range(3)]
+                n = _norm(e)
+                if n > p.lock_max_m:
+                    lw[j] = 0.0
+                    continue
+                self._lock_e[j], lw[j] = e, 1.0
+            elif lw[j] > 0.0:       # lifted: the last correction fades out
+                lw[j] = max(0.0, lw[j] - self._dt / max(p.lock_release_s, 1e-9))
+                e = [x * lw[j] for x in self._lock_e[j]]
+                n = _norm(e)
+            else:
+                continue
+            if n >= 1e-4:
+                legs.append((th, sh, p_prox[th].tolist(), p_prox[sh].tolist(), A, e))
+        if not legs:
+            return None
+        shift = [0.0, 0.0, 0.0]
+        turns = [_leg_ik(*leg[2:], shift) for leg in legs]
+        short = [t[2] for t in turns if t[2] is not None]
+        if len(short) == 1 and p.lock_hip_m > 0.0:     # one straight leg: the hips go towards its pin
+            n = _norm(short[0])
+            shift = [x * min(1.0, p.lock_hip_m / n) for x in short[0]] if n > 1e-9 else shift
+            turns = [_leg_ik(*leg[2:], shift) for leg in legs]
+        out = R_world_seg.copy()
+        for (th, sh, *_), (r_th, r_sh, _) in zip(legs, turns):
+            if r_th is not None:
+                out[th] = r_th @ R_world_seg[th]
+                out[sh] = r_sh @ R_world_seg[sh]
+        self.locked += 1
+        return out, shift
 
     def _floor_near(self, z: float) -> float:
         """The known floor closest to height z (m)."""

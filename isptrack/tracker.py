@@ -326,6 +326,13 @@ class Tracker:
             else:
                 pose.p_prox += shift
                 pose.p_dist += shift
+                lock = self.locomotion.lock(pose.R_world_seg, pose.p_prox)
+                if lock is not None:            # feet put back on their pins: the legs' pose again
+                    pose = self.body.pose(lock[0])
+                    shift = shift + lock[1]
+                    pose.p_prox += shift
+                    pose.p_dist += shift
+                    res.pose = pose
                 res.contact, res.contact_conf = contact.copy(), conf.copy()
                 res.com = self.locomotion.com(pose.R_world_seg, pose.p_prox)
         self.tick_no += 1

@@ -29,6 +29,7 @@ from isptrack import messages as msg
 from isptrack.align import AutoDelay, AutoDelayParams
 from isptrack.body import BodyModel, CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
+from isptrack.locomotion import LocomotionParams
 from isptrack.protocol import REFERENCE_LSB
 from isptrack.tracker import Tracker
 from service import realtime, sensorcal, systemd
@@ -85,7 +86,8 @@ class Daemon:
                                params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
                                loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz,
                                functional=cfg.calibration.functional, gyr_range_rps=self._gyr_ranges(),
-                               locomotion="contacts" if self.root_mode == "contacts" else "fixed")
+                               locomotion="contacts" if self.root_mode == "contacts" else "fixed",
+                               locomotion_params=None if cfg.body.foot_lock else LocomotionParams(lock_max_m=0.0))
         self.functional_proc: dict | None = None     # procedure=functional while it runs
         self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")

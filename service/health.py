@@ -121,6 +121,7 @@ def _body(daemon) -> dict:
     if lo is not None and lo.has_feet:
         st = lo.state
         out.update(floors_m=[round(f, 3) for f in st.floors], flights=st.flights,
-                   root_m=[round(float(x), 3) for x in st.root])
+                   root_m=[round(float(x), 3) for x in st.root],
+                   foot_lock=lo.p.lock_max_m > 0 and lo.mode == "contacts", locked_ticks=lo.locked)
     return out
 

@@ -202,6 +202,8 @@ def test_health_and_status(run):
         if h.uptime_s < 25:
             assert by[s]["clock_converged"] is False       # the clock fit spans 30 s only after 30 s
     assert h.loop["overruns"] <= h.loop["ticks"] * 0.05
+    body = run.health()["body"]
+    assert body["root_mode"] == "contacts" and body["foot_lock"] is True and body["locked_ticks"] >= 0
     assert run.status, "no status published"
     st = Status.model_validate(msgpack.unpackb(run.status[-1]))
     assert st.subject == "s1" and len(st.isp) == 15

@@ -50,7 +50,7 @@ def test_a_walk_with_turns_ends_where_the_subject_is_with_the_feet_on_the_floor(
     assert s["final_horizontal_pct"] < 3.0          # measured 0.9-2.5 % (bench); a fixed root: ~100 %
     assert s["vertical_rms_m"] < 0.02
     assert s["contact_agreement"] > 0.975
-    assert s["skating_max_m"] < 0.05
+    assert s["skating_max_m"] < 0.01               # the foot lock: 0.1 cm in the bench; 2-2.5 cm without it
     assert s["floors_learned"] == [0.0] and s["flights_detected"] == 0
     assert s["com_rel_rms_m"] < 0.01
     # the frame's contact flags alternate with the steps: each foot lifts and lands about 12 times
@@ -139,3 +139,46 @@ def test_c3d_carries_the_markers_through_the_room_and_the_gait_events(tmp_path):
     times = np.array(ev["TIMES"]["value"])                                    # (2, n): minutes, seconds
     got = np.sort(times[0] * 60 + times[1])
     np.testing.assert_allclose(got, np.sort([(t - frames[0]["t_ns"]) * 1e-9 for t, _, _ in want]), atol=1e-4)
+
+
+def test_the_foot_lock_puts_each_foot_down_on_its_pin_and_keeps_the_legs_rigid():
+    # both feet down, their pins 1-2 cm from where the kinematics put them (the drift of double stance):
+    # the legs' IK puts each sole's centre on its pin, keeps the foot's orientation and every length
+    from isptrack.body import SEGMENTS, pose_orientations
+    b = BodyModel(list(SEGMENTS), GEOM)
+    R = pose_orientations(list(SEGMENTS))
+    rng = np.random.default_rng(5)
+    for i in (b.index["shank_r"], b.index["shank_l"]):     # knees bent a little
+        c, s_ = np.cos(0.3), np.sin(0.3)
+        R[i] = R[i] @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+    pose = b.pose(R)
+    lo = Locomotion(b)
+    lo.state.contact[:] = True
+    sole = lambda P, Rs, j, f: P[b.index[f]] + Rs[b.index[f]] @ np.array(lo._sole_l[j])   # noqa: E731
+    for j, f in enumerate(("foot_r", "foot_l")):
+        lo.state.pin[j] = sole(pose.p_prox, R, j, f) + rng.uniform(-0.02, 0.02, 3)
+    R2, shift = lo.lock(pose.R_world_seg, pose.p_prox)
+    assert shift == [0.0, 0.0, 0.0]                         # bent knees reach
+    p2 = b.pose(R2)
+    for j, f in enumerate(("foot_r", "foot_l")):
+        assert np.linalg.norm(sole(p2.p_prox, R2, j, f) - lo.state.pin[j]) < 1e-6
+        assert np.allclose(R2[b.index[f]], R[b.index[f]])
+    legs = [b.index[s_] for s_ in ("thigh_r", "shank_r", "thigh_l", "shank_l")]
+    for i in legs:
+        assert np.allclose(R2[i].T @ R2[i], np.eye(3))
+    for s_ in ("thigh_r", "thigh_l"):                      # the hips stay
+        assert np.allclose(p2.p_prox[b.index[s_]], pose.p_prox[b.index[s_]])
+    assert np.allclose(np.delete(R2, legs, 0), np.delete(R, legs, 0))             # nothing else turns
+    lo.state.pin[0] += 0.5                                 # beyond lock_max_m: that foot is left alone
+    R3, _ = lo.lock(pose.R_world_seg, pose.p_prox)
+    assert np.allclose(R3[b.index["thigh_r"]], R[b.index["thigh_r"]])
+    lo.state.contact[:] = False                          # lifted: the left foot's correction fades out
+    moved = []                                           # over lock_release_s (0.1 s: ten 10 ms ticks)
+    for _ in range(12):
+        out = lo.lock(pose.R_world_seg, pose.p_prox)
+        if out is None:
+            break
+        p3 = b.pose(out[0])
+        moved.append(np.linalg.norm(sole(p3.p_prox, out[0], 1, "foot_l") - sole(pose.p_prox, R, 1, "foot_l")))
+    assert out is None and 8 <= len(moved) <= 10
+    assert np.all(np.diff(moved) < 0) and moved[0] < np.linalg.norm(lo.state.pin[1] - sole(pose.p_prox, R, 1, "foot_l"))
