@@ -1,7 +1,8 @@
 """Decoder throughput: decoded SAMPLE frames per second on one core, from one large buffer and from
-small reads (2 frames, as the I/O thread sees a 1 kHz ISP), clean and with 1 % of frames corrupted.
-Target: >= 150,000 frames/s (ten times what 15 ISPs at 1 kHz need). Baseline in the same run: CRC alone
-(binascii.crc_hqx over every frame), the floor any decoder of this protocol pays.
+small reads (2 and 8 frames: a 1 kHz ISP read every 2 or 8 ms, the I/O cycle), clean and with 1 % of
+frames corrupted; with the compiled scan (isptrack.kernels.isp_scan, the default) and with the Python
+scan it mirrors. Target: >= 150,000 frames/s (ten times what 15 ISPs at 1 kHz need). Baseline in the
+same run: CRC alone (binascii.crc_hqx over every frame), what a decoder in Python pays at least.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from binascii import crc_hqx
 
 import numpy as np
 
+from isptrack import kernels
 from isptrack import protocol as P
 
 N = 300_000
@@ -26,32 +28,43 @@ def main():
     for k in range(N):
         crc_hqx(mv[31 * k + 2:31 * k + 29], 0xFFFF)
     base = N / (time.perf_counter() - t0)
-    d = P.BinaryDecoder()
-    d.feed(info)
-    t0 = time.perf_counter()
-    n = len(d.feed(frames).samples)
-    big = n / (time.perf_counter() - t0)
     bad = bytearray(frames)
     hit = rng.choice(N, N // 100, replace=False)
     for k in hit:
         bad[31 * k + 10] ^= 0x40
-    d = P.BinaryDecoder()
-    d.feed(info)
-    t0 = time.perf_counter()
-    n_bad = len(d.feed(bytes(bad)).samples)
-    corrupt = n_bad / (time.perf_counter() - t0)
-    d = P.BinaryDecoder()
-    d.feed(info)
-    m = 50_000
-    t0 = time.perf_counter()
-    for k in range(0, m, 2):
-        d.feed(frames[31 * k:31 * (k + 2)])
-    small = m / (time.perf_counter() - t0)
-    print(f"CRC only (baseline)        {base:10,.0f} frames/s")
-    print(f"one large buffer           {big:10,.0f} frames/s  ({big / base:.2f}x baseline)  target 150,000: "
-          f"{'PASS' if big >= 150_000 else 'FAIL'}")
-    print(f"1 % corrupted frames       {corrupt:10,.0f} frames/s  ({n_bad} of {N} delivered, {N - len(hit)} intact)")
-    print(f"reads of 2 frames          {small:10,.0f} frames/s  (15 ISPs at 1 kHz need 15,000)")
+    bad = bytes(bad)
+    rows = []
+    for compiled in (True, False):
+        if compiled and not kernels.ENABLED:
+            continue
+        d = P.BinaryDecoder(compiled=compiled)
+        d.feed(info)
+        t0 = time.perf_counter()
+        n = len(d.feed(frames).samples)
+        big = n / (time.perf_counter() - t0)
+        d = P.BinaryDecoder(compiled=compiled)
+        d.feed(info)
+        t0 = time.perf_counter()
+        n_bad = len(d.feed(bad).samples)
+        corrupt = n_bad / (time.perf_counter() - t0)
+        small = {}
+        for per in (2, 8):
+            d = P.BinaryDecoder(compiled=compiled)
+            d.feed(info)
+            m = 48_000
+            t0 = time.perf_counter()
+            for k in range(0, m, per):
+                d.feed(frames[31 * k:31 * (k + per)])
+            small[per] = m / (time.perf_counter() - t0)
+        rows.append(("compiled" if compiled else "python", big, corrupt, n_bad, small))
+    print(f"CRC only (baseline)                 {base:10,.0f} frames/s")
+    for kind, big, corrupt, n_bad, small in rows:
+        print(f"{kind:<9} one large buffer         {big:10,.0f} frames/s  ({big / base:.2f}x baseline) target 150,000: "
+              f"{'PASS' if big >= 150_000 else 'FAIL'}")
+        print(f"{kind:<9} 1 % corrupted frames     {corrupt:10,.0f} frames/s  ({n_bad} of {N} delivered, "
+              f"{N - len(hit)} intact)")
+        for per, v in small.items():
+            print(f"{kind:<9} reads of {per} frames        {v:10,.0f} frames/s  (15 ISPs at 1 kHz need 15,000)")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ ASCII_MAX_LINE = 256
 _SAMPLE = struct.Struct("<BBHI9h")      # type, dev, seq, t_us, acc[3], gyr[3], mag[3]
 _SAMPLE_BODY = struct.Struct("<BHI9h")  # after the type byte
 _INFO = struct.Struct("<BB12sBBHfff")
+FRAME_LEN = SAMPLE_LEN + 5               # a whole SAMPLE frame: SYNC, LEN, payload, CRC
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
@@ -296,13 +297,126 @@ class BinaryDecoder(_Decoder):
 
     ``sensitivities`` maps device id -> (acc_lsb, gyr_lsb, mag_lsb) given by the operator; otherwise
     they come from each device's INFO.
+
+    With the compiled kernels (``compiled``, default :data:`isptrack.kernels.ENABLED`) the frames are
+    scanned and checked by ``kernels.isp_scan`` (about 10x less interpreter work per frame); the Python
+    scan (:meth:`_scan`) is its reference, and the tests hold the two to the same samples and counters on
+    damaged streams fed in arbitrary chunks.
     """
+
+    def __init__(self, sensitivities: dict[int, tuple[float, float, float]] | None = None,
+                 compiled: bool | None = None):
+        super().__init__(sensitivities)
+        from isptrack import kernels
+        self.compiled = kernels.use(compiled)
+        if self.compiled:
+            self._known = np.zeros(256, dtype=np.uint8)   # per device id: the kernel's state (_Dev's)
+            self._scale = np.zeros((256, 9))
+            self._kseq = np.full(256, -1, dtype=np.int64)
+            self._ktus = np.full(256, -1, dtype=np.int64)
+            self._krs = np.zeros(256, dtype=np.uint8)
+            self._cnt = np.zeros(16, dtype=np.int64)
+            self._res = np.zeros(4, dtype=np.int64)
+            self._rsdev = np.zeros(64, dtype=np.int64)
+            for d, st in self._t.devs.items():
+                self._set_scale(d, st)
 
     def feed(self, data: bytes) -> Decoded:
         c = self.counters
         c.bytes += len(data)
         buf = self._buf
         buf += data
+        if self.compiled:
+            return self._kernel_feed(buf)
+        return self._scan(buf)
+
+    _COUNTERS = ("frames", "resyncs", "bytes_discarded", "bad_length", "false_sync", "crc_errors",
+                 "unknown_types", "duplicates", "restarts", "seq_gaps", "lost_samples", "dropped_no_info",
+                 "samples")
+
+    def _set_scale(self, d: int, st: _Dev) -> None:
+        self._known[d] = st.lsb is not None
+        if st.lsb is not None:
+            a, g, m = st.lsb
+            self._scale[d] = (a, a, a, g, g, g, m, m, m)
+
+    def _kernel_feed(self, buf: bytearray) -> Decoded:
+        from isptrack import kernels
+        n = len(buf)
+        cap = n // FRAME_LEN + 1
+        if len(self._rsdev) < cap:
+            self._rsdev = np.zeros(cap, dtype=np.int64)
+        ints = np.empty((cap, 3), dtype=np.int64)      # fresh each feed: the batch keeps views of them
+        restart = np.empty(cap, dtype=np.uint8)
+        vals = np.empty((cap, 9))
+        out = Decoded(_EMPTY)
+        cnt, res = self._cnt, self._res
+        cnt[:] = 0
+        res[:] = 0
+        cuts = [0]
+        a = np.frombuffer(buf, dtype=np.uint8)
+        p = 0
+        try:
+            while True:
+                res[1] = 0
+                p = kernels.isp_scan(a, n, p, self._known, self._scale, self._kseq, self._ktus, self._krs, ints,
+                                     restart, vals, self._rsdev, cnt, res)
+                if res[1]:
+                    out.restarts.extend(self._rsdev[:int(res[1])].tolist())
+                if res[2] < 0:
+                    break
+                cuts.append(int(res[0]))             # samples before an INFO are a batch of their own
+                self._kernel_info(buf, int(res[2]), out)
+        finally:
+            del a
+        c = self.counters
+        for name, v in zip(self._COUNTERS, cnt.tolist()):
+            if v:
+                setattr(c, name, getattr(c, name) + v)
+        del buf[:p]
+        k = int(res[0])
+        if k == 0:
+            out.samples = _EMPTY
+            return out
+        rs = restart.view(bool)
+        if len(cuts) == 1 and not res[3]:           # the usual read: one device, no INFO
+            out.samples = SampleBatch(ints[:k, 0], ints[:k, 1], ints[:k, 2], rs[:k], vals[:k, 0:3], vals[:k, 3:6],
+                                      vals[:k, 6:9])
+            return out
+        batches = []                                 # as convert makes them: per stretch, per device in
+        cuts.append(k)                               # the order each first appears
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            if hi <= lo:
+                continue
+            dev = ints[lo:hi, 0]
+            for d in dict.fromkeys(dev.tolist()):
+                sel = np.flatnonzero(dev == d) + lo
+                v = vals[sel]
+                batches.append(SampleBatch(ints[sel, 0], ints[sel, 1], ints[sel, 2], rs[sel], v[:, 0:3], v[:, 3:6],
+                                           v[:, 6:9]))
+        out.samples = SampleBatch.concat(batches)
+        return out
+
+    def _kernel_info(self, buf: bytearray, i: int, out: Decoded) -> None:
+        """An INFO frame at buf[i]: the Python tracker's handling, with the kernel's device state."""
+        d = buf[i + 4]
+        st = self._t.dev(d)
+        st.seq = None if self._kseq[d] < 0 else int(self._kseq[d])
+        st.t_us = None if self._ktus[d] < 0 else int(self._ktus[d])
+        st.restart_next = bool(self._krs[d])
+        mv = memoryview(buf)
+        try:
+            self._info(mv[i + 3:i + 3 + INFO_LEN], out)
+        finally:
+            mv.release()
+        self._kseq[d] = -1 if st.seq is None else st.seq
+        self._ktus[d] = -1 if st.t_us is None else st.t_us
+        self._krs[d] = st.restart_next
+        self._set_scale(d, st)
+
+    def _scan(self, buf: bytearray) -> Decoded:
+        """Frame by frame in Python: the reference of the compiled scan."""
+        c = self.counters
         n = len(buf)
         mv = memoryview(buf)
         out = Decoded(_EMPTY)

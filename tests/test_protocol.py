@@ -162,3 +162,66 @@ def test_decode_cli(tmp_path):
     assert lines[0]["type"] == "info" and lines[-1]["type"] == "counters"
     samples = [x for x in lines if x["type"] == "sample"]
     assert len(samples) == 45 and lines[-1]["crc_errors"] >= 5
+
+
+def _feed_all(d, stream, cuts):
+    """Feed stream in the chunks cuts gives; everything that came out, field by field, and the counters."""
+    out = {f: [] for f in ("dev", "seq", "t_us", "restart", "acc", "gyr", "mag")}
+    restarts, infos, pos = [], [], 0
+    for n in cuts + [len(stream)]:
+        r = d.feed(bytes(stream[pos:pos + n]))
+        pos += n
+        for f in out:
+            out[f].append(getattr(r.samples, f))
+        restarts += r.restarts
+        infos += [(i.dev, i.serial, i.sensitivities()) for i in r.infos]
+    return {f: np.concatenate(v) for f, v in out.items()}, restarts, infos, d.counters.as_dict()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 9), st.integers(0, 2), st.binary(max_size=12), st.integers(0, 30)),
+                min_size=1, max_size=80),
+       st.lists(st.integers(1, 90), max_size=30), st.randoms(use_true_random=False), st.booleans())
+def test_the_compiled_scan_decodes_exactly_as_the_python_scan(items, cuts, rnd, fixed):
+    """Streams of three devices (one never announced) with seq gaps, duplicates, restarts, swapped packs,
+    other sensitivities, garbage, truncation, bit flips and other message types, fed in the same chunks to
+    the compiled scan (isptrack.kernels.isp_scan) and to the Python reference: every sample, restart, INFO
+    and counter the same."""
+    from isptrack import kernels
+    if not kernels.ENABLED:
+        import pytest
+        pytest.skip(f"no compiled kernels: {kernels.REASON}")
+    stream = bytearray()
+    seq = {3: 0, 4: 100, 9: 7}
+    for kind, devi, garbage, x in items:
+        dev = (3, 4, 9)[devi]
+        if kind == 0:       # an INFO: the same pack, another serial (a swap), or other sensitivities
+            lsb = P.REFERENCE_LSB if x % 3 else (0.002, 0.001, 0.2)
+            stream += P.encode_info(P.Info(dev, f"ISP{x % 2}", 1, 2, 1000, *lsb)) if dev != 9 else b""
+            continue
+        if kind == 1:
+            stream += garbage
+        if kind == 2:       # another message type
+            stream += P.encode_frame(bytes([0x07]) + garbage)
+            continue
+        if kind == 3:
+            seq[dev] += x   # a gap (or a restart, once it wraps the comparison)
+        if kind != 4:       # 4: a duplicate of the last
+            seq[dev] += 1
+        if kind == 5:
+            seq[dev] -= 2 * x   # back in time: a restart
+        f = bytearray(P.encode_sample(dev, seq[dev] & 0xFFFF, (seq[dev] * 1000) & 0xFFFFFFFF,
+                                      (x, -x, 1000), (1, -2, 3 * x), (100, 200, -300)))
+        if kind == 6:
+            f = f[:rnd.randint(1, len(f) - 1)]
+        elif kind == 7:
+            i = rnd.randrange(len(f))
+            f[i] ^= 1 << rnd.randrange(8)
+        stream += f
+    sens = {3: P.REFERENCE_LSB} if fixed else None
+    got = _feed_all(P.BinaryDecoder(sens, compiled=True), stream, cuts)
+    ref = _feed_all(P.BinaryDecoder(sens, compiled=False), stream, cuts)
+    for f in ref[0]:
+        assert got[0][f].dtype == ref[0][f].dtype, f
+        np.testing.assert_array_equal(got[0][f], ref[0][f], err_msg=f)
+    assert got[1:] == ref[1:]

@@ -11,7 +11,7 @@ why in ``kernels.status()``).
 
 Each kernel is exported with the one signature it is called with. The build learns those signatures by
 running the objects that call the kernels (trackers of every filter variant, the batch API, the gyro
-prediction) under the JIT first, and fails if a kernel was called with two (an argument passed with
+prediction, the binary decoder) under the JIT first, and fails if a kernel was called with two (an argument passed with
 another dtype or layout somewhere) or not at all. Building needs numba and a C compiler; it takes about
 half a minute. Without ``--build`` the tool prints what runs (``aot``, ``jit`` or numpy, and why) and exits
 0 only when the ahead-of-time module is loaded.
@@ -43,6 +43,10 @@ def _calls() -> None:
         fusion.estimate(gyr, acc, mag, 100.0, method=method)
         f = fusion.make_filter(method, 3, compiled=True)
         f.transition(np.zeros((3, 4, 3)), np.full((3, 4), 0.01), np.array([4, 2, 0]))
+    from isptrack import protocol as P
+    d = P.BinaryDecoder(compiled=True)
+    d.feed(P.encode_info(P.Info(1, "BUILD", 1, 0, 100, *P.REFERENCE_LSB)) + P.encode_sample(1, 0, 0, (0,) * 3, (0,) * 3,
+                                                                                          (0,) * 3))
 
 
 def _build(out_dir: Path) -> Path:
