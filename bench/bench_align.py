@@ -4,6 +4,12 @@
 in 16 ms chunks plus 0-0.3 ms scheduling noise. Prints, per case, the error of the recovered sample
 instants against the truth (p50, p99, max) after a 30 s warm-up, and the worst error during that
 warm-up. Target: within 0.5 ms.
+
+Then the limit of the information (issue #20, item 7): packs at 50 and 100 Hz delivered in 2 ms bursts,
+a sample period that is a whole number of bursts. Each sample then waits the same fraction of a burst,
+and that fraction moves only with the drift: by the whole burst in B / |drift| (67 s at 30 ppm). Until
+it has, every (device time, receive time) pair is the same as with no drift, so no estimator can tell
+the drift; the table prints the fitted drift's error at 10, 30 and 60 s beside that beat period.
 """
 
 from __future__ import annotations
@@ -38,6 +44,25 @@ def run(rate_hz: float, drift_ppm: float, burst_ms: float, seconds: float = 60.0
     return np.percentile(e, 50), np.percentile(e, 99), e.max(), a.drift_ppm, early.max()
 
 
+def drift_errors(rate_hz: float, drift_ppm: float, burst_ms: float, at=(10.0, 30.0, 60.0), seed: int = 0):
+    """The fitted drift's error (ppm) at the device times ``at`` (s), with the delivery of :func:`run`."""
+    rng = np.random.default_rng(seed)
+    n = int((max(at) + 1) * rate_hz)
+    s = np.arange(n) / (rate_hz * (1 + drift_ppm * 1e-6)) + rng.uniform(0, 1 / rate_hz)
+    t_us = (777 + np.floor(s * (1 + drift_ppm * 1e-6) * 1e6)).astype(np.int64) % (1 << 32)
+    release = (np.floor(s / (burst_ms * 1e-3)) + 1) * burst_ms * 1e-3
+    recv = release + rng.uniform(0, 0.3e-3, n) + 0.05e-3
+    a = ClockAligner()
+    edges = np.flatnonzero(np.diff(release) > 0) + 1
+    out, want = [], list(at)
+    for lo, hi in zip(np.r_[0, edges], np.r_[edges, n]):
+        a.update(t_us[lo:hi], 1e12 + recv[hi - 1] * 1e9)
+        while want and s[hi - 1] >= want[0]:
+            out.append(a.drift_ppm - drift_ppm)
+            want.pop(0)
+    return out
+
+
 def main():
     print("errors of recovered sample instants after 30 s; 'early' is the worst in 2-30 s")
     print(f"{'rate':>6} {'drift':>7} {'burst':>6} | {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} | drift est"
@@ -51,6 +76,14 @@ def main():
                 print(f"{rate:6.0f} {drift:+7.0f} {burst:6.0f} | {p50:7.3f} {p99:7.3f} {mx:7.3f} | {d:+8.1f} ppm"
                       f" | {early:7.3f}")
     print(f"worst error after 30 s: {worst:.3f} ms (target 0.5 ms): {'PASS' if worst <= 0.5 else 'FAIL'}")
+    print("\ncommensurate delivery (2 ms bursts): the fitted drift's error, ppm, at 10 / 30 / 60 s")
+    print(f"{'rate':>6} {'drift':>7} | {'beat s':>7} | {'10 s':>7} {'30 s':>7} {'60 s':>7}")
+    for rate in (50.0, 100.0):
+        for drift in (-80.0, -30.0, 10.0, 30.0, 60.0):
+            e = drift_errors(rate, drift, 2.0)
+            print(f"{rate:6.0f} {drift:+7.0f} | {2e-3 / abs(drift * 1e-6):7.0f} | " + " ".join(f"{x:+7.1f}" for x in e))
+    print("after its beat period the drift is found; before it, what the aligner reports is not the drift "
+          "(clock_converged says only that the fit spans 30 s)")
 
 
 if __name__ == "__main__":
