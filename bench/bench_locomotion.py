@@ -2,8 +2,10 @@
 turns, a flight of six stairs, six forward jumps, by a 1.68 m body of its own dimensions; every pack
 askew (the lower trunk's too), the subject facing anywhere, realistic sensor errors, 3 seeds. Prints,
 per case, mean / worst over the seeds: the root's final horizontal error (% of the path), vertical RMS,
-foot skating in stance, contact agreement, floors, flights, the centre of mass.
-`python bench/bench_locomotion.py [--seeds N] [--ideal]`."""
+foot skating in stance, contact agreement, floors, flights, the centre of mass. ``--lock-cost`` runs each
+also without the foot lock (body.foot_lock = false) and prints what the lock does to the legs' joints:
+the RMS error against the truth of the hip, knee and ankle rotations (deg, after the 4 s warm-up).
+`python bench/bench_locomotion.py [--seeds N] [--ideal] [--lock-cost]`."""
 
 import argparse
 import time
@@ -11,6 +13,7 @@ import time
 import numpy as np
 
 from isptrack.body import Geometry
+from isptrack.locomotion import LocomotionParams
 from isptrack.sim.gait import Course, ForwardJumps
 from isptrack.sim.locoscore import score
 from isptrack.sim.sensors import SensorParams
@@ -28,11 +31,31 @@ CASES = {
 }
 
 
+LEGS = ("thigh_r", "shank_r", "foot_r", "thigh_l", "shank_l", "foot_l")   # the hips', knees', ankles' children
+
+
+def leg_joint_rms_deg(run) -> float:
+    """The legs' six joint rotations (parent to child) against the truth: RMS angle of the difference, deg,
+    over both sides and every frame after 4 s."""
+    b, k = run.body, run.t > 4.0
+    errs = []
+    for n in LEGS:
+        c = b.index[n]
+        p = b.parent_idx[c]
+        Re = np.swapaxes(run.R_est[k, p], -1, -2) @ run.R_est[k, c]
+        Rt = np.swapaxes(run.R_true[k, p], -1, -2) @ run.R_true[k, c]
+        D = np.swapaxes(Re, -1, -2) @ Rt
+        errs.append(np.degrees(np.arccos(np.clip((np.trace(D, axis1=-2, axis2=-1) - 1) / 2, -1, 1))))
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--ideal", action="store_true", help="ideal sensors instead of realistic errors")
+    ap.add_argument("--lock-cost", action="store_true", help="also without the foot lock: its effect on the legs")
     a = ap.parse_args()
+    costs = []
     rng = np.random.default_rng(7)
     print(f"{'case':<20} {'final %':>14} {'vert cm':>12} {'skate cm':>12} {'contacts %':>12} "
           f"{'floor cm':>9} {'flights':>8} {'COM cm':>12}  (mean / worst of {a.seeds} seeds)")
@@ -41,8 +64,14 @@ def main():
         t0 = time.perf_counter()
         for seed in range(1, a.seeds + 1):
             m = make(seed, float(rng.uniform(0, 360)))
-            r = run_body(m, m.end_s, seed=seed, sensors=None if a.ideal else SensorParams())
+            sensors = None if a.ideal else SensorParams()
+            r = run_body(m, m.end_s, seed=seed, sensors=sensors)
             rows.append(score(r, m))
+            if a.lock_cost:
+                r0 = run_body(m, m.end_s, seed=seed, sensors=sensors,
+                              tracker_kw={"locomotion_params": LocomotionParams(lock_max_m=0.0)})
+                costs.append((name, seed, leg_joint_rms_deg(r0), leg_joint_rms_deg(r), score(r0, m)["skating_max_m"],
+                              rows[-1]["skating_max_m"]))
         def f(k, s=1.0, rows=rows):
             return np.mean([x[k] for x in rows]) * s, max(x[k] for x in rows) * s
         ca = [x["contact_agreement"] * 100 for x in rows]
@@ -53,6 +82,11 @@ def main():
               f"{fl[1]:>9.1f} {'%d/%d' % (min(x['flights_detected'] for x in rows), rows[0]['flights_true']):>8} "
               f"{'%.1f / %.1f' % f('com_rel_rms_m', 100):>12}  ({time.perf_counter() - t0:.0f} s; path "
               f"{rows[0]['path_m']:.1f} m; COM absolute {f('com_rms_m', 100)[0]:.1f} cm)")
+    if costs:
+        print(f"\nthe foot lock's effect: {'case':<20} seed | legs' joints RMS deg without -> with | skating cm")
+        for name, seed, j0, j1, s0, s1 in costs:
+            print(f"{'':23}{name:<20} {seed:4d} | {j0:6.2f} -> {j1:6.2f} ({j1 - j0:+.2f})"
+                  f"               | {100 * s0:5.2f} -> {100 * s1:5.2f}")
     print("final %: the root's horizontal error at the end over the path; contacts: frames whose both flags "
           "agree with the truth (worst: the lowest seed); floor: the worst learned floor's error; COM: with "
           "the root's error taken out (absolute: what the root's path adds)")
