@@ -52,12 +52,28 @@ class ClockAligner:
         self.epochs = 0
         self._arrival = np.full(params.arrival_reads, np.nan)
         self._arrival_i = 0
+        self._arrival_cache: tuple[int, dict] | None = None
         self._reset()
 
+    _ARRIVAL_Q = (50.0, 99.9)      # the quantiles health and the automatic delay ask for: computed together
+    _ARRIVAL_EVERY = 32            # ... and again only after this many reads (health asks ten times a second)
+
     def arrival_ms(self, q: float) -> float | None:
-        """The ``q`` quantile (0-100) of the reads' arrival delays, ms; None before any read."""
-        a = self._arrival if self._arrival_i >= len(self._arrival) else self._arrival[:self._arrival_i]
-        return float(np.percentile(a, q)) if len(a) else None
+        """The ``q`` quantile (0-100) of the reads' arrival delays, ms; None before any read. The
+        quantiles of ``_ARRIVAL_Q`` are kept from their last computation until ``_ARRIVAL_EVERY`` more
+        reads came (a function of the reads only: replays see the same values)."""
+        i = self._arrival_i
+        if i == 0:
+            return None
+        c = self._arrival_cache
+        if c is None or i - c[0] >= self._ARRIVAL_EVERY or (i < self._ARRIVAL_EVERY and i != c[0]):
+            a = self._arrival if i >= len(self._arrival) else self._arrival[:i]
+            c = self._arrival_cache = (i, dict(zip(self._ARRIVAL_Q, np.percentile(a, self._ARRIVAL_Q).tolist())))
+        v = c[1].get(q)
+        if v is None:
+            a = self._arrival if i >= len(self._arrival) else self._arrival[:i]
+            v = float(np.percentile(a, q))
+        return v
 
     def _reset(self):
         self._last_raw: int | None = None

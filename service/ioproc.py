@@ -340,9 +340,9 @@ class IoProcess(Reader):
 
     @staticmethod
     def _launch() -> subprocess.Popen:
-        # the reader needs no compiled kernels: without numba (LLVM) it takes ~60 MB instead of ~110
+        # never numba (LLVM): ~60 MB instead of ~110; the decoder's kernel runs when built ahead of time
         return subprocess.Popen([sys.executable, "-m", "service.ioproc"], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, bufsize=0, env=dict(os.environ, ISPTRACK_JIT="0"))
+                                stdout=subprocess.PIPE, bufsize=0, env=dict(os.environ, ISPTRACK_NUMBA="0"))
 
     def _spawn(self) -> None:
         with self._lock:

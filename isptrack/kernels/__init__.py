@@ -29,10 +29,11 @@ Three ways to run them, chosen once at import (:data:`BACKEND`):
   files or in ``NUMBA_CACHE_DIR``; numba checks at import that memory may be made executable.
 - ``None``: the numpy reference (numba missing or refused, or ``ISPTRACK_JIT=0``).
 
-``ISPTRACK_AOT=0`` skips the ahead-of-time module (the JIT then runs). :data:`ENABLED` says whether
-compiled kernels are used, :func:`status` which and why not. Each object (filter, body model, tracker)
-chooses once, when it is made: its ``compiled`` argument, by default ``ENABLED`` at that moment, so a test
-may build one of each.
+``ISPTRACK_AOT=0`` skips the ahead-of-time module (the JIT then runs); ``ISPTRACK_NUMBA=0`` never imports
+numba (the ahead-of-time module, else numpy: the I/O process, whose decoder is a kernel, runs so).
+:data:`ENABLED` says whether compiled kernels are used, :func:`status` which and why not. Each object (filter,
+body model, tracker) chooses once, when it is made: its ``compiled`` argument, by default ``ENABLED`` at that
+moment, so a test may build one of each.
 """
 
 from __future__ import annotations
@@ -89,11 +90,14 @@ else:
         BACKEND = "aot"
     else:
         try:
+            if os.environ.get("ISPTRACK_NUMBA", "1").lower() in _OFF:
+                raise ImportError("ISPTRACK_NUMBA=0")
             import numba
             BACKEND = "jit"
             REASON = f"ahead-of-time module {aot_why}"
-        except ImportError:            # the numpy reference runs instead
-            REASON = f"numba is not installed (pip install 'isptrack[jit]'); ahead-of-time module {aot_why}"
+        except ImportError as e:            # the numpy reference runs instead
+            REASON = (f"numba is not imported ({e})" if "ISPTRACK_NUMBA" in str(e) else
+                      "numba is not installed (pip install 'isptrack[jit]')") + f"; ahead-of-time module {aot_why}"
         except OSError as e:           # numba checks at import that it may make memory executable
             REASON = (f"no executable memory for compiled code (systemd's MemoryDenyWriteExecute?): "
                       f"{e.strerror or e}; ahead-of-time module {aot_why}")
