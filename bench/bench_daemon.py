@@ -10,7 +10,8 @@ jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, 
 < 35 % (compiled), RSS < 150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR
 first: the same-run baseline. ``--kernels aot,jit,numpy`` runs them with each way of running the kernels
 (isptrack.kernels), in that order, in the same run; ``--realtime 0,10`` with the loop's thread at
-normal and at SCHED_FIFO priority 10 (``loop.realtime_priority``).
+normal and at SCHED_FIFO priority 10 (``loop.realtime_priority``); ``--perkey-hz 0,120`` with the per-key
+messages every tick and at most 120 Hz (``publish.perkey_hz``).
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def daemon_cmd(base: Path | None):
 
 def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto", subs: int = 1,
          key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0,
-         nice: int = 0, kenv: dict | None = None, rt: int = 0):
+         nice: int = 0, kenv: dict | None = None, rt: int = 0, perkey_hz: float | None = None):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}"]
@@ -74,7 +75,10 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         lines.append(f"realtime_priority = {rt}")
     lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
-             f"segments = {str(per_key).lower()}", "[calibration]", "on_start = false"]
+             f"segments = {str(per_key).lower()}"]
+    if perkey_hz is not None:
+        lines.append(f"perkey_hz = {perkey_hz}")
+    lines += ["[calibration]", "on_start = false"]
     for s in SEGMENTS:
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp}/ports/{s}"', "baud = 921600"]
     cfg.write_text("\n".join(lines) + "\n")
@@ -164,6 +168,8 @@ def main():
     ap.add_argument("--nice", type=int, default=0, help="run the daemon at this niceness (-10: the unit's)")
     ap.add_argument("--realtime", default="0",
                     help="comma-separated loop.realtime_priority values: the cases with each (this tree; 0: off)")
+    ap.add_argument("--perkey-hz", default=None,
+                    help="comma-separated publish.perkey_hz values: the cases with each (this tree; 0: every tick)")
     ap.add_argument("--kernels", default="default",
                     help="comma-separated: the cases with each of aot, jit, numpy (default: what loads)")
     a = ap.parse_args()
@@ -177,22 +183,24 @@ def main():
         while not all((tmp / "ports" / s).exists() for s in SEGMENTS):
             time.sleep(0.05)
         try:
-            print(f"{'tree':>8} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
+            print(f"{'tree':>12} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
                   f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} {'overrun':>10} "
                   f"{'skip':>4} | {'frames':>7} {'per s':>6} "
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
             trees = [("base", a.base, {})] if a.base else []
-            trees = [(*t, 0) for t in trees]
-            for rt in a.realtime.split(","):
-                trees += [(("this" if k == "default" else k) + (f" rt{rt}" if int(rt) else ""), None, kenvs[k],
-                           int(rt)) for k in a.kernels.split(",")]
+            trees = [(*t, 0, None) for t in trees]
+            for ph in (a.perkey_hz.split(",") if a.perkey_hz else [None]):
+                for rt in a.realtime.split(","):
+                    trees += [(("this" if k == "default" else k) + (f" rt{rt}" if int(rt) else "")
+                               + (f" pk{ph}" if ph is not None else ""), None, kenvs[k], int(rt),
+                               None if ph is None else float(ph)) for k in a.kernels.split(",")]
             for tree in trees:
                 for loop_hz, delay, per_key, reader, subs, key, slow, label in cases:
                     r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow, a.nice,
-                             tree[2], tree[3])
+                             tree[2], tree[3], tree[4])
                     where = config.LoopConfig(rate_hz=loop_hz, io_reader=reader).io_in_process
                     slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
-                    print(f"{tree[0]:>8} {label:<17} {loop_hz:5.0f} {str(r['delay'] or delay):>6} "
+                    print(f"{tree[0]:>12} {label:<17} {loop_hz:5.0f} {str(r['delay'] or delay):>6} "
                           f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"

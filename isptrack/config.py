@@ -98,6 +98,9 @@ class PublishConfig(_Model):
     joints: bool = True
     segments: bool = True
     status_hz: float = Field(1.0, gt=0.0, le=50.0)
+    perkey_hz: float = Field(120.0, ge=0.0, le=2000.0,
+                             description="the per-joint and per-segment messages at most this often: every "
+                                         "ceil(loop.rate_hz / perkey_hz)-th tick (0: every tick); frames go every tick")
     raw: bool = Field(False, description="publish every raw sample on body/<subject>/raw/<segment>")
     raw_hz: float = Field(50.0, gt=0.0, le=1000.0, description="batches of raw samples per second and segment")
 

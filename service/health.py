@@ -100,7 +100,8 @@ def health(daemon, res=None) -> dict:
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},
             "zenoh": {"mode": z.mode, "listen": z.listen, "connect": z.connect,
-                      "perkey_dropped": getattr(getattr(daemon, "api", None), "perkey_dropped", 0)},
+                      "perkey_dropped": getattr(getattr(daemon, "api", None), "perkey_dropped", 0),
+                      "perkey_every": getattr(getattr(daemon, "api", None), "perkey_every", 1)},
             "io": ({"process": ports.pid, "spare": ports.spare_pid, "restarts": ports.restarts,
                     "bad_frames": ports.bad_frames,
                     "last_error": ports.last_error, "progress_age_s": round(age, 3)} if isinstance(ports, IoProcess)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import threading
 from urllib.parse import parse_qs
 
@@ -107,6 +108,8 @@ class ZenohApi:
         # the per-key messages are packed and put by a thread of their own, after the frame: the loop's tick
         # hands it the frame's dict and goes on (29 puts were half of a tick's work at 240 Hz)
         self._perkey = collections.deque(maxlen=8)     # the frames still to split; a full queue drops the oldest
+        ph = d.cfg.publish.perkey_hz                   # every k-th tick (29 messages a tick: ~15 % of a core at 240 Hz)
+        self.perkey_every = max(1, math.ceil(d.cfg.loop.rate_hz / ph - 1e-9)) if ph > 0 else 1
         self._perkey_cv = threading.Condition()
         self._perkey_stop = False
         self.perkey_dropped = 0
@@ -162,7 +165,7 @@ class ZenohApi:
                             res.com)
         data = msg.pack(fr)
         self.pub_frame.put(data)
-        if self.joints_on or self.segments_on:
+        if (self.joints_on or self.segments_on) and res.tick % self.perkey_every == 0:
             with self._perkey_cv:
                 if len(self._perkey) == self._perkey.maxlen:
                     self.perkey_dropped += 1
