@@ -310,6 +310,7 @@ class BinaryDecoder(_Decoder):
         from isptrack import kernels
         self.compiled = kernels.use(compiled)
         if self.compiled:
+            self._isp_scan = kernels.isp_scan
             self._known = np.zeros(256, dtype=np.uint8)   # per device id: the kernel's state (_Dev's)
             self._scale = np.zeros((256, 9))
             self._kseq = np.full(256, -1, dtype=np.int64)
@@ -341,7 +342,6 @@ class BinaryDecoder(_Decoder):
             self._scale[d] = (a, a, a, g, g, g, m, m, m)
 
     def _kernel_feed(self, buf: bytearray) -> Decoded:
-        from isptrack import kernels
         n = len(buf)
         cap = n // FRAME_LEN + 1
         if len(self._rsdev) < cap:
@@ -359,8 +359,8 @@ class BinaryDecoder(_Decoder):
         try:
             while True:
                 res[1] = 0
-                p = kernels.isp_scan(a, n, p, self._known, self._scale, self._kseq, self._ktus, self._krs, ints,
-                                     restart, vals, self._rsdev, cnt, res)
+                p = self._isp_scan(a, n, p, self._known, self._scale, self._kseq, self._ktus, self._krs, ints,
+                                   restart, vals, self._rsdev, cnt, res)
                 if res[1]:
                     out.restarts.extend(self._rsdev[:int(res[1])].tolist())
                 if res[2] < 0:
