@@ -162,7 +162,8 @@ class LocomotionParams:
 class LocomotionState:
     """What evolves: the root's offset from its N-pose place ``root`` (3,) m and velocity ``vel`` (3,) m/s,
     per foot the contact flag, confidence, time down, time still, pin (its sole centre's world position),
-    and the floors learned (heights, m; the N-pose's floor 0 first)."""
+    and the floors learned (heights, m; the N-pose's floor 0 first); the fading corrections of the root
+    after a lift and of each foot's lock."""
 
     root: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -179,6 +180,9 @@ class LocomotionState:
     w: list = field(default_factory=lambda: [0.0, 0.0])         # each foot's weight in the root last tick
     corr: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # the root's fading offset after a lift, m
     corr_w: float = 0.0
+    lock_e: list = field(default_factory=lambda: [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # each foot's last lock
+    lock_w: list = field(default_factory=lambda: [0.0, 0.0])    # correction, m, and its weight (fading)
+    dt: float = 0.01              # the last tick's length, s
 
 
 class Locomotion:
@@ -204,16 +208,12 @@ class Locomotion:
         self._legs = legs if all(x is not None for x in legs) else None
         self._sole_l = self._pts.mean(-1).tolist()          # (2, 3)
         self.locked = 0                                     # ticks on which a foot was put on its pin
-        self._lock_e = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]   # each foot's last correction, m, and its weight
-        self._lock_w = [0.0, 0.0]
-        self._dt = 0.01
         self.mass, self.c_seg = com_points(body.segments, body.distal)
         self.state = LocomotionState()
 
     def reset(self) -> None:
         """Forget the root's travel and the floors (a new N-pose: the subject stands on floor 0)."""
         self.state = LocomotionState()
-        self._lock_w = [0.0, 0.0]
 
     def update(self, R_world_seg: np.ndarray, p_prox: np.ndarray, gyr_max: np.ndarray, acc_dev: np.ndarray,
                dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -225,7 +225,7 @@ class Locomotion:
         Per tick on the loop's path: one numpy product for the feet's points, the rest in Python floats
         (two feet: numpy's per-call cost would be most of it)."""
         st, p = self.state, self.p
-        self._dt = dt
+        st.dt = dt
         if not self.has_feet:
             return st.root, st.contact, st.conf
         e = (R_world_seg[self._fi] @ self._pts + p_prox[self._fi][:, :, None]).tolist()   # (2, 3, [heel, toe])
@@ -337,7 +337,7 @@ class Locomotion:
         no foot needs it (no contact, off, or too far). In Python floats (two legs of 3-vectors: numpy's
         per-call cost would be nearly all of it)."""
         st, p = self.state, self.p
-        lw = self._lock_w
+        lw = st.lock_w
         if (self._legs is None or p.lock_max_m <= 0.0 or self.mode != "contacts"
                 or not (st.contact.any() or lw[0] > 0.0 or lw[1] > 0.0)):
             return None
@@ -355,10 +355,10 @@ class Locomotion:
                 if n > p.lock_max_m:
                     lw[j] = 0.0
                     continue
-                self._lock_e[j], lw[j] = e, 1.0
+                st.lock_e[j], lw[j] = e, 1.0
             elif lw[j] > 0.0:       # lifted: the last correction fades out
-                lw[j] = max(0.0, lw[j] - self._dt / max(p.lock_release_s, 1e-9))
-                e = [x * lw[j] for x in self._lock_e[j]]
+                lw[j] = max(0.0, lw[j] - st.dt / max(p.lock_release_s, 1e-9))
+                e = [x * lw[j] for x in st.lock_e[j]]
                 n = _norm(e)
             else:
                 continue
