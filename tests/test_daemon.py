@@ -66,6 +66,7 @@ def write_config(path, portdir, endpoint, **loop):
     lines = ['subject = "s1"', "[loop]", f"rate_hz = {loop.get('rate_hz', LOOP_HZ)}", "delay_ms = 20",
              'io_reader = "process"',
              "[zenoh]", 'mode = "router"', f'listen = ["{endpoint}"]',
+             "[publish]", "perkey_hz = 25",           # every 2nd tick at 50 Hz (the default 120: every tick)
              "[calibration]", "on_start = true", "still_s = 1.0"]
     for s in SEGMENTS:
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "{portdir}/{s}"']
@@ -268,7 +269,7 @@ def test_many_consumers_and_a_stalled_one(run):
     h1 = run.health()["loop"]
     for o in outs[1:]:
         ticks = o["ticks"]
-        assert len(ticks) > 4 * LOOP_HZ and o["other"] > 20 * len(ticks)    # the 29 per-key messages too
+        assert len(ticks) > 4 * LOOP_HZ and o["other"] > 10 * len(ticks)    # the 29 per-key ones every 2nd tick
         assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a consumer missed frames"
     # the stalled consumer did not slow the daemon: it kept ticking (a loop held up by a consumer overruns
     # nearly every tick; eleven consumers starting on two shared cores make some ticks late)
@@ -277,7 +278,8 @@ def test_many_consumers_and_a_stalled_one(run):
 
 
 def test_per_joint_and_per_segment_keys_reach_their_subscribers(run):
-    """Per-key messages are published to whoever subscribes (and skipped while nobody does)."""
+    """Per-key messages are published to whoever subscribes (and skipped while nobody does), at most
+    publish.perkey_hz: every 2nd tick here."""
     procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "zclient.py"), run.endpoint, "--seconds", "3",
                                "--key", key], stdout=subprocess.PIPE, text=True, cwd=ROOT)
              for key in ("body/s1/joint/knee_r", "body/s1/segment/hand_l")]
@@ -285,8 +287,9 @@ def test_per_joint_and_per_segment_keys_reach_their_subscribers(run):
         assert p.stdout.readline().strip() == "ready"
     for p in procs:
         ticks = json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1])["ticks"]
-        assert len(ticks) > 2 * LOOP_HZ
-        assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
+        assert len(ticks) > LOOP_HZ
+        assert ticks[0] % 2 == 0 and ticks == list(range(ticks[0], ticks[0] + 2 * len(ticks), 2))
+    assert run.health()["zenoh"]["perkey_every"] == 2
 
 
 def test_io_process_killed_is_started_again_and_streams(run):
