@@ -8,6 +8,7 @@ The loop never waits on I/O: it drains what the I/O thread buffered and moves on
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
@@ -469,6 +470,10 @@ class Daemon:
                 if self.replay is None:
                     self.ports.start()
                 systemd.notify("READY=1")
+                # everything made so far (modules, kernels, sessions) leaves the collector's generations:
+                # its full collections then walk only what the loop makes, and pause the loop less
+                gc.collect()
+                gc.freeze()
                 log.info("isptrackd %s: subject %r, %d ISPs, loop %.0f Hz, zenoh %s %s", isptrack.__version__,
                          self.subject, len(self.segments), self.cfg.loop.rate_hz, self.cfg.zenoh.mode,
                          self.cfg.zenoh.listen)

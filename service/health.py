@@ -3,6 +3,7 @@ its compact form goes out on ``status``; every field in docs/messages.md)."""
 
 from __future__ import annotations
 
+import gc
 import time
 from collections import deque
 
@@ -96,6 +97,7 @@ def health(daemon, res=None) -> dict:
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
                      "realtime": daemon.realtime, "realtime_reason": daemon.realtime_reason,
+                     "gc_frozen": gc.get_freeze_count(),
                      "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},

@@ -203,6 +203,7 @@ def test_health_and_status(run):
         if h.uptime_s < 25:
             assert by[s]["clock_converged"] is False       # the clock fit spans 30 s only after 30 s
     assert h.loop["overruns"] <= h.loop["ticks"] * 0.05
+    assert h.loop["gc_frozen"] > 10000           # the start's objects are out of the collector's way
     body = run.health()["body"]
     assert body["root_mode"] == "contacts" and body["foot_lock"] is True and body["locked_ticks"] >= 0
     assert run.status, "no status published"
