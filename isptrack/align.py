@@ -65,15 +65,12 @@ class ClockAligner:
         i = self._arrival_i
         if i == 0:
             return None
+        a = self._arrival if i >= len(self._arrival) else self._arrival[:i]      # a view: no copy
         c = self._arrival_cache
         if c is None or i - c[0] >= self._ARRIVAL_EVERY or (i < self._ARRIVAL_EVERY and i != c[0]):
-            a = self._arrival if i >= len(self._arrival) else self._arrival[:i]
             c = self._arrival_cache = (i, dict(zip(self._ARRIVAL_Q, np.percentile(a, self._ARRIVAL_Q).tolist())))
         v = c[1].get(q)
-        if v is None:
-            a = self._arrival if i >= len(self._arrival) else self._arrival[:i]
-            v = float(np.percentile(a, q))
-        return v
+        return float(np.percentile(a, q)) if v is None else v
 
     def _reset(self):
         self._last_raw: int | None = None

@@ -310,13 +310,14 @@ class BinaryDecoder(_Decoder):
         from isptrack import kernels
         self.compiled = kernels.use(compiled)
         if self.compiled:
+            from isptrack.kernels import protocol as kp
             self._isp_scan = kernels.isp_scan
             self._known = np.zeros(256, dtype=np.uint8)   # per device id: the kernel's state (_Dev's)
             self._scale = np.zeros((256, 9))
             self._kseq = np.full(256, -1, dtype=np.int64)
             self._ktus = np.full(256, -1, dtype=np.int64)
             self._krs = np.zeros(256, dtype=np.uint8)
-            self._cnt = np.zeros(16, dtype=np.int64)
+            self._cnt = np.zeros(kp.N_COUNTERS, dtype=np.int64)
             self._res = np.zeros(4, dtype=np.int64)
             self._rsdev = np.zeros(64, dtype=np.int64)
             for d, st in self._t.devs.items():
@@ -331,6 +332,7 @@ class BinaryDecoder(_Decoder):
             return self._kernel_feed(buf)
         return self._scan(buf)
 
+    # the Counters fields the kernel's cnt slots add to, in slot order (kernels.protocol.C_*)
     _COUNTERS = ("frames", "resyncs", "bytes_discarded", "bad_length", "false_sync", "crc_errors",
                  "unknown_types", "duplicates", "restarts", "seq_gaps", "lost_samples", "dropped_no_info",
                  "samples")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from isptrack.kernels import _jit
+from isptrack.protocol import INFO_LEN, MAX_LEN, MSG_INFO, MSG_SAMPLE, SAMPLE_LEN  # frozen in at compile time
 
 # counters, in ``cnt``: the order BinaryDecoder._kernel_feed adds them to its Counters
 C_FRAMES, C_RESYNCS, C_DISCARDED, C_BAD_LENGTH, C_FALSE_SYNC, C_CRC, C_UNKNOWN = 0, 1, 2, 3, 4, 5, 6
@@ -46,7 +47,7 @@ def _valid_frame_after(buf, start, n):
     while 0 <= j and j + 3 <= n:
         length = np.int64(buf[j + 2])
         end = j + 5 + length
-        if 0 < length <= 250 and end <= n and \
+        if 0 < length <= MAX_LEN and end <= n and \
                 _crc(buf, j + 2, end - 2) == (np.int64(buf[end - 2]) | (np.int64(buf[end - 1]) << 8)):
             return j
         j = _find_sync(buf, j + 1, n)
@@ -86,7 +87,7 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
         if i + 3 > n:
             break
         length = np.int64(buf[i + 2])
-        if length == 0 or length > 250:
+        if length == 0 or length > MAX_LEN:
             cnt[C_BAD_LENGTH] += 1
             cnt[C_DISCARDED] += 1
             p = i + 1
@@ -108,8 +109,8 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
         cnt[C_FRAMES] += 1
         typ = buf[i + 3]
         p = end
-        if typ == 0x01:
-            if length != 26:
+        if typ == MSG_SAMPLE:
+            if length != SAMPLE_LEN:
                 cnt[C_BAD_LENGTH] += 1
                 continue
             d = np.int64(buf[i + 4])
@@ -148,8 +149,8 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
                 vals[k, c] = np.float64(_i16(buf, i + 11 + 2 * c)) * scale[d, c]
             res[0] = k + 1
             cnt[C_SAMPLES] += 1
-        elif typ == 0x02:
-            if length != 30:
+        elif typ == MSG_INFO:
+            if length != INFO_LEN:
                 cnt[C_BAD_LENGTH] += 1
                 continue
             res[2] = i
