@@ -2,10 +2,11 @@
 turns, a flight of six stairs, six forward jumps, by a 1.68 m body of its own dimensions; every pack
 askew (the lower trunk's too), the subject facing anywhere, realistic sensor errors, 3 seeds. Prints,
 per case, mean / worst over the seeds: the root's final horizontal error (% of the path), vertical RMS,
-foot skating in stance, contact agreement, floors, flights, the centre of mass. ``--lock-cost`` runs each
+foot skating in stance, contact agreement, floors, flights, the centre of mass. ``--smooth`` adds a row per
+case as a recording's fixed-lag smoother (isptrack/smoothing.py, 1 s) revises it. ``--lock-cost`` runs each
 also without the foot lock (body.foot_lock = false) and prints what the lock does to the legs' joints:
 the RMS error against the truth of the hip, knee and ankle rotations (deg, after the 4 s warm-up).
-`python bench/bench_locomotion.py [--seeds N] [--ideal] [--lock-cost]`."""
+`python bench/bench_locomotion.py [--seeds N] [--ideal] [--smooth] [--lock-cost]`."""
 
 import argparse
 import time
@@ -15,7 +16,7 @@ import numpy as np
 from isptrack.body import Geometry
 from isptrack.locomotion import LocomotionParams
 from isptrack.sim.gait import Course, ForwardJumps
-from isptrack.sim.locoscore import score
+from isptrack.sim.locoscore import score, smoothed
 from isptrack.sim.sensors import SensorParams
 from isptrack.sim.session import run_body
 
@@ -49,39 +50,49 @@ def leg_joint_rms_deg(run) -> float:
     return float(np.sqrt(np.mean(np.square(errs))))
 
 
+def print_row(name: str, rows: list, took: float) -> None:
+    def f(k, s=1.0):
+        return np.mean([x[k] for x in rows]) * s, max(x[k] for x in rows) * s
+    ca = [x["contact_agreement"] * 100 for x in rows]
+    fl = f("floor_error_max_m", 100)
+    print(f"{name:<20} {'%.2f / %.2f' % f('final_horizontal_pct'):>14} "
+          f"{'%.1f / %.1f' % f('vertical_rms_m', 100):>12} "
+          f"{'%.2f / %.2f' % f('skating_max_m', 100):>12} {'%.1f / %.1f' % (np.mean(ca), min(ca)):>12} "
+          f"{fl[1]:>9.1f} {'%d/%d' % (min(x['flights_detected'] for x in rows), rows[0]['flights_true']):>8} "
+          f"{'%.1f / %.1f' % f('com_rel_rms_m', 100):>12}  ({took:.0f} s; path "
+          f"{rows[0]['path_m']:.1f} m; COM absolute {f('com_rms_m', 100)[0]:.1f} cm)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--ideal", action="store_true", help="ideal sensors instead of realistic errors")
     ap.add_argument("--lock-cost", action="store_true", help="also without the foot lock: its effect on the legs")
+    ap.add_argument("--smooth", action="store_true", help="also as the fixed-lag smoother revises each run")
     a = ap.parse_args()
     costs = []
     rng = np.random.default_rng(7)
     print(f"{'case':<20} {'final %':>14} {'vert cm':>12} {'skate cm':>12} {'contacts %':>12} "
           f"{'floor cm':>9} {'flights':>8} {'COM cm':>12}  (mean / worst of {a.seeds} seeds)")
     for name, make in CASES.items():
-        rows = []
+        rows, srows = [], []
         t0 = time.perf_counter()
         for seed in range(1, a.seeds + 1):
             m = make(seed, float(rng.uniform(0, 360)))
             sensors = None if a.ideal else SensorParams()
             r = run_body(m, m.end_s, seed=seed, sensors=sensors)
             rows.append(score(r, m))
+            if a.smooth:
+                srows.append(score(smoothed(r)[0], m))
             if a.lock_cost:
                 r0 = run_body(m, m.end_s, seed=seed, sensors=sensors,
                               tracker_kw={"locomotion_params": LocomotionParams(lock_max_m=0.0)})
                 costs.append((name, seed, leg_joint_rms_deg(r0), leg_joint_rms_deg(r), score(r0, m)["skating_max_m"],
                               rows[-1]["skating_max_m"]))
-        def f(k, s=1.0, rows=rows):
-            return np.mean([x[k] for x in rows]) * s, max(x[k] for x in rows) * s
-        ca = [x["contact_agreement"] * 100 for x in rows]
-        fl = f("floor_error_max_m", 100)
-        print(f"{name:<20} {'%.2f / %.2f' % f('final_horizontal_pct'):>14} "
-              f"{'%.1f / %.1f' % f('vertical_rms_m', 100):>12} "
-              f"{'%.2f / %.2f' % f('skating_max_m', 100):>12} {'%.1f / %.1f' % (np.mean(ca), min(ca)):>12} "
-              f"{fl[1]:>9.1f} {'%d/%d' % (min(x['flights_detected'] for x in rows), rows[0]['flights_true']):>8} "
-              f"{'%.1f / %.1f' % f('com_rel_rms_m', 100):>12}  ({time.perf_counter() - t0:.0f} s; path "
-              f"{rows[0]['path_m']:.1f} m; COM absolute {f('com_rms_m', 100)[0]:.1f} cm)")
+        took = time.perf_counter() - t0
+        print_row(name, rows, took)
+        if srows:
+            print_row("  + smoother", srows, took)
     if costs:
         print(f"\nthe foot lock's effect: {'case':<20} seed | legs' joints RMS deg without -> with | skating cm")
         for name, seed, j0, j1, s0, s1 in costs:

@@ -238,6 +238,9 @@ class Locomotion:
             rx, ry, rz = rx + vx * dt, ry + vy * dt, rz + vz * dt - 0.5 * G * dt * dt
         still_s, down_s = st.still_s, st.down_s
         contact, conf, sole, low, z_low = [False, False], [0.0, 0.0], [None, None], [0.0, 0.0], [0.0, 0.0]
+        # in the air, the ballistic height is only as good as the take-off's velocity: a still foot (which
+        # free fall cannot fake: the accelerometer reads 0 g) lands within landing_snap_m of a floor
+        h_max = p.height_max_m if any_was else max(p.height_max_m, p.landing_snap_m)
         for j in (0, 1):
             (hx, tx), (hy, ty), (hz, tz) = e[j]
             sole[j] = (0.5 * (hx + tx), 0.5 * (hy + ty), 0.5 * (hz + tz))   # the pinned point: the sole's centre
@@ -252,7 +255,7 @@ class Locomotion:
             if was[j]:
                 c = not moving
             else:           # gated by the height above the nearest floor; still for longer: down anywhere
-                c = still_s[j] > p.hold_on_s and (above < p.height_max_m or still_s[j] >= p.new_floor_s)
+                c = still_s[j] > p.hold_on_s and (above < h_max or still_s[j] >= p.new_floor_s)
             if c:           # confidence: how far below the thresholds, and how close to the floor
                 q = min(_unit((p.gyr_off - (gj if gj == gj else 9.0)) / (p.gyr_off - p.gyr_on)),
                         _unit((p.acc_off - (aj if aj == aj else 99.0)) / (p.acc_off - p.acc_on)))
@@ -295,9 +298,11 @@ class Locomotion:
             st.vel = self._velocity(st.hist, dt)
         elif self.mode == "contacts":
             st.w, st.corr_w = [0.0, 0.0], 0.0
-            if any_was:
+            if any_was:     # take-off: this tick is the flight's first (the ballistic step above waited on it)
                 st.flights += 1
                 st.air_s = 0.0
+                vx, vy, vz = st.vel.tolist()
+                rx, ry, rz = rx + vx * dt, ry + vy * dt, rz + vz * dt - 0.5 * G * dt * dt
             st.air_s += dt
             st.vel[2] -= G * dt
             st.hist.clear()

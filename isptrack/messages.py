@@ -57,6 +57,8 @@ class Frame(_Msg):
     contact: list[bool] | None = None
     contact_conf: list[float] | None = None
     com: list[float] | None = None
+    # set by the fixed-lag smoother of a replay or an export (isptrack.smoothing): its lag, s
+    smoothed_s: float | None = None
 
     @model_validator(mode="after")
     def _shapes(self):

@@ -32,6 +32,7 @@ from isptrack.body import BodyModel, CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
 from isptrack.locomotion import LocomotionParams
 from isptrack.protocol import REFERENCE_LSB
+from isptrack.smoothing import FrameSmoother, SmootherParams
 from isptrack.tracker import Tracker
 from service import realtime, sensorcal, systemd
 from service.fsutil import atomic_write_text
@@ -54,7 +55,7 @@ def state_dir() -> Path:
 
 class Daemon:
     def __init__(self, cfg: cfgmod.Config, source: str = "", replay: str | None = None, fast: bool = False,
-                 frames_out: str | None = None):
+                 frames_out: str | None = None, smooth_s: float | None = None):
         self.cfg = cfg
         self.source = source
         self.subject = cfg.subject
@@ -104,6 +105,10 @@ class Daemon:
         if self.replay is not None and self.replay.header.get("mount_calibration"):
             self.tracker.set_calibration(MountCalibration.from_dict(self.replay.header["mount_calibration"]))
         self.frames_out = open(frames_out, "wb") if frames_out else None
+        # a replay's fixed-lag smoother of the root's flights (isptrack.smoothing): frames lag_s late
+        if smooth_s is not None and replay is None:
+            raise ValueError("the smoother is for recordings: --smooth needs --replay")
+        self.smoother = FrameSmoother(SmootherParams(lag_s=smooth_s)) if smooth_s is not None else None
         self.recorder_lock = threading.Lock()
         if cfg.record.enabled and replay is None:
             rec = self.new_recorder()
@@ -458,6 +463,21 @@ class Daemon:
         self.stop_signal = signum
         self.stop_requested = True
 
+    def _flush_smoother(self) -> None:
+        """The frames a replay's smoother still holds (the recording's last lag_s), published and written."""
+        if self.smoother is None:
+            return
+        try:
+            for fr in self.smoother.flush():
+                data = self.api.send_frame(fr)
+                if self.frames_out is not None:
+                    self.frames_out.write(data)
+            st = self.smoother.status()
+            log.info("smoother: %d flights revised, %d passed through, landings moved up to %.3f m",
+                     st["revised"], st["unrevised"], st["shift_max_m"])
+        except Exception as e:  # the frames written so far stay
+            log.warning("smoother flush failed: %s", e)
+
     def run(self) -> int:
         t = time.monotonic()
         self.tracker.warm_up()          # the compiled kernels, before READY and the watchdog
@@ -487,6 +507,7 @@ class Daemon:
                 self.ports.stop()
                 if self.ports.recorder is not None:
                     self.ports.recorder.close()
+                self._flush_smoother()
                 if self.frames_out is not None:
                     self.frames_out.close()
                 if self.replay is not None:
@@ -511,7 +532,14 @@ def main(argv: list[str] | None = None) -> int:
                          "unless --config is given), publishing as live")
     ap.add_argument("--fast", action="store_true", help="with --replay: as fast as possible, not in real time")
     ap.add_argument("--frames-out", metavar="FILE", default=None, help="also write every frame (msgpack) here")
+    ap.add_argument("--smooth", metavar="S", type=float, nargs="?", const=1.0, default=None,
+                    help="with --replay: revise the root's flights with a fixed-lag smoother holding each frame "
+                         "S s (default 1) for what follows it (docs/recording.md)")
     args = ap.parse_args(argv)
+    if args.smooth is not None and not args.replay:
+        ap.error("--smooth is for recordings: it needs --replay")
+    if args.smooth is not None and not 0.7 <= args.smooth <= 60.0:
+        ap.error("--smooth: the lag must be 0.7-60 s (a flight of up to 0.6 s and the landing's 0.08 s)")
     systemd.setup_logging(args.log_level)
     if args.check_config:
         try:
@@ -533,7 +561,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = cfgmod.from_dict(head["config"], path)
         else:
             cfg = cfgmod.load(path)
-        daemon = Daemon(cfg, path, replay=args.replay, fast=args.fast, frames_out=args.frames_out)
+        daemon = Daemon(cfg, path, replay=args.replay, fast=args.fast, frames_out=args.frames_out,
+                        smooth_s=args.smooth)
     except cfgmod.ConfigError as e:
         log.error("%s", e)
         return cfgmod.EX_CONFIG

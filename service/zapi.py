@@ -163,9 +163,17 @@ class ZenohApi:
                             st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
                             p.joint_angle, p.joint_axis, jv, p.joint_limit, res.contact, res.contact_conf,
                             res.com)
+        sm = getattr(d, "smoother", None)
+        if sm is None:
+            return self.send_frame(fr)
+        return b"".join([self.send_frame(f) for f in sm.push(fr)])   # a replay's smoother: lag_s later
+
+    def send_frame(self, fr: dict) -> bytes:
+        """Publish one frame dict: the frame key, and the per-key messages (every perkey_every-th tick) to
+        the thread that splits them. Returns the packed frame."""
         data = msg.pack(fr)
         self.pub_frame.put(data)
-        if (self.joints_on or self.segments_on) and res.tick % self.perkey_every == 0:
+        if (self.joints_on or self.segments_on) and fr["tick"] % self.perkey_every == 0:
             with self._perkey_cv:
                 if len(self._perkey) == self._perkey.maxlen:
                     self.perkey_dropped += 1

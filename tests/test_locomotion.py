@@ -67,15 +67,47 @@ def test_stairs_keep_each_floor():
     assert s["vertical_rms_m"] < 0.03
 
 
-def test_every_jump_is_a_flight_and_the_landings_stay_on_the_floor():
-    m = ForwardJumps(hold_s=2.0, heading_deg=290.0, geometry=GEOM, seed=4)
-    r = run(m, 4)
+JUMPS = {4: 290.0, 6: 170.0}     # seed: facing
+
+
+@pytest.fixture(scope="module", params=sorted(JUMPS))
+def jumps(request):
+    seed = request.param
+    m = ForwardJumps(hold_s=2.0, heading_deg=JUMPS[seed], geometry=GEOM, seed=seed)
+    return m, run(m, seed)
+
+
+def test_every_jump_is_a_flight_and_the_landings_stay_on_the_floor(jumps):
+    m, r = jumps
     s = score(r, m)
     assert s["flights_detected"] == s["flights_true"] == 6
     air = ~m.contacts(r.t).any(1)
     assert r.contact[air].any(1).mean() < 0.2                  # in the air, no foot down (but the edges)
-    assert s["final_horizontal_pct"] < 10.0 and s["floors_learned"] == [0.0]   # 6.5 % here; a fixed root 100
-    assert s["vertical_rms_m"] < 0.05
+    assert s["final_horizontal_pct"] < 8.0 and s["floors_learned"] == [0.0]   # 6.0 and 1.2 %; a fixed root 100
+    assert s["vertical_rms_m"] < 0.03
+    # the feet stay where they land: 0.4 and 0.2 cm. Seed 6 slid 7.4 cm when a landing waited for the
+    # height gate (a too-high ballistic path: the still foot seen 7 cm above the floor)
+    assert s["skating_max_m"] < 0.01
+
+
+def test_the_flights_first_tick_moves_on_the_take_off_velocity():
+    # the tick a foot lifts is the flight's first: the root moves on (it stood still for that tick, and
+    # each landing came a tick's travel short: 1 cm a jump at 1 m/s)
+    from isptrack.body import SEGMENTS, pose_orientations
+    b = BodyModel(list(SEGMENTS), GEOM)
+    pose = b.pose(pose_orientations(list(SEGMENTS)))
+    lo = Locomotion(b)
+    still, moving = np.array([0.1, 0.1]), np.array([0.2, 0.2])
+    for _ in range(20):              # standing still on both feet
+        lo.update(pose.R_world_seg, pose.p_prox, still, moving, 0.01)
+    assert lo.state.contact.all()
+    lo.state.vel[:] = (0.0, 1.0, 1.5)   # as the push off the pinned feet left it
+    lo.state.hist.clear()
+    y0 = float(lo.state.root[1])
+    lift = np.array([9.0, 9.0])      # both feet turning fast: lifted
+    lo.update(pose.R_world_seg, pose.p_prox, lift, np.array([9.8, 9.8]), 0.01)
+    assert not lo.state.contact.any() and lo.state.flights == 1
+    assert lo.state.root[1] - y0 == pytest.approx(0.01)
 
 
 def test_fixed_root_mode_reports_contacts_and_keeps_the_root():
@@ -182,3 +214,41 @@ def test_the_foot_lock_puts_each_foot_down_on_its_pin_and_keeps_the_legs_rigid()
         moved.append(np.linalg.norm(sole(p3.p_prox, out[0], 1, "foot_l") - sole(pose.p_prox, R, 1, "foot_l")))
     assert out is None and 8 <= len(moved) <= 10
     assert np.all(np.diff(moved) < 0) and moved[0] < np.linalg.norm(lo.state.pin[1] - sole(pose.p_prox, R, 1, "foot_l"))
+
+
+def test_the_smoother_flies_each_jump_on_its_ballistic_path_to_the_landing(jumps):
+    # a recording's fixed-lag smoother (isptrack/smoothing.py): every flight revised, the root comes down
+    # on the floor instead of stepping to it (vertical RMS 1.1 -> 0.3 and 0.2 cm), the landings no worse,
+    # the feet still still; nothing moves before the first take-off
+    from isptrack.sim.locoscore import smoothed
+    m, r = jumps
+    live = score(r, m)
+    r2, sm = smoothed(r)
+    s = score(r2, m)
+    assert sm.revised == 6 and sm.unrevised == 0
+    assert s["vertical_rms_m"] < 0.006 and s["vertical_rms_m"] < 0.5 * live["vertical_rms_m"]
+    assert s["horizontal_rms_m"] < live["horizontal_rms_m"] + 0.005
+    assert s["final_horizontal_pct"] < live["final_horizontal_pct"] + 0.2
+    assert s["skating_max_m"] < 0.01
+    first = np.argmax(~r.contact.any(1))
+    assert np.array_equal(r2.P_est[:first], r.P_est[:first])
+    d = r2.P_est - r.P_est                                   # one translation per frame, the same for all
+    assert np.abs(d - d[:, :1]).max() < 1e-12 and np.abs(r2.com - r.com - d[:, 0]).max() < 1e-12
+
+
+def test_the_smoother_holds_each_frame_its_lag_and_passes_long_flights_through():
+    from isptrack.smoothing import RootSmoother, SmootherParams
+    sm = RootSmoother(SmootherParams(lag_s=0.8))
+    out = []
+    # 1 s standing, 1 s "in the air" (longer than any jump: a glide, not ballistic), 1 s standing
+    for k in range(300):
+        t = k * 0.01
+        down = not 1.0 <= t < 2.0
+        o = sm.push(t, [0.0, t, 1.0], down, k)
+        out.append(o)
+    assert all(o is None for o in out[:80]) and out[80][0] == 0     # 0.8 s late, in order
+    rest = sm.flush()
+    got = [o for o in out if o is not None] + rest
+    assert [k for k, _ in got] == list(range(300))
+    assert sm.revised == 0 and sm.unrevised == 1
+    assert all(c == [0.0, 0.0, 0.0] for _, c in got)

@@ -392,3 +392,59 @@ def test_a_full_disk_closes_the_part_and_recording_resumes_in_a_new_one(tmp_path
     # every record is counted once: on disk (records: flushed), or dropped (a failed flush's buffer, a full
     # queue, waiting for space); what was counted on disk reads back (a failed part may end in a fragment)
     assert total >= int(records) and int(records) + int(dropped) <= 400
+
+
+@pytest.fixture(scope="module")
+def jumps_rec(tmp_path_factory):
+    """A raw recording of all 15 packs on a subject doing six forward jumps (sim:// ports, live daemon)."""
+    from isptrack.body import SEGMENTS
+    tmp = tmp_path_factory.mktemp("jumps")
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "[zenoh]", f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+             "[record]", "enabled = true", "[calibration]", "still_s = 0.5"]
+    for s in SEGMENTS:
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=jumps&rate=100&hold=2"']
+    (tmp / "config.toml").write_text("\n".join(lines) + "\n")
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp / "config.toml")], stderr=subprocess.DEVNULL,
+                         env=dict(os.environ, STATE_DIRECTORY=str(tmp)))
+    time.sleep(13.0)                      # the N-pose, six jumps, standing
+    d.send_signal(signal.SIGTERM)
+    assert d.wait(10) == 0
+    return tmp, sorted((tmp / "recordings").glob("*.isprec"))[0]
+
+
+def test_a_smoothed_replay_revises_the_flights_and_nothing_else(jumps_rec, tmp_path):
+    tmp, f = jumps_rec
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    out = {}
+    for name, extra in (("live", []), ("smoothed", ["--smooth", "1"])):
+        out[name] = tmp_path / f"{name}.bin"
+        r = subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--frames-out", str(out[name]), *extra],
+                           capture_output=True, text=True, timeout=120, env=env)
+        assert r.returncode == 0, r.stderr
+    assert "smoother: 6 flights revised, 0 passed through" in r.stderr
+    a, b = export.read_frames(str(out["live"])), export.read_frames(str(out["smoothed"]))
+    # every frame, in order, the last second's too (flushed at the end)
+    assert [x["tick"] for x in a] == [x["tick"] for x in b] and len(a) > 400
+    assert all(x["smoothed_s"] == 1.0 for x in b) and "smoothed_s" not in a[0]
+    Frame.model_validate(b[-1])
+    assert np.array_equal([x["q"] for x in a], [x["q"] for x in b])
+    assert [x["contact"] for x in a] == [x["contact"] for x in b]
+    d = np.array([x["p_prox"] for x in b]) - np.array([x["p_prox"] for x in a])
+    assert np.abs(d - d[:, :1]).max() < 1e-9                    # one translation a frame, the same for all
+    down = np.array([x["contact"] for x in a]).any(1)
+    air = ~down & np.maximum.accumulate(down)                    # no foot down, after one was
+    first = np.argmax(air)
+    assert first > 50 and np.abs(d[:first]).max() == 0.0         # nothing before the first take-off
+    assert np.abs(d[air, 0, 2]).max() > 0.005                    # the flights' heights revised
+    # the same smoother over the frames at export: the same frames; frames smoothed already are refused
+    r = subprocess.run([tool("isptrack"), "export", str(out["live"]), "--format", "csv", "--smooth", "1",
+                        "--out", str(tmp_path / "s.csv")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.reader(open(tmp_path / "s.csv")))
+    col = rows[0].index("lower_trunk_prox_z")
+    np.testing.assert_allclose([float(x[col]) for x in rows[1:]], [x["p_prox"][0][2] for x in b], atol=1e-5)
+    r = subprocess.run([tool("isptrack"), "export", str(out["smoothed"]), "--smooth"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 65 and "smoothed already" in r.stderr
+    r = subprocess.run([tool("isptrackd"), "--smooth", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "needs --replay" in r.stderr

@@ -3,11 +3,14 @@ the figures ``bench/bench_locomotion.py`` prints and the tests hold (docs/body.m
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from isptrack.locomotion import centre_of_mass, com_points, foot_points
 from isptrack.sim.gait import FEET, Locomotion
 from isptrack.sim.session import BodyRun
+from isptrack.smoothing import RootSmoother, SmootherParams
 
 
 def score(run: BodyRun, motion: Locomotion) -> dict:
@@ -52,3 +55,17 @@ def score(run: BodyRun, motion: Locomotion) -> dict:
     out["com_rms_m"] = float(np.sqrt(np.mean((e**2).sum(-1))))
     out["com_rel_rms_m"] = float(np.sqrt(np.mean(((e - err) ** 2).sum(-1))))
     return out
+
+
+def smoothed(run: BodyRun, params: SmootherParams | None = None) -> tuple[BodyRun, RootSmoother]:
+    """The run as a recording's fixed-lag smoother (:mod:`isptrack.smoothing`) revises it: a copy whose
+    positions and centre of mass carry each frame's correction, and the smoother (its counts)."""
+    sm = RootSmoother(params)
+    corr = np.zeros((len(run.t), 3))
+    for k in range(len(run.t)):
+        out = sm.push(float(run.t[k]), run.P_est[k, 0], bool(run.contact[k].any()), k)
+        if out is not None:
+            corr[out[0]] = out[1]
+    for k, c in sm.flush():
+        corr[k] = c
+    return dataclasses.replace(run, P_est=run.P_est + corr[:, None], com=run.com + corr), sm

@@ -9,6 +9,9 @@ def add_arguments(p) -> None:
     p.add_argument("input", help="a frames file (isptrackd --frames-out, isptrack record)")
     p.add_argument("--format", choices=["bvh", "csv", "sto", "c3d"], default="bvh")
     p.add_argument("--out", default=None)
+    p.add_argument("--smooth", metavar="S", type=float, nargs="?", const=1.0, default=None,
+                   help="revise the root's flights first, as isptrackd --replay --smooth S does (default 1 s; "
+                        "docs/recording.md)")
 
 
 def run(args) -> int:
@@ -19,6 +22,17 @@ def run(args) -> int:
     except (OSError, ValueError) as e:
         print(f"isptrack export: {e}", file=sys.stderr)
         return 66
+    if args.smooth is not None:
+        from isptrack.smoothing import SmootherParams, smooth_frames
+
+        if not 0.7 <= args.smooth <= 60.0:
+            print("isptrack export: --smooth: the lag must be 0.7-60 s", file=sys.stderr)
+            return 64
+        try:
+            frames = smooth_frames(frames, SmootherParams(lag_s=args.smooth))
+        except ValueError as e:
+            print(f"isptrack export: {e}", file=sys.stderr)
+            return 65
     out = args.out or str(args.input).rsplit(".", 1)[0] + "." + args.format
     try:
         export.WRITERS[args.format](frames, out)
