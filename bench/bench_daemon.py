@@ -11,7 +11,8 @@ jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, 
 first: the same-run baseline. ``--kernels aot,jit,numpy`` runs them with each way of running the kernels
 (isptrack.kernels), in that order, in the same run; ``--realtime 0,10`` with the loop's thread at
 normal and at SCHED_FIFO priority 10 (``loop.realtime_priority``); ``--perkey-hz 0,120`` with the per-key
-messages every tick and at most 120 Hz (``publish.perkey_hz``).
+messages every tick and at most 120 Hz (``publish.perkey_hz``); ``--delay-max 4,0`` with the automatic
+delay capped at each (``loop.delay_max_ms``: beyond it the gyro predicts).
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ def daemon_cmd(base: Path | None):
 
 def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto", subs: int = 1,
          key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0,
-         nice: int = 0, kenv: dict | None = None, rt: int = 0, perkey_hz: float | None = None):
+         nice: int = 0, kenv: dict | None = None, rt: int = 0, perkey_hz: float | None = None,
+         delay_max: float | None = None):
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = tmp / f"cfg{loop_hz:.0f}.toml"
     lines = ['subject = "b"', "[loop]", f"rate_hz = {loop_hz}"]
@@ -73,6 +75,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         lines.append(f'io_reader = "{reader}"')
     if rt:
         lines.append(f"realtime_priority = {rt}")
+    if delay_max is not None:
+        lines.append(f"delay_max_ms = {delay_max}")
     lines += ["[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", f"joints = {str(per_key).lower()}",
              f"segments = {str(per_key).lower()}"]
@@ -170,6 +174,8 @@ def main():
                     help="comma-separated loop.realtime_priority values: the cases with each (this tree; 0: off)")
     ap.add_argument("--perkey-hz", default=None,
                     help="comma-separated publish.perkey_hz values: the cases with each (this tree; 0: every tick)")
+    ap.add_argument("--delay-max", default=None,
+                    help="comma-separated loop.delay_max_ms values: the cases with each (this tree)")
     ap.add_argument("--kernels", default="default",
                     help="comma-separated: the cases with each of aot, jit, numpy (default: what loads)")
     a = ap.parse_args()
@@ -189,18 +195,22 @@ def main():
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
             trees = [("base", a.base, {})] if a.base else []
             trees = [(*t, 0, None) for t in trees]
-            for ph in (a.perkey_hz.split(",") if a.perkey_hz else [None]):
-                for rt in a.realtime.split(","):
-                    trees += [(("this" if k == "default" else k) + (f" rt{rt}" if int(rt) else "")
-                               + (f" pk{ph}" if ph is not None else ""), None, kenvs[k], int(rt),
-                               None if ph is None else float(ph)) for k in a.kernels.split(",")]
+            trees = [(*t, None) for t in trees]
+            for dm in (a.delay_max.split(",") if a.delay_max else [None]):
+                for ph in (a.perkey_hz.split(",") if a.perkey_hz else [None]):
+                    for rt in a.realtime.split(","):
+                        trees += [(("this" if k == "default" else k) + (f" rt{rt}" if int(rt) else "")
+                                   + (f" pk{ph}" if ph is not None else "") + (f" dm{dm}" if dm is not None else ""),
+                                   None, kenvs[k], int(rt), None if ph is None else float(ph),
+                                   None if dm is None else float(dm)) for k in a.kernels.split(",")]
             for tree in trees:
                 for loop_hz, delay, per_key, reader, subs, key, slow, label in cases:
                     r = case(tmp, loop_hz, delay, per_key, reader, subs, key, a.seconds, tree[1], slow, a.nice,
-                             tree[2], tree[3], tree[4])
+                             tree[2], tree[3], tree[4], tree[5])
                     where = config.LoopConfig(rate_hz=loop_hz, io_reader=reader).io_in_process
                     slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
-                    print(f"{tree[0]:>12} {label:<17} {loop_hz:5.0f} {str(r['delay'] or delay):>6} "
+                    shown = delay if r["delay"] is None else r["delay"]
+                    print(f"{tree[0]:>12} {label:<17} {loop_hz:5.0f} {str(shown):>6} "
                           f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"

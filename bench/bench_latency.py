@@ -12,7 +12,7 @@ against the truth at the frame's instant, RMS and p99 (each segment's and joint'
 the calibration leaves, taken out), with the same run at a 40 ms delay (everything measured) as the
 baseline.
 
-    python bench/bench_latency.py [--motion jump]
+    python bench/bench_latency.py [--motion jump] [--io-ms 8]
 """
 
 from __future__ import annotations
@@ -38,7 +38,8 @@ def arrivals(t_s: np.ndarray, rng, burst=2e-3, io=4e-3, stall_p=0.01) -> np.ndar
     return read + hold[np.searchsorted(cyc, k)] + rng.uniform(0.05e-3, 0.3e-3, len(t_s))
 
 
-def run(delay_s: float, seconds: float = 20.0, loop_hz: float = 240.0, seed: int = 0, motion: str = "daily"):
+def run(delay_s: float, seconds: float = 20.0, loop_hz: float = 240.0, seed: int = 0, motion: str = "daily",
+        io_s: float = 4e-3):
     motion = make_motion(motion, hold_s=2.0)
     mounts = np.repeat(np.eye(3)[None], len(SEGMENTS), axis=0)   # packs aligned: the delay's effect alone
     isps = [EmulatedIsp(motion, s, DeviceParams(dev=i, rate_hz=1000.0), SensorParams.ideal(), seed=seed,
@@ -61,7 +62,7 @@ def run(delay_s: float, seconds: float = 20.0, loop_hz: float = 240.0, seed: int
             if e.last_rows is not None and len(e.last_rows):
                 held[i] = np.concatenate([held[i], e.last_rows])
                 # a read held up holds up every later one: arrivals in order
-                arr = np.maximum.accumulate(np.maximum(arrivals(e.last_rows[:, T] * 1e-9, rng), last_arr[i]))
+                arr = np.maximum.accumulate(np.maximum(arrivals(e.last_rows[:, T] * 1e-9, rng, io=io_s), last_arr[i]))
                 last_arr[i] = arr[-1]
                 due[i] = np.concatenate([due[i], arr])
             go = due[i] <= t
@@ -102,14 +103,15 @@ def main():
     import argparse
     ap = argparse.ArgumentParser()
     ap.add_argument("--motion", default="daily", help="daily (default), jump, flick, walk, ...")
+    ap.add_argument("--io-ms", type=float, default=4.0, help="the reads' cycle, ms (loop.io_period_ms; default 4)")
     a = ap.parse_args()
     print(__doc__.strip().splitlines()[0])
-    print(f"motion: {a.motion}")
-    base = run(0.040, motion=a.motion)
+    print(f"motion: {a.motion}, reads every {a.io_ms:g} ms")
+    base = run(0.040, motion=a.motion, io_s=a.io_ms / 1e3)
     print(f"{'delay':>6} | {'measured':>8} {'ahead mean':>10} {'max':>6} | {'orient rms':>10} {'p99':>6} | "
           f"{'joint rms':>9} {'p99':>6} | {'vs 40 ms':>8}")
-    for d in (0.0, 0.002, 0.004, 0.006, 0.010, 0.020, 0.040):
-        r = base if d == 0.040 else run(d, motion=a.motion)
+    for d in (0.0, 0.001, 0.002, 0.004, 0.006, 0.010, 0.020, 0.040):
+        r = base if d == 0.040 else run(d, motion=a.motion, io_s=a.io_ms / 1e3)
         print(f"{d * 1e3:4.0f}ms | {100 * r['complete']:7.1f}% {r['ahead_mean']:8.2f}ms {r['ahead_max']:5.1f} | "
               f"{r['rms']:8.3f}deg {r['p99']:6.3f} | {r['jrms']:7.3f}deg {r['jp99']:6.3f} | "
               f"{r['jrms'] - base['jrms']:+7.3f}", flush=True)

@@ -42,9 +42,11 @@ class LoopConfig(_Model):
     delay_ms: float | Literal["auto"] = Field(
         "auto", description="each tick describes the instant this long before it, ms; auto: the smallest "
                             "delay that covers every ISP's arrival delays at p99.9, followed as they change")
-    delay_max_ms: float = Field(4.0, ge=0.0, le=1000.0,
+    delay_max_ms: float = Field(0.0, ge=0.0, le=1000.0,
                                 description="an automatic delay never exceeds this, ms: beyond it each "
-                                            "segment is predicted forward with its gyro")
+                                            "segment is predicted forward with its gyro (0, the default: "
+                                            "every frame is its tick's instant, predicted from the newest "
+                                            "samples; docs/daemon.md has what waiting buys)")
     timeout_ms: float = Field(250.0, gt=0.0, le=60000.0,
                               description="a segment with no sample for this long is invalid, ms")
     io_period_ms: float = Field(8.0, ge=0.0, le=50.0,
