@@ -3,10 +3,12 @@ turns, a flight of six stairs, six forward jumps, by a 1.68 m body of its own di
 askew (the lower trunk's too), the subject facing anywhere, realistic sensor errors, 3 seeds. Prints,
 per case, mean / worst over the seeds: the root's final horizontal error (% of the path), vertical RMS,
 foot skating in stance, contact agreement, floors, flights, the centre of mass. ``--smooth`` adds a row per
-case as a recording's fixed-lag smoother (isptrack/smoothing.py, 1 s) revises it. ``--lock-cost`` runs each
+case as a recording's fixed-lag smoother (isptrack/smoothing.py, 1 s) revises it. ``--mag-calibrated``
+calibrates each pack's magnetometer first, as a user does (a simulated tumble through the product's
+ellipsoid fit, applied to the samples as the daemon does). ``--lock-cost`` runs each
 also without the foot lock (body.foot_lock = false) and prints what the lock does to the legs' joints:
 the RMS error against the truth of the hip, knee and ankle rotations (deg, after the 4 s warm-up).
-`python bench/bench_locomotion.py [--seeds N] [--ideal] [--smooth] [--lock-cost]`."""
+`python bench/bench_locomotion.py [--seeds N] [--ideal] [--mag-calibrated] [--smooth] [--lock-cost]`."""
 
 import argparse
 import time
@@ -69,6 +71,7 @@ def main():
     ap.add_argument("--ideal", action="store_true", help="ideal sensors instead of realistic errors")
     ap.add_argument("--lock-cost", action="store_true", help="also without the foot lock: its effect on the legs")
     ap.add_argument("--smooth", action="store_true", help="also as the fixed-lag smoother revises each run")
+    ap.add_argument("--mag-calibrated", action="store_true", help="magnetometers calibrated first, as a user does")
     a = ap.parse_args()
     costs = []
     rng = np.random.default_rng(7)
@@ -80,12 +83,12 @@ def main():
         for seed in range(1, a.seeds + 1):
             m = make(seed, float(rng.uniform(0, 360)))
             sensors = None if a.ideal else SensorParams()
-            r = run_body(m, m.end_s, seed=seed, sensors=sensors)
+            r = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated)
             rows.append(score(r, m))
             if a.smooth:
                 srows.append(score(smoothed(r)[0], m))
             if a.lock_cost:
-                r0 = run_body(m, m.end_s, seed=seed, sensors=sensors,
+                r0 = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated,
                               tracker_kw={"locomotion_params": LocomotionParams(lock_max_m=0.0)})
                 costs.append((name, seed, leg_joint_rms_deg(r0), leg_joint_rms_deg(r), score(r0, m)["skating_max_m"],
                               rows[-1]["skating_max_m"]))

@@ -150,3 +150,20 @@ def test_frames_generated_ahead_are_emitted_when_due():
         assert all(not np.any(e.queue.t <= t_end) for e in isps)
         prev = t_end
     assert emitted > 3 * 900
+
+
+def test_a_simulated_tumble_calibrates_each_packs_magnetometer_as_the_product_does():
+    # bench_locomotion --mag-calibrated: each pack's own hard and soft iron, found by the product's
+    # ellipsoid fit from a tumble, leave the field's norm constant and the pack's run noise unchanged
+    from isptrack.sim.session import magnetometer_fits
+    m = make_motion("walk", hold_s=1.0)
+    isps = [EmulatedIsp(m, s, DeviceParams(dev=i, rate_hz=100.0), SensorParams(), seed=3)
+            for i, s in enumerate(SEGMENTS[:4])]
+    state = [e.model.rng.bit_generator.state for e in isps]
+    fits = magnetometer_fits(isps, seed=3)
+    assert [e.model.rng.bit_generator.state for e in isps] == state
+    for e, f in zip(isps, fits):
+        assert np.linalg.norm(e.model.hard) > 0.3                              # something to find
+        # A (m - o) undoes m = soft R^T h + hard: o is the hard iron, A the soft iron's inverse
+        np.testing.assert_allclose(f.offset_ut, e.model.hard, atol=0.05)
+        np.testing.assert_allclose(f.soft @ e.model.soft, np.eye(3), atol=2e-3)

@@ -5,15 +5,38 @@ positions). Pure: simulated time only. Used by the tests and ``bench/bench_body.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from isptrack import calib
 from isptrack import rotations as rot
 from isptrack.body import SEGMENTS, BodyModel, Geometry, heading_of
+from isptrack.rows import MAG
 from isptrack.sim.motion import Motion
 from isptrack.sim.sensors import BodySim, DeviceParams, Disturbance, EmulatedIsp, SensorParams, random_mounts
 from isptrack.tracker import Tracker
+
+
+def magnetometer_fits(isps: list, seconds: float = 30.0, rate_hz: float = 100.0, seed: int = 0) -> list:
+    """Each pack's magnetometer calibration as a user makes it (``isptrack calibrate --procedure
+    magnetometer``: the pack tumbled for ``seconds``): its own hard and soft iron and noise (a copy of its
+    error model, so that its run's noise is unchanged) seen through orientations turned smoothly through
+    every direction, fitted by :func:`isptrack.calib.fit_magnetometer` at the field's strength."""
+    rng = np.random.default_rng(seed + 991)
+    t = np.arange(0.0, seconds, 1.0 / rate_hz)
+    out = []
+    for e in isps:
+        model = copy.deepcopy(e.model)
+        rates = rng.normal(0, 1, (3, 3))           # a smooth tumble: rotation vector of a few sinusoids
+        rv = np.stack([np.sin(2 * np.pi * (0.05 + 0.07 * k) * t + rates[k, 0]) * np.pi * (1.0 + 0.5 * rates[k, 1])
+                       for k in range(3)], -1)
+        R = rot.rotvec_to_matrix(rv)
+        n = len(t)
+        _, _, mag = model.apply(R, np.zeros((n, 3)), np.zeros((n, 3)))
+        out.append(calib.fit_magnetometer(mag, field_ut=float(np.linalg.norm(model.field))))
+    return out
 
 
 @dataclass
@@ -74,17 +97,20 @@ def run_body(motion: Motion, duration_s: float, *, sensors: SensorParams | None 
              method: str = "zhu2004_robust", geometry: Geometry | None = None, calibrate_at: float | None = None,
              heading_rad: float | None = None, functional: str = "online", gyr_lsb: float | None = None,
              disturbances: tuple[Disturbance, ...] = (), tracker_kw: dict | None = None,
-             record_every: int = 1) -> BodyRun:
+             record_every: int = 1, mag_calibrated: bool = False) -> BodyRun:
     """Simulate ``motion`` for ``duration_s`` s with 15 ISPs (``mounts`` R_seg_sensor, default: every pack
     askew, the lower trunk's too) and track it: N-pose calibration at ``calibrate_at`` (default the end of
     the motion's hold), functional calibration as ``functional`` ("online" or "off"). ``geometry`` is the
-    tracker's body model (default: the motion's own)."""
+    tracker's body model (default: the motion's own). ``mag_calibrated``: each pack's magnetometer
+    calibrated first, as a user does (:func:`magnetometer_fits`), and the fit applied to its samples as the
+    daemon does (mag' = A (mag - offset))."""
     sensors = SensorParams.ideal() if sensors is None else sensors
     mounts = random_mounts(seed, 30.0, root="any") if mounts is None else mounts
     lsb = DeviceParams().lsb if gyr_lsb is None else (DeviceParams().lsb[0], gyr_lsb, DeviceParams().lsb[2])
     isps = [EmulatedIsp(motion, s, DeviceParams(dev=i, rate_hz=rate_hz, lsb=lsb), sensors, seed=seed,
                         mounts=mounts, disturbances=disturbances) for i, s in enumerate(SEGMENTS)]
     sim = BodySim(isps)
+    fits = magnetometer_fits(isps, seed=seed) if mag_calibrated else None
     body = BodyModel(list(SEGMENTS), geometry or motion.geometry)
     kw = dict(rate_hz=rate_hz, loop_hz=loop_hz, still_s=0.5, functional=functional)
     kw.update(tracker_kw or {})
@@ -102,7 +128,11 @@ def run_body(motion: Motion, duration_s: float, *, sensors: SensorParams | None 
         sim.step(t)
         for i, e in enumerate(isps):
             if e.last_rows is not None and len(e.last_rows):
-                tr.push(i, e.last_rows)
+                rows = e.last_rows
+                if fits is not None:
+                    rows = rows.copy()
+                    rows[:, MAG] = (rows[:, MAG] - fits[i].offset_ut) @ fits[i].soft.T
+                tr.push(i, rows)
         res = tr.tick(int(round(t * 1e9)))
         if not calibrated and t >= cal_t:
             tr.calibrate(heading_rad)
