@@ -33,16 +33,37 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from isptrack import calib
-from isptrack.config import IspConfig
 from isptrack.rows import WIDTH
 from isptrack.rows import empty as empty_rows
 from service import realtime
 from service.ports import PortManager, SampleStore, by_port
 from service.reader import DeviceStatus, Reader
+
+if TYPE_CHECKING:
+    from isptrack.config import IspConfig
+
+
+@dataclass(frozen=True)
+class IspSpec:
+    """One ``[[isp]]`` as the I/O process gets it: the daemon's validated :class:`isptrack.config.IspConfig`,
+    dumped. The child reads the ports without importing the configuration's models (pydantic, the body
+    model and the fusion's registry: some 12 MB of its memory, and of its spare's); the fields are
+    IspConfig's (tests/test_ioproc.py holds them equal)."""
+
+    segment: str
+    port: str
+    baud: int = 115200
+    protocol: str = "binary"
+    device: int = 0
+    acc_lsb: float | None = None
+    gyr_lsb: float | None = None
+    mag_lsb: float | None = None
 
 log = logging.getLogger("isptrack.ioproc")
 
@@ -160,7 +181,7 @@ def child_main() -> int:
     systemd.setup_logging(setup.get("log_level", "INFO"))
     out = _Outbox(frames_fd)
     calstore = sensorcal.Store(setup["calstore"]) if setup.get("calstore") else None
-    isps = [IspConfig(**i) for i in setup["isps"]]
+    isps = [IspSpec(**i) for i in setup["isps"]]
     pm = PortManager(isps, io_period_s=setup["io_period_s"], calstore=calstore, segments=setup["segments"])
     store = _CycleStore(pm.store.segments)
     pm.store = store

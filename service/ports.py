@@ -15,19 +15,22 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import serial
 
 from isptrack import recording
 from isptrack.align import ClockAligner
-from isptrack.config import IspConfig
 from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
 from isptrack.rows import empty as empty_rows
 from isptrack.rows import make as make_rows
 from service import realtime
 from service.reader import DeviceStatus, Reader
+
+if TYPE_CHECKING:     # the I/O process reads the ports without pydantic's models (isptrack.config)
+    from isptrack.config import IspConfig
 
 log = logging.getLogger("isptrack.ports")
 

@@ -28,3 +28,23 @@ def test_a_child_that_crashes_at_once_is_restarted_ever_more_slowly(caplog):
     assert waits[:3] == [0.2, 0.4, 0.8][:len(waits)] and len(waits) >= 2, caplog.text
     assert 2 <= n <= 4, n          # at once every time, ~6 starts of ~0.5 s would fit in 3 s
     assert "status 1" in io.last_error and not io._streamed
+
+
+def test_the_io_process_reads_the_ports_without_the_configurations_models():
+    # the child (and its spare) imports no pydantic, body model or fusion registry: 50 -> 34 MB; what the
+    # daemon sends it are IspConfig's fields, every one of them
+    import dataclasses
+    import subprocess
+    import sys
+
+    from service.ioproc import IspSpec
+    spec = {f.name: f.default for f in dataclasses.fields(IspSpec)}
+    model = {n: (None if f.is_required() else f.default) for n, f in IspConfig.model_fields.items()}
+    assert spec.keys() == model.keys()
+    assert {k: v for k, v in spec.items() if v is not dataclasses.MISSING} == \
+        {k: v for k, v in model.items() if spec[k] is not dataclasses.MISSING}
+    IspSpec(**IspConfig(segment="head", port="sim://head").model_dump())
+    out = subprocess.run([sys.executable, "-c", "import sys, service.ioproc; "
+                          "print(sorted(m for m in ('pydantic', 'isptrack.config', 'isptrack.body', 'isptrack.fusion') "
+                          "if m in sys.modules))"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out
