@@ -194,7 +194,7 @@ def main():
                   f"{'skip':>4} | {'frames':>7} {'per s':>6} "
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
             trees = [("base", a.base, {})] if a.base else []
-            trees = [(*t, 0, None) for t in trees]
+            trees = [(*t, int(a.realtime.split(",")[0]), None) for t in trees]   # the first --realtime
             trees = [(*t, None) for t in trees]
             for dm in (a.delay_max.split(",") if a.delay_max else [None]):
                 for ph in (a.perkey_hz.split(",") if a.perkey_hz else [None]):

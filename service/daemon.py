@@ -127,6 +127,7 @@ class Daemon:
         self.last_calibration: dict = ({"state": "loaded", "file": str(self.cal_path)} if cal else
                                        {"state": "none"})
         self.health_snapshot: dict = {}
+        self.gc_frozen = 0                  # objects frozen out of the collector once the loop starts
         self.health_file = os.environ.get("ISPTRACK_HEALTH_FILE") or None
         self.frame_static = dict(segments=segs, joints=body.joints,
                                  parent=[segs[i] for i in body.joint_parent],
@@ -494,6 +495,9 @@ class Daemon:
                 # its full collections then walk only what the loop makes, and pause the loop less
                 gc.collect()
                 gc.freeze()
+                # counted once: gc.get_freeze_count() walks the frozen objects (4 ms for ~300,000), too long
+                # for the loop's thread to do at every health report
+                self.gc_frozen = gc.get_freeze_count()
                 log.info("isptrackd %s: subject %r, %d ISPs, loop %.0f Hz, zenoh %s %s", isptrack.__version__,
                          self.subject, len(self.segments), self.cfg.loop.rate_hz, self.cfg.zenoh.mode,
                          self.cfg.zenoh.listen)

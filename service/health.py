@@ -3,7 +3,6 @@ its compact form goes out on ``status``; every field in docs/messages.md)."""
 
 from __future__ import annotations
 
-import gc
 import time
 from collections import deque
 
@@ -31,13 +30,17 @@ class LoopStats:
         self.t_last = 0
 
     def summary(self, rate_hz: float) -> dict:
-        late = np.array(self.late_us) if self.late_us else np.zeros(1)
-        work = np.array(self.work_us) if self.work_us else np.zeros(1)
+        """On the loop's thread once a report: both windows' quantiles in one call (about 0.2 ms)."""
+        n = min(len(self.late_us), len(self.work_us))
+        a = np.zeros((2, max(n, 1)))
+        if n:
+            a[0] = list(self.late_us)[-n:]
+            a[1] = list(self.work_us)[-n:]
+        (j50, w50), (j99, w99) = np.percentile(a, [50, 99], axis=1).tolist()
         span = (self.t_last - self.t_first) * 1e-9
         return {"rate_hz": rate_hz, "measured_hz": (self.ticks - 1) / span if span > 0 else 0.0,
                 "ticks": self.ticks, "overruns": self.overruns, "skipped": self.skipped,
-                "jitter_us_p50": float(np.percentile(late, 50)), "jitter_us_p99": float(np.percentile(late, 99)),
-                "work_us_p50": float(np.percentile(work, 50)), "work_us_p99": float(np.percentile(work, 99))}
+                "jitter_us_p50": j50, "jitter_us_p99": j99, "work_us_p50": w50, "work_us_p99": w99}
 
 
 def _ms(v):
@@ -97,7 +100,7 @@ def health(daemon, res=None) -> dict:
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
                      "realtime": daemon.realtime, "realtime_reason": daemon.realtime_reason,
-                     "gc_frozen": gc.get_freeze_count(),
+                     "gc_frozen": getattr(daemon, "gc_frozen", 0),
                      "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},
