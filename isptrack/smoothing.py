@@ -67,18 +67,19 @@ class RootSmoother:
         now ``lag_s`` old, or None."""
         i = self.n
         self.n += 1
-        self.buf.append([i, t_s, [float(x) for x in root], bool(down), list(self.offset), key])
+        down = bool(down)
         if self.was_down is not None:
             if self.was_down and not down:
+                if self.landing >= 0:        # a bounce: that landing is fitted with the stance it had
+                    self._finish(i - 1)
                 self.takeoff, self.landing = i - 1, -1
             elif not self.was_down and down and self.takeoff >= 0:
                 self.landing = i
         self.was_down = down
-        if self.landing >= 0:
-            t_land = self._entry(self.landing)[1]
-            if t_s - t_land >= self.p.fit_s or not down:
-                self._revise(i if down else i - 1)
-                self.takeoff = self.landing = -1
+        # appended after a bounce's revision: this frame takes the offset that revision left
+        self.buf.append([i, t_s, [float(x) for x in root], down, list(self.offset), key])
+        if self.landing >= 0 and t_s - self._entry(self.landing)[1] >= self.p.fit_s:
+            self._finish(i)
         old = self.buf[0]
         if t_s - old[1] >= self.p.lag_s:
             self.buf.popleft()
@@ -93,6 +94,10 @@ class RootSmoother:
 
     def _entry(self, i: int) -> list:
         return self.buf[i - self.buf[0][0]]
+
+    def _finish(self, last: int) -> None:
+        self._revise(last)
+        self.takeoff = self.landing = -1
 
     def _revise(self, last: int) -> None:
         """The flight from ``self.takeoff`` to ``self.landing``, with stance up to ``last`` after it."""

@@ -252,3 +252,39 @@ def test_the_smoother_holds_each_frame_its_lag_and_passes_long_flights_through()
     assert [k for k, _ in got] == list(range(300))
     assert sm.revised == 0 and sm.unrevised == 1
     assert all(c == [0.0, 0.0, 0.0] for _, c in got)
+
+
+def test_the_smoother_revises_a_bounce_and_the_flight_after_it_without_a_step():
+    # two hops with a 20 ms touch between them (too short to fit the landing's velocity: that flight passes
+    # through), then a proper landing. Every frame comes out in order; the revised flight comes down on
+    # the floor (the live path stepped to it at touch-down), and the corrected path never jumps
+    from isptrack.smoothing import RootSmoother
+    sm = RootSmoother()
+    dt, out, live, flags = 0.01, [], [], []
+    t, y, z, vz = 0.0, 0.0, 1.0, 0.0
+    for down, dur in [(True, 0.5), (False, 0.3), (True, 0.02), (False, 0.3), (True, 1.5)]:
+        if not down:
+            vz = 0.5 * 9.80665 * dur * 0.9          # a take-off 10 % slow: the path stays low, then steps up
+        for _ in range(int(round(dur / dt))):
+            t += dt
+            y += 1.0 * dt
+            if down:
+                z = 1.0
+            else:
+                vz -= 9.80665 * dt
+                z += vz * dt                       # below the landing height by touch-down
+            o = sm.push(t, [0.0, y, z], down, len(live))
+            live.append((y, z))
+            flags.append(down)
+            if o:
+                out.append(o)
+    out += sm.flush()
+    assert [key for key, _ in out] == list(range(len(live)))
+    assert sm.revised == 1 and sm.unrevised == 1
+    p = np.array(live) + np.array([c[1:] for _, c in out])           # (y, z) as published
+    step = np.abs(np.diff(p, axis=0))
+    lands = np.flatnonzero(~np.array(flags[:-1]) & np.array(flags[1:]))     # the frame before each touch-down
+    live_step = np.diff(np.array(live)[:, 1])
+    assert live_step[lands[-1]] > 0.03                       # live: the revised flight's landing steps up
+    assert step[lands[-1], 1] < 0.015                        # published: it comes down onto the floor
+    assert step[:, 0].max() < 0.0101 and step[lands[-1] - 5:, 1].max() < 0.02
