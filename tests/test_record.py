@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -421,8 +422,14 @@ def test_a_smoothed_replay_revises_the_flights_and_nothing_else(jumps_rec, tmp_p
         r = subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--frames-out", str(out[name]), *extra],
                            capture_output=True, text=True, timeout=120, env=env)
         assert r.returncode == 0, r.stderr
-    assert "smoother: 6 flights revised, 0 passed through" in r.stderr
     a, b = export.read_frames(str(out["live"])), export.read_frames(str(out["smoothed"]))
+    got = re.search(r"smoother: (\d+) flights revised, (\d+) passed through", r.stderr)
+    down = np.array([x["contact"] for x in a]).any(1)
+    air = ~down & np.maximum.accumulate(down)                  # no foot down, after one was
+    # flights whose landing and the 80 ms after it are in the recording (50 Hz: 5 frames down)
+    lands = np.flatnonzero(air[:-1] & down[1:]) + 1
+    flights = sum(bool(down[k:k + 5].all()) and k + 5 <= len(down) for k in lands)
+    assert got and int(got[1]) == flights >= 5 and got[2] == "0", (got and got[0], flights)
     # every frame, in order, the last second's too (flushed at the end)
     assert [x["tick"] for x in a] == [x["tick"] for x in b] and len(a) > 400
     assert all(x["smoothed_s"] == 1.0 for x in b) and "smoothed_s" not in a[0]
@@ -431,8 +438,6 @@ def test_a_smoothed_replay_revises_the_flights_and_nothing_else(jumps_rec, tmp_p
     assert [x["contact"] for x in a] == [x["contact"] for x in b]
     d = np.array([x["p_prox"] for x in b]) - np.array([x["p_prox"] for x in a])
     assert np.abs(d - d[:, :1]).max() < 1e-9                    # one translation a frame, the same for all
-    down = np.array([x["contact"] for x in a]).any(1)
-    air = ~down & np.maximum.accumulate(down)                    # no foot down, after one was
     first = np.argmax(air)
     assert first > 50 and np.abs(d[:first]).max() == 0.0         # nothing before the first take-off
     assert np.abs(d[air, 0, 2]).max() > 0.005                    # the flights' heights revised
