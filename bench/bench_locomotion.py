@@ -5,10 +5,13 @@ per case, mean / worst over the seeds: the root's final horizontal error (% of t
 foot skating in stance, contact agreement, floors, flights, the centre of mass. ``--smooth`` adds a row per
 case as a recording's fixed-lag smoother (isptrack/smoothing.py, 1 s) revises it. ``--mag-calibrated``
 calibrates each pack's magnetometer first, as a user does (a simulated tumble through the product's
-ellipsoid fit, applied to the samples as the daemon does). ``--lock-cost`` runs each
+ellipsoid fit, applied to the samples as the daemon does). ``--no-accel-aid`` runs without ``body.accel_aid``
+(the body's acceleration from the root's path taken out of every accelerometer; on by default). Each case
+also prints the joints' and the segments' orientation RMS (deg, after 4 s). ``--lock-cost`` runs each
 also without the foot lock (body.foot_lock = false) and prints what the lock does to the legs' joints:
 the RMS error against the truth of the hip, knee and ankle rotations (deg, after the 4 s warm-up).
-`python bench/bench_locomotion.py [--seeds N] [--ideal] [--mag-calibrated] [--smooth] [--lock-cost]`."""
+`python bench/bench_locomotion.py [--seeds N] [--ideal] [--mag-calibrated] [--no-accel-aid] [--smooth]
+[--lock-cost]`."""
 
 import argparse
 import time
@@ -72,28 +75,35 @@ def main():
     ap.add_argument("--lock-cost", action="store_true", help="also without the foot lock: its effect on the legs")
     ap.add_argument("--smooth", action="store_true", help="also as the fixed-lag smoother revises each run")
     ap.add_argument("--mag-calibrated", action="store_true", help="magnetometers calibrated first, as a user does")
+    ap.add_argument("--no-accel-aid", action="store_true", help="with body.accel_aid = false")
     a = ap.parse_args()
     costs = []
     rng = np.random.default_rng(7)
     print(f"{'case':<20} {'final %':>14} {'vert cm':>12} {'skate cm':>12} {'contacts %':>12} "
           f"{'floor cm':>9} {'flights':>8} {'COM cm':>12}  (mean / worst of {a.seeds} seeds)")
     for name, make in CASES.items():
-        rows, srows = [], []
+        rows, srows, orient = [], [], []
         t0 = time.perf_counter()
         for seed in range(1, a.seeds + 1):
             m = make(seed, float(rng.uniform(0, 360)))
             sensors = None if a.ideal else SensorParams()
-            r = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated)
+            r = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated,
+                         tracker_kw={"accel_aid": False} if a.no_accel_aid else None)
             rows.append(score(r, m))
+            sm = r.summary(4.0)
+            orient.append((sm["joint_rms_deg"], sm["orientation_rms_deg"]))
             if a.smooth:
                 srows.append(score(smoothed(r)[0], m))
             if a.lock_cost:
                 r0 = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated,
-                              tracker_kw={"locomotion_params": LocomotionParams(lock_max_m=0.0)})
+                              tracker_kw={"locomotion_params": LocomotionParams(lock_max_m=0.0),
+                                          **({"accel_aid": False} if a.no_accel_aid else {})})
                 costs.append((name, seed, leg_joint_rms_deg(r0), leg_joint_rms_deg(r), score(r0, m)["skating_max_m"],
                               rows[-1]["skating_max_m"]))
         took = time.perf_counter() - t0
         print_row(name, rows, took)
+        o = np.array(orient)
+        print(f"{'':20} joints {o[:, 0].mean():.2f} deg, segments {o[:, 1].mean():.2f} deg RMS (mean of seeds)")
         if srows:
             print_row("  + smoother", srows, took)
     if costs:

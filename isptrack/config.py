@@ -133,6 +133,9 @@ class BodyConfig(_Model):
                                 "flight; docs/body.md), fixed (the pelvis stays), stance_foot (the lower foot)")
     foot_lock: bool = Field(True, description="with anchor contacts, the legs' IK keeps each foot on the floor "
                                               "where it landed (docs/body.md)")
+    accel_aid: bool = Field(True, description="with anchor contacts: the body's horizontal acceleration, from the "
+                                               "root's path, taken out of every accelerometer before the fusion "
+                                               "(better tilt in walks and stairs; docs/body.md)")
 
     @field_validator("dimensions")
     @classmethod

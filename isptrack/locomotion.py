@@ -149,7 +149,8 @@ class LocomotionParams:
     blend_s: float = 0.10        # a new contact's weight in the root rises over this
     floor_snap_m: float = 0.05   # a touch-down this close to a known floor lands on it
     landing_snap_m: float = 0.15  # after a flight (no foot down), this close
-    new_floor_s: float = 0.05    # a foot still this long is down even away from every known floor
+    new_floor_s: float = 0.01    # a foot still this long is down even away from every known floor ...
+    new_floor_speed: float = 0.25  # ... if the kinematics, from the feet down, see it this slow (m/s)
     flight_max_s: float = 0.6    # no foot down for longer than any jump: the root's travel glides to a stop
     glide_tau_s: float = 0.3
     vel_ticks: int = 10           # the root's velocity (the take-off's): a quadratic through this many ticks
@@ -183,6 +184,7 @@ class LocomotionState:
     lock_e: list = field(default_factory=lambda: [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # each foot's last lock
     lock_w: list = field(default_factory=lambda: [0.0, 0.0])    # correction, m, and its weight (fading)
     dt: float = 0.01              # the last tick's length, s
+    sole_w: list = field(default_factory=lambda: [None, None])  # each sole's centre in the world last tick
 
 
 class Locomotion:
@@ -244,6 +246,23 @@ class Locomotion:
         for j in (0, 1):
             (hx, tx), (hy, ty), (hz, tz) = e[j]
             sole[j] = (0.5 * (hx + tx), 0.5 * (hy + ty), 0.5 * (hz + tz))   # the pinned point: the sole's centre
+        # where the feet down last tick put the root now (as below; in the air, the ballistic step above):
+        # each sole's world speed, so that a foot still away from every floor (a stair) is taken as down
+        # only if the kinematics see it stopped too (a swing foot is never that slow)
+        wl = [st.w[j] if was[j] and self.mode == "contacts" else 0.0 for j in (0, 1)]
+        if wl[0] + wl[1] > 0.0:
+            pin, sw = st.pin.tolist(), wl[0] + wl[1]
+            rw = [sum(wl[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / sw for k in range(3)]
+        else:
+            rw = [rx, ry, rz]
+        speed = [0.0, 0.0]
+        for j in (0, 1):
+            w_ = [sole[j][k] + rw[k] for k in range(3)]
+            o = st.sole_w[j]
+            speed[j] = _norm([w_[k] - o[k] for k in range(3)]) / dt if o is not None else 9.0
+            st.sole_w[j] = w_
+        for j in (0, 1):
+            hz, tz = e[j][2]
             low[j] = min(hz, tz)                                          # the foot's lowest point
             gj, aj = g[j], acc[j]
             known = gj == gj and aj == aj                                  # NaN: no sample this tick
@@ -255,7 +274,8 @@ class Locomotion:
             if was[j]:
                 c = not moving
             else:           # gated by the height above the nearest floor; still for longer: down anywhere
-                c = still_s[j] > p.hold_on_s and (above < h_max or still_s[j] >= p.new_floor_s)
+                c = still_s[j] > p.hold_on_s and (above < h_max or (still_s[j] >= p.new_floor_s
+                                                                    and speed[j] < p.new_floor_speed))
             if c:           # confidence: how far below the thresholds, and how close to the floor
                 q = min(_unit((p.gyr_off - (gj if gj == gj else 9.0)) / (p.gyr_off - p.gyr_on)),
                         _unit((p.acc_off - (aj if aj == aj else 99.0)) / (p.acc_off - p.acc_on)))

@@ -89,7 +89,8 @@ class Daemon:
                                loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz,
                                functional=cfg.calibration.functional, gyr_range_rps=self._gyr_ranges(),
                                locomotion="contacts" if self.root_mode == "contacts" else "fixed",
-                               locomotion_params=None if cfg.body.foot_lock else LocomotionParams(lock_max_m=0.0))
+                               locomotion_params=None if cfg.body.foot_lock else LocomotionParams(lock_max_m=0.0),
+                               accel_aid=cfg.body.accel_aid and self.root_mode == "contacts")
         self.functional_proc: dict | None = None     # procedure=functional while it runs
         self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")

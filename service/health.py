@@ -129,6 +129,7 @@ def _body(daemon) -> dict:
         out.update(floors_m=[round(f, 3) for f in st.floors], flights=st.flights,
                    root_m=[round(float(x), 3) for x in st.root],
                    foot_lock=lo.p.lock_max_m > 0 and lo.mode == "contacts", locked_ticks=lo.locked)
+    out["accel_aid"] = daemon.tracker.accel_aid_status()
     sm = getattr(daemon, "smoother", None)
     out["smoother"] = None if sm is None else sm.status()
     return out

@@ -288,3 +288,51 @@ def test_the_smoother_revises_a_bounce_and_the_flight_after_it_without_a_step():
     assert live_step[lands[-1]] > 0.03                       # live: the revised flight's landing steps up
     assert step[lands[-1], 1] < 0.015                        # published: it comes down onto the floor
     assert step[:, 0].max() < 0.0101 and step[lands[-1] - 5:, 1].max() < 0.02
+
+
+def test_the_acceleration_aid_levels_the_segments_in_a_walk_and_stays_out_when_the_feet_slide():
+    # body.accel_aid: the body's horizontal acceleration from the root's path (turns, speeding up), which
+    # the accelerometers' low-pass takes for tilt, is taken out of every accelerometer. On a walk with turns
+    # (sensor errors, magnetometers calibrated as a user does) the segments' orientations come out better;
+    # where the feet are seldom still (the old sinusoidal walk slides them) the path is no measurement and
+    # the aid stays out
+    from isptrack.sim.motion import make_motion
+    m = Course(hold_s=2.0, heading_deg=75.0, geometry=GEOM, seed=5,
+               legs=(("straight", 2.0), ("turn", 90.0, 1.5), ("straight", 2.0), ("turn", -90.0, 1.5)))
+    runs = [run_body(m, m.end_s, seed=5, sensors=SensorParams(), mag_calibrated=True,
+                     tracker_kw={"accel_aid": aid}) for aid in (False, True)]
+    off, on = (r.summary(4.0) for r in runs)
+    assert on["orientation_rms_deg"] < 0.8 * off["orientation_rms_deg"], (off, on)
+    assert on["joint_rms_deg"] < off["joint_rms_deg"] + 0.05
+    assert runs[1].tracker.accel_aid_status()["weight"] == 1.0 and runs[0].tracker.accel_aid_status() is None
+    slide = make_motion("walk", hold_s=2.0, heading_deg=30.0, seed=1)
+    r = run_body(slide, 10.0, seed=1, tracker_kw={"accel_aid": True})
+    assert r.tracker.accel_aid_status()["weight"] == 0.0
+
+
+def test_a_foot_still_away_from_every_floor_lands_only_if_the_kinematics_see_it_stopped():
+    # a stair: a foot whose pack is still 15 cm above every known floor is down after new_floor_s, but only
+    # when its sole is as still in the kinematics (a swing foot, whose pack may read still for a moment,
+    # moves at metres a second)
+    from isptrack.body import SEGMENTS, pose_orientations
+    b = BodyModel(list(SEGMENTS), GEOM)
+    R = pose_orientations(list(SEGMENTS))
+    pose = b.pose(R)
+    still, acc0 = np.array([0.1, 0.1]), np.array([0.2, 0.2])
+    for moving in (True, False):
+        lo = Locomotion(b)
+        for _ in range(10):
+            lo.update(pose.R_world_seg, pose.p_prox, still, acc0, 0.01)   # both feet down on floor 0
+        lift = np.array([0.1, 9.0])                                       # the left foot swings up...
+        P = pose.p_prox.copy()
+        fi = [b.index[s] for s in ("thigh_l", "shank_l", "foot_l")]
+        for k in range(12):
+            if k:               # lifted where it stood, then up a step
+                P[fi] = pose.p_prox[fi] + [0.0, 0.0, 0.15]
+            if moving:          # ... and its sole moves on at 1 m/s while its pack reads still
+                P[fi] += [0.0, 0.01 * k, 0.0]
+            g = lift if k < 3 else still
+            lo.update(pose.R_world_seg, P, g, acc0, 0.01)
+        assert lo.state.contact[1] == (not moving)
+        if not moving:
+            assert lo.state.floors[-1] == pytest.approx(0.15, abs=1e-6)
