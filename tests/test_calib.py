@@ -119,13 +119,16 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
     def start():
         return subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], env=env, stderr=subprocess.DEVNULL)
 
-    def health():
+    def health(cals=()):
+        # health answers from the report the loop makes once a second: a calibration that just finished
+        # shows in the next one, so wait for it (each of ``cals``: a segment whose calibration must show)
         deadline = time.monotonic() + 30
         while True:
             r = subprocess.run([tool("isptrack"), "health", "--json", *ep], capture_output=True, text=True, timeout=60)
             if r.stdout.strip():
                 h = json.loads(r.stdout)
-                if all(x["samples"] > 0 for x in h["isp"]):
+                by = {x["segment"]: x for x in h["isp"]}
+                if all(x["samples"] > 0 for x in h["isp"]) and all(by[s]["sensor_calibration"] for s in cals):
                     return h
             assert time.monotonic() < deadline, r.stderr
             time.sleep(0.5)
@@ -148,7 +151,7 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
         r = subprocess.run([tool("isptrack"), "calibrate", "--procedure", "gyro", "--isp", "tail", *ep],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 1 and "no ISP on segment" in r.stderr
-        h = health()
+        h = health(["head"] + (["upper_trunk"] if mag else []))
     finally:
         d.terminate()
         assert d.wait(10) == 0
@@ -170,7 +173,7 @@ def test_procedures_over_zenoh_store_per_serial_and_reload(tmp_path):
     assert (not mag or "magnetometer" in ut["sensor_calibration"]) and "gyro" in hd["sensor_calibration"]
     d = start()        # a restart keeps each ISP's own calibration
     try:
-        h = health()
+        h = health(["head"] + (["upper_trunk"] if mag else []))
         by = {x["segment"]: x for x in h["isp"]}
         if mag:
             assert by["upper_trunk"]["sensor_calibration"]["magnetometer"]["coverage"] > 0.85
