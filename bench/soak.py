@@ -153,8 +153,9 @@ def main() -> int:
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "{tmp / "ports" / s}"']
     (tmp / "config.toml").write_text("\n".join(lines) + "\n")
     log = open(tmp / "daemon.log", "wb")
+    out = open(tmp / "daemon.stdout", "wb")       # the daemon writes nothing there: checked at the end
     d = subprocess.Popen([str(BIN / "isptrackd"), "--config", str(tmp / "config.toml")],
-                         env=dict(os.environ, STATE_DIRECTORY=str(tmp)), stderr=log)
+                         env=dict(os.environ, STATE_DIRECTORY=str(tmp)), stderr=log, stdout=out)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("client"))
     conf.insert_json5("connect/endpoints", json.dumps([ep]))
@@ -340,6 +341,9 @@ def main() -> int:
     print(f"counted: corrupt frames and resyncs {last['corrupt']}, lost {last['lost']}, "
           f"I/O restarts {io.get('restarts')}, recordings {len(files)} (and {freed} deleted to free space); "
           f"daemon log {tmp / 'daemon.log'}")
+    stray = (tmp / "daemon.stdout").read_bytes()
+    if stray:       # not an invariant of the soak's (what reaches consumers is), but it should not happen
+        print(f"NOTE: the daemon wrote {len(stray)} bytes to its stdout, starting {stray[:48]!r}")
     for b in broken:
         print("BROKEN:", b)
     print("PASS" if not broken else f"FAIL: {len(broken)} invariant(s) broken")

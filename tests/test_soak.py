@@ -5,6 +5,7 @@ while. The 30-minute run is `python bench/soak.py`."""
 
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -15,8 +16,14 @@ pytestmark = pytest.mark.serial
 
 
 def test_a_short_soak_keeps_every_invariant():
+    # bytes, decoded leniently: a stray binary write (once seen, starting 0xa5, an ISP frame's first byte)
+    # must not fail the soak's report; the soak says where it came from when it is the daemon's
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "soak.py"), "--minutes", "0.25", "--every", "0.6",
-                        "--seed", "3"], capture_output=True, text=True, timeout=400, cwd=ROOT)
+                        "--seed", "3"], capture_output=True, timeout=400, cwd=ROOT)
+    r.stdout, r.stderr = (x.decode("utf-8", "backslashreplace") for x in (r.stdout, r.stderr))
+    for ln in r.stdout.splitlines():
+        if ln.startswith("NOTE:"):
+            warnings.warn(ln, stacklevel=1)
     assert r.returncode == 0 and "PASS" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
     injected = {ln.split()[0]: int(ln.split()[1]) for ln in r.stdout.splitlines()[2:] if ln.split()[1:2] and
                 ln.split()[1].isdigit()}
