@@ -24,6 +24,10 @@ foot pack's samples of that tick. Three stages:
    ``lock_hip_m``, and the other leg bends to keep its own foot. When a foot lifts, its last correction
    fades out over ``lock_release_s`` instead of letting the foot jump back by it.
 
+5. **Acceleration aid** (:class:`AccelAid`): the root's path, twice differentiated and low-passed, is the
+   body's horizontal acceleration, which the tracker takes out of every accelerometer before the fusion
+   while standing feet carry the body.
+
 The centre of mass (:func:`centre_of_mass`) is the mass-weighted mean of the segments' centres, de Leva
 (1996) (docs/body.md has the table and how it maps onto these segments).
 
@@ -413,3 +417,64 @@ class Locomotion:
     def com(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> np.ndarray:
         """The centre of mass (3,) m of a pose."""
         return centre_of_mass(R_world_seg, p_prox, self.mass, self.c_seg)
+
+
+@dataclass
+class AccelAidParams:
+    """Tunables of :class:`AccelAid` (units in the names)."""
+
+    vel_tau_s: float = 0.10        # the root's velocity low-passed over this ...
+    acc_tau_s: float = 0.15        # ... and its acceleration over this
+    stance_s: float = 0.15         # a tick counts as carried when a foot has stood this long
+    share_tau_s: float = 0.5       # memory of the share of carried ticks ...
+    share_on: float = 0.8          # ... which must be above this for any of the aid, above on + ramp for all
+    share_ramp: float = 0.15
+    jump_m: float = 0.2            # a root that moves this far in a tick was moved (a new N-pose): start again
+
+
+class AccelAid:
+    """The body's horizontal acceleration (world, m/s^2) from the root's path through the room, for the
+    tracker to take out of every accelerometer before the fusion (``body.accel_aid``, docs/body.md): the
+    packs' 2.5 s accelerometer low-pass lets the whole body's slow acceleration (a turn) through as tilt,
+    and the path the feet carry measures it. Its ``weight`` (0..1) follows the share of recent ticks carried
+    by a foot that has stood ``stance_s``, and is 0 on a tick without one: sitting, crawling or feet that
+    slide give no path to trust. Per tick in Python floats (one 3-vector)."""
+
+    def __init__(self, params: AccelAidParams | None = None):
+        self.p = params or AccelAidParams()
+        self.share = 1.0                       # of recent ticks carried by a standing foot (the N-pose stands)
+        self.weight = 0.0                      # how much of the acceleration is taken out, 0..1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the path (not the share of carried ticks)."""
+        self.root: list | None = None          # the root's position last tick, m
+        self.vel = [0.0, 0.0, 0.0]             # its low-passed velocity, m/s
+        self.acc = [0.0, 0.0, 0.0]             # its low-passed horizontal acceleration, m/s^2 (z: 0)
+
+    def update(self, lo: Locomotion, calibrated: bool, dt: float) -> None:
+        """After the locomotion's update of a tick of ``dt`` s."""
+        p, st = self.p, lo.state
+        if not calibrated or lo.mode != "contacts" or (not st.contact.any() and st.air_s > lo.p.flight_max_s):
+            self.reset()                        # no path to trust (a glide), or none at all
+            self.weight = 0.0
+            return
+        stance = max(st.down_s) >= p.stance_s
+        self.share += min(1.0, dt / p.share_tau_s) * (float(stance) - self.share)
+        self.weight = min(1.0, max(0.0, (self.share - p.share_on) / p.share_ramp)) if stance else 0.0
+        root = st.root.tolist()
+        old = self.root
+        if old is not None and max(abs(root[k] - old[k]) for k in range(3)) > p.jump_m:
+            self.vel, self.acc, old = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], None
+        if old is not None:
+            av, aa = min(1.0, dt / p.vel_tau_s), min(1.0, dt / p.acc_tau_s)
+            for k in (0, 1):
+                v0 = self.vel[k]
+                self.vel[k] = v0 + av * ((root[k] - old[k]) / dt - v0)
+                self.acc[k] += aa * ((self.vel[k] - v0) / dt - self.acc[k])
+        self.root = root
+
+    def applied(self) -> list:
+        """What to take out this tick: the acceleration times its weight (world, m/s^2)."""
+        w = self.weight
+        return [self.acc[0] * w, self.acc[1] * w, 0.0]

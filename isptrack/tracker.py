@@ -27,7 +27,7 @@ from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004Params
-from isptrack.locomotion import Locomotion, LocomotionParams
+from isptrack.locomotion import AccelAid, Locomotion, LocomotionParams
 from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 
 MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms at 100 Hz, 32 ms at 1 kHz)
@@ -143,16 +143,10 @@ class Tracker:
         self._foot_gyr = np.full(2, np.nan)     # the tick's largest foot gyro rate, rad/s
         self._foot_acc = np.full(2, np.nan)     # and accelerometer departure from 1 g, m/s^2
         self._tick_s = 1.0 / loop_hz
-        # the body's own acceleration (world, m/s^2), from the root's path through the room, taken out of
-        # every accelerometer before the fusion (accel_aid)
-        self.accel_aid = accel_aid
-        self._aid_root = None
-        self._aid_vel = np.zeros(3)
-        self._aid_acc = np.zeros(3)
+        # the body's own acceleration from the root's path, taken out of every accelerometer before the
+        # fusion (isptrack.locomotion.AccelAid), turned into each pack's frame with last tick's orientation
+        self.aid = AccelAid() if accel_aid and self.locomotion is not None else None
         self._aid_R = None
-        self._aid_down = 1.0               # the share of recent ticks with a foot down (1 s memory; the
-                                           # N-pose stands)
-        self._aid_w = 0.0                  # how much of the path's acceleration is applied, 0..1
         self.locomotion_errors = 0              # updates that raised (the state is reset; health shows it)
         self.locomotion_error: str | None = None
         self._set_mount_flags()
@@ -301,9 +295,8 @@ class Tracker:
             self._p0 += counts
             self._pp[:] = self._p0
             self._last_f = self.last_ns.copy()
-            if self.accel_aid and self._aid_R is not None and rows.shape[1]:
-                a = self._aid_acc * self._aid_w
-                rows[:, :, ACC] -= np.einsum("j,sjk->sk", a, self._aid_R)[:, None, :]
+            if self.aid is not None and self.aid.weight > 0.0 and self._aid_R is not None and rows.shape[1]:
+                rows[:, :, ACC] -= np.einsum("j,sjk->sk", self.aid.applied(), self._aid_R)[:, None, :]
             self._update(rows, dt, counts)
             self._pre = None
             if rows.shape[1]:
@@ -314,7 +307,7 @@ class Tracker:
         ahead = np.where(valid, age * 1e-9, 0.0)
         R_ws = f.matrix(ahead, self._pre, self.gyr)
         R_seg = self.calibration.apply(R_ws)
-        self._aid_R = R_ws if self.accel_aid else None
+        self._aid_R = R_ws if self.aid is not None else None
         R_seg = np.where(valid[:, None, None], R_seg, self.last_R)
         self.last_R = R_seg
         self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
@@ -349,45 +342,17 @@ class Tracker:
                     res.pose = pose
                 res.contact, res.contact_conf = contact.copy(), conf.copy()
                 res.com = self.locomotion.com(pose.R_world_seg, pose.p_prox)
-                if self.accel_aid:
-                    self._aid_update()
+                if self.aid is not None:
+                    self.aid.update(self.locomotion, self.calibrated, self._tick_s)
         self.tick_no += 1
         return res
 
     def accel_aid_status(self) -> dict | None:
         """For health: how much of the body's acceleration is taken out (0..1) and that acceleration (world,
         m/s^2); None when the aid is off."""
-        if not self.accel_aid:
+        if self.aid is None:
             return None
-        return {"weight": round(self._aid_w, 3), "acc_mps2": [round(float(x), 3) for x in self._aid_acc]}
-
-    def _aid_update(self) -> None:
-        """The body's acceleration from the root's path: its velocity and then its acceleration low-passed
-        (0.1 and 0.15 s), zero until calibrated or while the root glides (no path to trust)."""
-        lo = self.locomotion
-        st = lo.state
-        gliding = not st.contact.any() and st.air_s > lo.p.flight_max_s
-        if not self.calibrated or lo.mode != "contacts" or gliding:
-            self._aid_root, self._aid_vel[:], self._aid_acc[:] = None, 0.0, 0.0
-            return
-        dt = self._tick_s
-        stance = max(st.down_s) >= 0.15
-        self._aid_down += min(1.0, dt / 0.5) * (float(stance) - self._aid_down)
-        # a path that feet standing for a while carry nearly all the time; with feet often off the floor or
-        # never still for long (sitting, kneeling, crawling, feet sliding) the root's path is no measurement
-        # of the body's acceleration
-        self._aid_w = min(1.0, max(0.0, (self._aid_down - 0.8) / 0.15)) if stance else 0.0
-        root = st.root.copy()
-        if self._aid_root is not None and np.abs(root - self._aid_root).max() > 0.2:   # a new N-pose's origin
-            self._aid_root, self._aid_vel[:], self._aid_acc[:] = None, 0.0, 0.0
-        if self._aid_root is not None:
-            v = (root - self._aid_root) / dt
-            v_old = self._aid_vel.copy()
-            self._aid_vel += min(1.0, dt / 0.1) * (v - self._aid_vel)
-            a = (self._aid_vel - v_old) / dt
-            self._aid_acc += min(1.0, dt / 0.15) * (a - self._aid_acc)
-            self._aid_acc[2] = 0.0
-        self._aid_root = root
+        return {"weight": round(self.aid.weight, 3), "acc_mps2": [round(x, 3) for x in self.aid.acc]}
 
     def _foot_energy(self, rows: np.ndarray, counts: np.ndarray) -> None:
         """The feet's largest gyro rate and accelerometer departure from 1 g among this tick's samples
