@@ -113,6 +113,13 @@ def _leg_ik(H: list, K: list, A: list, e: list, shift: list):
     return _turn(hk, k2), _turn(ka, t2), short
 
 
+def _carried(w: list, pin: list, sole: list) -> list:
+    """The root's offset (3-list, m) where the feet put it: each foot's pin less its sole's centre in the
+    kinematics, weighted by ``w`` (2,; their sum > 0)."""
+    sw = w[0] + w[1]
+    return [(w[0] * (pin[0][k] - sole[0][k]) + w[1] * (pin[1][k] - sole[1][k])) / sw for k in range(3)]
+
+
 def _norm(a: list) -> float:
     return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
 
@@ -254,11 +261,7 @@ class Locomotion:
         # each sole's world speed, so that a foot still away from every floor (a stair) is taken as down
         # only if the kinematics see it stopped too (a swing foot is never that slow)
         wl = [st.w[j] if was[j] and self.mode == "contacts" else 0.0 for j in (0, 1)]
-        if wl[0] + wl[1] > 0.0:
-            pin, sw = st.pin.tolist(), wl[0] + wl[1]
-            rw = [sum(wl[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / sw for k in range(3)]
-        else:
-            rw = [rx, ry, rz]
+        rw = _carried(wl, st.pin.tolist(), sole) if wl[0] + wl[1] > 0.0 else [rx, ry, rz]
         speed = [0.0, 0.0]
         for j in (0, 1):
             w_ = [sole[j][k] + rw[k] for k in range(3)]
@@ -299,15 +302,12 @@ class Locomotion:
         if self.mode == "contacts" and (contact[0] or contact[1]):
             pin = st.pin.tolist()
             w = [conf[j] * min(1.0, max(0.05, down_s[j] / p.blend_s)) if contact[j] else 0.0 for j in (0, 1)]
-            sw = w[0] + w[1]
-            rx, ry, rz = (sum(w[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / sw for k in range(3))
+            rx, ry, rz = _carried(w, pin, sole)
             lifted = [was[j] and not contact[j] and st.w[j] > 0.0 for j in (0, 1)]
             if (lifted[0] or lifted[1]) and p.lock_release_s > 0.0:
                 # a foot lifted while the other stands: the root would jump by the lifted foot's share of
                 # the feet's disagreement; that jump fades out over lock_release_s instead
-                wo = st.w
-                so = wo[0] + wo[1]
-                old = [sum(wo[j] * (pin[j][k] - sole[j][k]) for j in (0, 1)) / so for k in range(3)]
+                old = _carried(st.w, pin, sole)
                 c = st.corr
                 st.corr = [c[k] * st.corr_w + old[k] - (rx, ry, rz)[k] for k in range(3)]
                 st.corr_w = 1.0

@@ -30,7 +30,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
-G = 9.80665
+from isptrack.locomotion import G, LocomotionParams
 
 
 @dataclass
@@ -41,7 +41,20 @@ class SmootherParams:
     fit_s: float = 0.08            # the landing's velocity: the root's line over skip_s .. fit_s after touch-down
     skip_s: float = 0.02
     landing_weight: float = 0.5    # the landing's share in the flight's horizontal velocity
-    flight_max_s: float = 0.6      # a longer "flight" is not ballistic (the live root glides): not revised
+    flight_max_s: float = LocomotionParams.flight_max_s   # longer, the live root glides (not ballistic): kept
+
+
+LAG_RANGE_S = (0.7, 60.0)     # the lags the tools take: a flight of up to flight_max_s and its landing's fit_s
+
+
+def lag_problem(lag_s: float) -> str | None:
+    """Why ``lag_s`` is no lag for the tools (``--smooth``), or None."""
+    lo, hi = LAG_RANGE_S
+    if lo <= lag_s <= hi:
+        return None
+    p = SmootherParams()
+    return (f"the lag must be {lo:g}-{hi:g} s (a flight of up to {p.flight_max_s:g} s and the landing's "
+            f"{p.fit_s:g} s)")
 
 
 class RootSmoother:

@@ -32,7 +32,7 @@ from isptrack.body import BodyModel, CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
 from isptrack.locomotion import LocomotionParams
 from isptrack.protocol import REFERENCE_LSB
-from isptrack.smoothing import FrameSmoother, SmootherParams
+from isptrack.smoothing import FrameSmoother, SmootherParams, lag_problem
 from isptrack.tracker import Tracker
 from service import realtime, sensorcal, systemd
 from service.fsutil import atomic_write_text
@@ -543,8 +543,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.smooth is not None and not args.replay:
         ap.error("--smooth is for recordings: it needs --replay")
-    if args.smooth is not None and not 0.7 <= args.smooth <= 60.0:
-        ap.error("--smooth: the lag must be 0.7-60 s (a flight of up to 0.6 s and the landing's 0.08 s)")
+    if args.smooth is not None and lag_problem(args.smooth):
+        ap.error(f"--smooth: {lag_problem(args.smooth)}")
     systemd.setup_logging(args.log_level)
     if args.check_config:
         try:

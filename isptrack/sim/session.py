@@ -29,8 +29,8 @@ def magnetometer_fits(isps: list, seconds: float = 30.0, rate_hz: float = 100.0,
     out = []
     for e in isps:
         model = copy.deepcopy(e.model)
-        rates = rng.normal(0, 1, (3, 3))           # a smooth tumble: rotation vector of a few sinusoids
-        rv = np.stack([np.sin(2 * np.pi * (0.05 + 0.07 * k) * t + rates[k, 0]) * np.pi * (1.0 + 0.5 * rates[k, 1])
+        ph = rng.normal(0, 1, (3, 2))              # a smooth tumble: rotation vector of three sinusoids
+        rv = np.stack([np.sin(2 * np.pi * (0.05 + 0.07 * k) * t + ph[k, 0]) * np.pi * (1.0 + 0.5 * ph[k, 1])
                        for k in range(3)], -1)
         R = rot.rotvec_to_matrix(rv)
         n = len(t)

@@ -23,10 +23,10 @@ def run(args) -> int:
         print(f"isptrack export: {e}", file=sys.stderr)
         return 66
     if args.smooth is not None:
-        from isptrack.smoothing import SmootherParams, smooth_frames
+        from isptrack.smoothing import SmootherParams, lag_problem, smooth_frames
 
-        if not 0.7 <= args.smooth <= 60.0:
-            print("isptrack export: --smooth: the lag must be 0.7-60 s", file=sys.stderr)
+        if lag_problem(args.smooth):
+            print(f"isptrack export: --smooth: {lag_problem(args.smooth)}", file=sys.stderr)
             return 64
         try:
             frames = smooth_frames(frames, SmootherParams(lag_s=args.smooth))
