@@ -95,6 +95,11 @@ def test_live_view_in_chromium(tmp_path):
         # 1. the figure is drawn, and it moves (the simulated subject walks after 1.5 s)
         b.wait_for("isptrackView.subjects.s1 && isptrackView.subjects.s1.alive", 10)
         time.sleep(max(0.0, t_daemon + 5.0 - time.monotonic()))
+        # while the walk ramps up from the N-pose (1 s), the whole body accelerates and every segment's
+        # filter rightly ignores its accelerometer (amber): wait until most segments are tracked in blue
+        # (a daemon slow to start on a loaded machine put the first screenshot into that second)
+        assert b.wait_for("Object.values(isptrackView.colors.s1).filter(c => c === '#4fc3f7').length >= 8", 15), \
+            b.eval("JSON.stringify(isptrackView.colors.s1)")
         a = scene_pixels(b, b.screenshot())
         time.sleep(1.0)
         png = b.screenshot()
