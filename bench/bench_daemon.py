@@ -3,9 +3,10 @@ process), isptrackd at loop rates of 100 and 240 Hz, consumers subscribed to `bo
 (bench/subscriber.py), as users run them.
 
 Prints per case: the daemon's CPU (its loop and zenoh, and its I/O process or thread, % of one core, from
-/proc over 8 s), their RSS together, loop jitter p50/p99, overruns and skipped ticks from its health
-report, the share of frames the worst consumer received (counted by tick number), and end-to-end latency
-from the instant a frame describes to its receipt, p50/p99. Targets (#20): at 240 Hz, 0 skipped ticks,
+/proc over 8 s), their RSS and PSS together, loop jitter p50/p99, overruns and skipped ticks from its
+health report, the share of frames the worst consumer received (counted by tick number), end-to-end
+latency from the instant a frame describes to its receipt, p50/p99, and the hypervisor's steal time.
+Targets (#20): at 240 Hz, 0 skipped ticks,
 jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, latency p99 < 10 ms, CPU
 < 35 % (compiled), RSS < 150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR
 first: the same-run baseline. ``--kernels aot,jit,numpy`` runs them with each way of running the kernels
@@ -47,6 +48,24 @@ def rss_mb(pid):
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def pss_mb(pid):
+    """The proportional set size: shared pages (the interpreter, numpy, zenoh's library, which the daemon and
+    its I/O process both map) counted once between the processes that share them, where RSS counts them in
+    each."""
+    try:
+        for line in open(f"/proc/{pid}/smaps_rollup"):
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def cpu_times():
+    """The machine's /proc/stat CPU counters (user nice system idle iowait irq softirq steal), in ticks."""
+    return [int(x) for x in open("/proc/stat").readline().split()[1:9]]
 
 
 def free_port():
@@ -92,7 +111,7 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         env["PYTHONPATH"] = cwd
     pre = ["nice", "-n", str(nice)] if nice else []      # as the unit's Nice= (deploy/isptrackd.service)
     d = subprocess.Popen(pre + cmd + ["--config", str(cfg), "--log-level", "WARNING"], env=env, cwd=cwd,
-                         stderr=subprocess.DEVNULL)
+                         stderr=open(os.environ.get("BENCH_STDERR", os.devnull), "a"))
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps("client"))
     conf.insert_json5("connect/endpoints", json.dumps([ep]))
@@ -124,12 +143,14 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         time.sleep(settle)
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         pids = [d.pid] + ([h["io"]["process"]] if h.get("io", {}).get("process") else [])   # and the I/O process
-        c0, t0 = sum(cpu_s(p) for p in pids), time.monotonic()
+        c0, t0, m0 = sum(cpu_s(p) for p in pids), time.monotonic(), cpu_times()
         s0 = h["loop"]["skipped"]
         time.sleep(seconds)
-        c1, t1 = sum(cpu_s(p) for p in pids), time.monotonic()
+        c1, t1, m1 = sum(cpu_s(p) for p in pids), time.monotonic(), cpu_times()
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
-        rss = sum(rss_mb(p) for p in pids)
+        rss, pss = sum(rss_mb(p) for p in pids), sum(pss_mb(p) for p in pids)
+        dm = [b - a for a, b in zip(m0, m1)]
+        steal = 100 * dm[7] / max(1, sum(dm))
         res = [json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1]) for p in procs]
     finally:
         for p in procs:
@@ -142,7 +163,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     lp = h["loop"]
     got = [r["frames"] / max(r["span"], 1) for r in res]
     fast = res[1:] if slow_ms else res
-    return dict(cpu=100 * (c1 - c0) / (t1 - t0), rss=rss, jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
+    return dict(cpu=100 * (c1 - c0) / (t1 - t0), rss=rss, pss=pss, steal=steal,
+                jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
                 work50=lp["work_us_p50"], work99=lp["work_us_p99"],
                 over=lp["overruns"], ticks=lp["ticks"], skipped=lp["skipped"] - s0, hz=lp["measured_hz"],
                 got_min=min(got[1:] if slow_ms else got), fps=min(r["per_s"] for r in fast),
@@ -190,9 +212,10 @@ def main():
             time.sleep(0.05)
         try:
             print(f"{'tree':>12} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
-                  f"{'rss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} {'overrun':>10} "
+                  f"{'rss MB':>7} {'pss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} "
+                  f"{'overrun':>10} "
                   f"{'skip':>4} | {'frames':>7} {'per s':>6} "
-                  f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8}")
+                  f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8} | {'steal':>5}")
             trees = [("base", a.base, {})] if a.base else []
             trees = [(*t, int(a.realtime.split(",")[0]), None) for t in trees]   # the first --realtime
             trees = [(*t, None) for t in trees]
@@ -211,17 +234,20 @@ def main():
                     slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
                     shown = delay if r["delay"] is None else r["delay"]
                     print(f"{tree[0]:>12} {label:<17} {loop_hz:5.0f} {str(shown):>6} "
-                          f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} | "
+                          f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} "
+                          f"{r['pss']:7.1f} | "
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"
                           f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {r['fps']:6.1f} {slow_s} | "
-                          f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms", flush=True)
+                          f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['steal']:4.1f}%", flush=True)
         finally:
             sim.send_signal(signal.SIGTERM)
             sim.wait(10)
     print("frames: the share of ticks the worst consumer received (by tick number; skipped ticks have no number),")
     print("per s: the frames it received per second (the loop's rate less its skipped ticks); lat: from the instant a")
-    print("frame describes to its receipt, so it includes the loop's delay")
+    print("frame describes to its receipt, so it includes the loop's delay; pss: the daemon's and its I/O process's")
+    print("proportional set size (shared pages counted once); steal: the share of this machine's CPU time its")
+    print("hypervisor gave other guests meanwhile (/proc/stat), which no priority inside the machine gets back")
 
 
 if __name__ == "__main__":

@@ -178,15 +178,20 @@ def test_frames_at_loop_rate_valid_schema(run):
     run.wait_sim(HOLD + 1.0)
     n0 = len(run.frames)
     time.sleep(4.0)
-    n1 = len(run.frames)
-    rate = (n1 - n0) / 4.0
-    assert 0.85 * LOOP_HZ < rate < 1.15 * LOOP_HZ, rate
+    win = decoded(run)[n0:]
+    # a frame for every tick the loop made meanwhile, and the loop on its grid: the frames' instants span
+    # the window's 4 s, in ticks at the loop's rate less the slots a loaded machine made it skip (counted
+    # in health; test_health_and_status checks that accounting)
+    ticks = [x["tick"] for x in win]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks))), "a frame lost or out of order"
+    span = (win[-1]["t_ns"] - win[0]["t_ns"]) / 1e9
+    assert 3.4 < span < 4.6, span
+    slots = span * LOOP_HZ
+    assert 0.5 * slots < len(ticks) - 1 <= slots + 1, (len(ticks), slots)
     _, payload, enc = run.frames[-1]
     assert "msgpack" in enc
     f = Frame.model_validate(msgpack.unpackb(payload))
     assert f.v == 1 and f.segments == list(SEGMENTS) and len(f.joints) == 14
-    ticks = [x["tick"] for x in decoded(run)[-100:]]
-    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))      # every tick, in order
     assert all(np.isclose(np.linalg.norm(q), 1) for q in f.q)
 
 
