@@ -36,7 +36,7 @@ from isptrack.smoothing import FrameSmoother, SmootherParams, lag_problem
 from isptrack.tracker import Tracker
 from service import realtime, sensorcal, systemd
 from service.fsutil import atomic_write_text
-from service.health import LoopStats
+from service.health import LoopStats, StealMeter
 from service.health import health as health_report
 from service.ioproc import IoProcess
 from service.ports import PortManager
@@ -121,6 +121,7 @@ class Daemon:
         if cfg.publish.raw and replay is None:
             self.ports.set_raw_tap(deque(maxlen=200_000))
         self.loop_stats = LoopStats()
+        self.steal = StealMeter()                      # the hypervisor's share of this machine (health)
         self.auto_delay: AutoDelay | None = None       # loop.delay_ms = "auto" (set by run_loop)
         self.delay_ns = int(self._fixed_delay_ms() * 1e6)
         self.calib_requests: queue.Queue = queue.Queue()   # of zapi.CalibrationRequest, run by the loop

@@ -43,6 +43,40 @@ class LoopStats:
                 "jitter_us_p50": j50, "jitter_us_p99": j99, "work_us_p50": w50, "work_us_p99": w99}
 
 
+class StealMeter:
+    """The share of this machine's CPU time that its hypervisor ran other guests on (the "steal" column of
+    ``/proc/stat``), in % of all CPU time: on an overcommitted virtual machine the loop's core stops for
+    milliseconds whatever its priority, and its skipped ticks follow this figure (docs/daemon.md). None
+    where the kernel does not count it."""
+
+    def __init__(self, path: str = "/proc/stat"):
+        self.path = path
+        self.first = self.prev = self._read()
+
+    def _read(self) -> list[int] | None:
+        try:
+            with open(self.path) as f:
+                v = [int(x) for x in f.readline().split()[1:9]]
+            return v if len(v) == 8 else None
+        except (OSError, ValueError):
+            return None
+
+    @staticmethod
+    def _pct(a: list[int] | None, b: list[int] | None) -> float | None:
+        if a is None or b is None:
+            return None
+        d = [y - x for x, y in zip(a, b)]
+        return round(100.0 * d[7] / sum(d), 2) if sum(d) > 0 else 0.0
+
+    def reading(self) -> dict:
+        """``steal_pct`` since the previous reading (a report: about a second) and ``steal_pct_run`` since the
+        meter started (the daemon's start)."""
+        cur = self._read()
+        out = {"steal_pct": self._pct(self.prev, cur), "steal_pct_run": self._pct(self.first, cur)}
+        self.prev = cur if cur is not None else self.prev
+        return out
+
+
 def _ms(v):
     return None if v is None else round(float(v), 3)
 
@@ -100,7 +134,7 @@ def health(daemon, res=None) -> dict:
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
                      "realtime": daemon.realtime, "realtime_reason": daemon.realtime_reason,
-                     "gc_frozen": getattr(daemon, "gc_frozen", 0),
+                     "gc_frozen": getattr(daemon, "gc_frozen", 0), **daemon.steal.reading(),
                      "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},

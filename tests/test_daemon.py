@@ -19,6 +19,7 @@ from isptrack import rotations as rot
 from isptrack.body import SEGMENTS, BodyModel
 from isptrack.messages import Frame, Health, Status
 from isptrack.sim.motion import make_motion
+from service.health import StealMeter
 from service.simpty import read_truth
 from tests.conftest import ROOT, tool
 
@@ -216,6 +217,7 @@ def test_health_and_status(run):
     span = (lp["ticks"] - 1) / lp["measured_hz"]
     assert abs(slots - span) < 0.1 + 0.02 * span, (slots, span, lp)
     assert h.loop["gc_frozen"] > 10000           # the start's objects are out of the collector's way
+    assert 0.0 <= h.loop["steal_pct"] <= 100.0 and 0.0 <= h.loop["steal_pct_run"] <= 100.0   # Linux counts it
     body = run.health()["body"]
     assert body["root_mode"] == "contacts" and body["foot_lock"] is True and body["locked_ticks"] >= 0
     assert run.status, "no status published"
@@ -496,3 +498,16 @@ def test_the_loop_and_its_lock_sharing_threads_run_under_real_time_priority(tmp_
             box["session"].close()
         d.terminate()
         assert d.wait(10) == 0
+
+
+def test_steal_meter_reads_the_hypervisors_share(tmp_path):
+    # /proc/stat's first line: user nice system idle iowait irq softirq steal (guest guest_nice), in ticks
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 800 0 0 0 50 0 0\ncpu0 1 2 3\n")
+    m = StealMeter(str(stat))
+    stat.write_text("cpu  200 0 100 1500 0 0 0 200 0 0\n")           # 1000 ticks more, 150 of them stolen
+    assert m.reading() == {"steal_pct": 15.0, "steal_pct_run": 15.0}
+    stat.write_text("cpu  300 0 100 2400 0 0 0 200 0 0\n")           # 1000 more, none stolen
+    assert m.reading() == {"steal_pct": 0.0, "steal_pct_run": 7.5}
+    assert StealMeter(str(tmp_path / "none")).reading() == {"steal_pct": None, "steal_pct_run": None}
+
