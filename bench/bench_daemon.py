@@ -11,7 +11,8 @@ jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, 
 < 35 % (compiled), RSS < 150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR
 first: the same-run baseline. ``--kernels aot,jit,numpy`` runs them with each way of running the kernels
 (isptrack.kernels), in that order, in the same run; ``--realtime 0,10`` with the loop's thread at
-normal and at SCHED_FIFO priority 10 (``loop.realtime_priority``); ``--perkey-hz 0,120`` with the per-key
+normal and at SCHED_FIFO priority 10 (``loop.realtime_priority``; 10 by default, as the shipped config.toml
+and the unit run it; a case whose daemon was refused it is marked "(normal)"); ``--perkey-hz 0,120`` with the per-key
 messages every tick and at most 120 Hz (``publish.perkey_hz``); ``--delay-max 4,0`` with the automatic
 delay capped at each (``loop.delay_max_ms``: beyond it the gyro predicts).
 """
@@ -170,7 +171,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
                 got_min=min(got[1:] if slow_ms else got), fps=min(r["per_s"] for r in fast),
                 got_slow=got[0] if slow_ms else None,
                 lat50=float(np.median([r["lat50"] for r in fast])), lat99=max(r["lat99"] for r in fast),
-                delay=h["loop"].get("delay_ms"), rate=min(i["rate_hz"] for i in h["isp"]))
+                delay=h["loop"].get("delay_ms"), rate=min(i["rate_hz"] for i in h["isp"]),
+                refused=bool(rt) and h["loop"].get("realtime") is False)
 
 
 CASES = [  # loop Hz, delay ms, per-key messages, reader, subscribers, key, slow ms, label
@@ -192,7 +194,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--only", help="run only the cases whose label contains this")
     ap.add_argument("--nice", type=int, default=0, help="run the daemon at this niceness (-10: the unit's)")
-    ap.add_argument("--realtime", default="0",
+    ap.add_argument("--realtime", default="10",
                     help="comma-separated loop.realtime_priority values: the cases with each (this tree; 0: off)")
     ap.add_argument("--perkey-hz", default=None,
                     help="comma-separated publish.perkey_hz values: the cases with each (this tree; 0: every tick)")
@@ -239,7 +241,8 @@ def main():
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"
                           f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {r['fps']:6.1f} {slow_s} | "
-                          f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['steal']:4.1f}%", flush=True)
+                          f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['steal']:4.1f}%"
+                          + (" (normal: SCHED_FIFO refused)" if r["refused"] else ""), flush=True)
         finally:
             sim.send_signal(signal.SIGTERM)
             sim.wait(10)
