@@ -510,4 +510,3 @@ def test_steal_meter_reads_the_hypervisors_share(tmp_path):
     stat.write_text("cpu  300 0 100 2400 0 0 0 200 0 0\n")           # 1000 more, none stolen
     assert m.reading() == {"steal_pct": 0.0, "steal_pct_run": 7.5}
     assert StealMeter(str(tmp_path / "none")).reading() == {"steal_pct": None, "steal_pct_run": None}
-
