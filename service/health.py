@@ -134,7 +134,7 @@ def health(daemon, res=None) -> dict:
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
                      "realtime": daemon.realtime, "realtime_reason": daemon.realtime_reason,
-                     "gc_frozen": getattr(daemon, "gc_frozen", 0), **daemon.steal.reading(),
+                     "gc_frozen": daemon.gc_frozen, **daemon.steal.reading(),
                      "delay_ms": round(daemon.delay_ns / 1e6, 3), "delay_auto": daemon.auto_delay is not None,
                      "delay_target_ms": (round(daemon.auto_delay.target_ns / 1e6, 3)
                                          if daemon.auto_delay is not None else None)},
@@ -164,7 +164,6 @@ def _body(daemon) -> dict:
                    root_m=[round(float(x), 3) for x in st.root],
                    foot_lock=lo.p.lock_max_m > 0 and lo.mode == "contacts", locked_ticks=lo.locked)
     out["accel_aid"] = daemon.tracker.accel_aid_status()
-    sm = getattr(daemon, "smoother", None)
-    out["smoother"] = None if sm is None else sm.status()
+    out["smoother"] = None if daemon.smoother is None else daemon.smoother.status()
     return out
 

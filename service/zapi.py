@@ -163,7 +163,7 @@ class ZenohApi:
                             st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
                             p.joint_angle, p.joint_axis, jv, p.joint_limit, res.contact, res.contact_conf,
                             res.com)
-        sm = getattr(d, "smoother", None)
+        sm = d.smoother
         if sm is None:
             return self.send_frame(fr)
         return b"".join([self.send_frame(f) for f in sm.push(fr)])   # a replay's smoother: lag_s later
