@@ -10,12 +10,16 @@ a sample period that is a whole number of bursts. Each sample then waits the sam
 and that fraction moves only with the drift: by the whole burst in B / |drift| (67 s at 30 ppm). Until
 it has, every (device time, receive time) pair is the same as with no drift, so no estimator can tell
 the drift; the table prints the fitted drift's error at 10, 30 and 60 s beside that beat period.
+
+Last, its cost: microseconds per read of 8 samples (a 1 kHz pack read every 8 ms, as the I/O process
+does), compiled (isptrack.kernels.align) against the Python reference in the same run.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from isptrack import kernels
 from isptrack.align import ClockAligner
 
 
@@ -84,6 +88,28 @@ def main():
             print(f"{rate:6.0f} {drift:+7.0f} | {2e-3 / abs(drift * 1e-6):7.0f} | " + " ".join(f"{x:+7.1f}" for x in e))
     print("after its beat period the drift is found; before it, what the aligner reports is not the drift "
           "(clock_converged says only that the fit spans 30 s)")
+    print(f"\ncost per read of 8 samples (kernels: {kernels.describe(kernels.status())})")
+    print(f"{'path':>10} | {'us/read':>8} | reads/s")
+    for compiled in ([True] if kernels.ENABLED else []) + [False]:
+        us = cost_us(compiled)
+        print(f"{'compiled' if compiled else 'python':>10} | {us:8.2f} | {1e6 / us:,.0f}")
+
+
+def cost_us(compiled: bool, reads: int = 30000) -> float:
+    """Microseconds per ClockAligner.update of one read (8 samples at 1 kHz, received 0-3 ms late), the fits
+    included (a window closes every 62 reads), best of three runs."""
+    import time
+    rng = np.random.default_rng(0)
+    t = [np.arange(k * 8, k * 8 + 8, dtype=np.int64) * 1000 for k in range(reads)]
+    r = (1e12 + np.arange(reads) * 8e6 + rng.uniform(0, 3e6, reads)).tolist()
+    best = np.inf
+    for _ in range(3):
+        c = ClockAligner(compiled=compiled)
+        t0 = time.perf_counter()
+        for k in range(reads):
+            c.update(t[k], r[k])
+        best = min(best, time.perf_counter() - t0)
+    return best / reads * 1e6
 
 
 if __name__ == "__main__":

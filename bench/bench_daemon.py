@@ -3,18 +3,18 @@ process), isptrackd at loop rates of 100 and 240 Hz, consumers subscribed to `bo
 (bench/subscriber.py), as users run them.
 
 Prints per case: the daemon's CPU (its loop and zenoh, and its I/O process or thread, % of one core, from
-/proc over 8 s), their RSS and PSS together, loop jitter p50/p99, overruns and skipped ticks from its
-health report, the share of frames the worst consumer received (counted by tick number), end-to-end
-latency from the instant a frame describes to its receipt, p50/p99, and the hypervisor's steal time.
-Targets (#20): at 240 Hz, 0 skipped ticks,
-jitter p99 < 1 ms, >= 99.9 % of frames to each of 1 and 10 `body/**` consumers, latency p99 < 10 ms, CPU
-< 35 % (compiled), RSS < 150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR
-first: the same-run baseline. ``--kernels aot,jit,numpy`` runs them with each way of running the kernels
-(isptrack.kernels), in that order, in the same run; ``--realtime 0,10`` with the loop's thread at
-normal and at SCHED_FIFO priority 10 (``loop.realtime_priority``; 10 by default, as the shipped config.toml
-and the unit run it; a case whose daemon was refused it is marked "(normal)"); ``--perkey-hz 0,120`` with the per-key
-messages every tick and at most 120 Hz (``publish.perkey_hz``); ``--delay-max 4,0`` with the automatic
-delay capped at each (``loop.delay_max_ms``: beyond it the gyro predicts).
+/proc over 8 s; io: the I/O process's share of it, where the reader is one), their RSS and PSS together, loop
+jitter p50/p99, overruns and skipped ticks from its health report, the share of frames the worst consumer
+received (counted by tick number), end-to-end latency from the instant a frame describes to its receipt,
+p50/p99, and the hypervisor's steal time. Targets (#20): at 240 Hz, 0 skipped ticks, jitter p99 < 1 ms, >=
+99.9 % of frames to each of 1 and 10 `body/**` consumers, latency p99 < 10 ms, CPU < 35 % (compiled), RSS <
+150 MB. ``--base DIR`` runs the same cases on the release checked out at DIR first: the same-run baseline.
+``--kernels aot,jit,numpy`` runs them with each way of running the kernels (isptrack.kernels), in that order,
+in the same run; ``--realtime 0,10`` with the loop's thread at normal and at SCHED_FIFO priority 10
+(``loop.realtime_priority``; 10 by default, as the shipped config.toml and the unit run it; a case whose
+daemon was refused it is marked "(normal)"); ``--perkey-hz 0,120`` with the per-key messages every tick and at
+most 120 Hz (``publish.perkey_hz``); ``--delay-max 4,0`` with the automatic delay capped at each
+(``loop.delay_max_ms``: beyond it the gyro predicts).
 """
 
 from __future__ import annotations
@@ -144,10 +144,10 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         time.sleep(settle)
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         pids = [d.pid] + ([h["io"]["process"]] if h.get("io", {}).get("process") else [])   # and the I/O process
-        c0, t0, m0 = sum(cpu_s(p) for p in pids), time.monotonic(), cpu_times()
+        c0, t0, m0 = [cpu_s(p) for p in pids], time.monotonic(), cpu_times()
         s0 = h["loop"]["skipped"]
         time.sleep(seconds)
-        c1, t1, m1 = sum(cpu_s(p) for p in pids), time.monotonic(), cpu_times()
+        c1, t1, m1 = [cpu_s(p) for p in pids], time.monotonic(), cpu_times()
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         rss, pss = sum(rss_mb(p) for p in pids), sum(pss_mb(p) for p in pids)
         dm = [b - a for a, b in zip(m0, m1)]
@@ -164,7 +164,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     lp = h["loop"]
     got = [r["frames"] / max(r["span"], 1) for r in res]
     fast = res[1:] if slow_ms else res
-    return dict(cpu=100 * (c1 - c0) / (t1 - t0), rss=rss, pss=pss, steal=steal,
+    return dict(cpu=100 * (sum(c1) - sum(c0)) / (t1 - t0), rss=rss, pss=pss, steal=steal,
+                io=100 * (c1[1] - c0[1]) / (t1 - t0) if len(pids) > 1 else None,
                 jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
                 work50=lp["work_us_p50"], work99=lp["work_us_p99"],
                 over=lp["overruns"], ticks=lp["ticks"], skipped=lp["skipped"] - s0, hz=lp["measured_hz"],
@@ -213,8 +214,9 @@ def main():
         while not all((tmp / "ports" / s).exists() for s in SEGMENTS):
             time.sleep(0.05)
         try:
-            print(f"{'tree':>12} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | {'cpu %':>6} "
-                  f"{'rss MB':>7} {'pss MB':>7} | {'jit p50':>8} {'jit p99':>8} {'work p50':>8} {'p99':>7} "
+            print(f"{'tree':>12} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | "
+                  f"{'cpu %':>6} {'io %':>5} {'rss MB':>7} {'pss MB':>7} | {'jit p50':>8} {'jit p99':>8} "
+                  f"{'work p50':>8} {'p99':>7} "
                   f"{'overrun':>10} "
                   f"{'skip':>4} | {'frames':>7} {'per s':>6} "
                   f"{'slow':>6} | {'lat p50':>8} {'lat p99':>8} | {'steal':>5}")
@@ -235,8 +237,9 @@ def main():
                     where = config.LoopConfig(rate_hz=loop_hz, io_reader=reader).io_in_process
                     slow_s = f"{100 * r['got_slow']:5.1f}%" if r["got_slow"] is not None else "     -"
                     shown = delay if r["delay"] is None else r["delay"]
+                    io_s = f"{r['io']:5.1f}" if r["io"] is not None else "    -"
                     print(f"{tree[0]:>12} {label:<17} {loop_hz:5.0f} {str(shown):>6} "
-                          f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {r['rss']:7.1f} "
+                          f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {io_s} {r['rss']:7.1f} "
                           f"{r['pss']:7.1f} | "
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"

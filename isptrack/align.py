@@ -15,6 +15,14 @@ from dataclasses import dataclass
 import numpy as np
 
 WRAP_US = 1 << 32
+# ClockAligner's per-sample state (one float64 array, shared with kernels.align): the newest raw t_us and the
+# wraps seen (NaN: none yet), the open window's index, smallest receipt minus device time and its device
+# time (ns); the fitted line y = a + d (t - t_ref) (a NaN: none yet), the newest instant, the correction
+# slewing to 0 and the newest mapped sample's device time (NaN: none); the last read's largest arrival delay
+ST_LAST_RAW, ST_WRAPS, ST_WIN, ST_WIN_MIN, ST_WIN_T, ST_A, ST_D, ST_TREF = 0, 1, 2, 3, 4, 5, 6, 7
+ST_LAST_HOST, ST_CORR, ST_PREV_TD, ST_LATE, ST_N = 8, 9, 10, 11, 12
+_NO_R = np.zeros(0)
+_SCALARS = (int, float, np.integer, np.floating)
 
 
 @dataclass
@@ -47,8 +55,14 @@ class ClockAligner:
     for (``loop.delay_ms = "auto"``). It is kept across epochs: delivery does not change with the device.
     """
 
-    def __init__(self, params: ClockParams = ClockParams()):
+    def __init__(self, params: ClockParams = ClockParams(), compiled: bool | None = None):
         self.p = params
+        from isptrack import kernels  # here: kernels.align imports this module's ST_* indices
+        self.compiled = kernels.use(compiled)
+        self._feed, self._kmap, self._kline = kernels.align_feed, kernels.align_map, kernels.envelope_line
+        self._arg = kernels.arg
+        self._win_ns, self._slew = params.window_s * 1e9, params.slew_ppm * 1e-6
+        self._tdev, self._closed = np.empty(64), np.empty((64, 2))
         self.epochs = 0
         self._arrival = np.full(params.arrival_reads, np.nan)
         self._arrival_i = 0
@@ -73,19 +87,12 @@ class ClockAligner:
         return float(np.percentile(a, q)) if v is None else v
 
     def _reset(self):
-        self._last_raw: int | None = None
-        self._wraps = 0
-        self._win: int | None = None          # index of the open window
-        self._win_min = np.inf
-        self._win_t = 0.0
+        st = self._st = np.zeros(ST_N)          # the per-sample loops' state (ST_*), shared with the kernel
+        st[[ST_LAST_RAW, ST_WIN, ST_A, ST_PREV_TD]] = np.nan     # none yet
+        st[ST_WIN_MIN] = np.inf
+        st[ST_LAST_HOST] = -np.inf
         self._pts_t: list[float] = []          # device time (ns) of each closed window's minimum
         self._pts_y: list[float] = []          # r - t_dev (ns) there
-        self._a = None                         # fitted y = a + d * (t - t_ref)
-        self._d = 0.0
-        self._t_ref = 0.0
-        self._last_host = -np.inf
-        self._corr = 0.0                       # mapping minus the fitted line, slewing to 0 (ns)
-        self._prev_td: float | None = None     # device time of the newest mapped sample (ns)
         self.offset_ns = 0.0
         self.drift_ppm = 0.0
         self.points = 0
@@ -105,35 +112,68 @@ class ClockAligner:
 
         ``restart`` marks samples that begin a new epoch (from the decoder); the batch is split there.
         """
-        t_us = np.asarray(t_us, dtype=np.int64)
-        if np.ndim(r_ns) == 0:          # one receive time for the whole read (the usual case): no array
-            r = [float(r_ns)] * len(t_us)
+        if type(t_us) is not np.ndarray or t_us.dtype != np.int64:
+            t_us = np.asarray(t_us, dtype=np.int64)
+        if isinstance(r_ns, _SCALARS) or np.ndim(r_ns) == 0:   # one receive time for the read (the usual case)
+            r0, r = float(r_ns), _NO_R
         else:
-            r = np.broadcast_to(np.asarray(r_ns, dtype=np.float64), t_us.shape)
+            r0, r = 0.0, np.require(np.broadcast_to(np.asarray(r_ns, dtype=np.float64), t_us.shape), np.float64,
+                                    ["C", "W"])       # the kernel's one signature: writeable, contiguous
         if restart is not None and restart.any():
             cut = np.flatnonzero(restart)
             out = []
             start = 0
             for c in list(cut) + [len(t_us)]:
                 if c > start:
-                    out.append(self._update(t_us[start:c], r[start:c]))
+                    out.append(self._update(t_us[start:c], r0, r[start:c] if len(r) else r))
                 if c < len(t_us):
                     self.restart()
                 start = c
             return np.concatenate(out) if out else np.zeros(0)
-        return self._update(t_us, r)
+        return self._update(t_us, r0, r)
 
-    def _update(self, t_us, r):
+    def _update(self, t_us, r0: float, r: np.ndarray) -> np.ndarray:
+        """One epoch's samples: t_us (n,) raw, received at r (n,) ns, or all at r0 when r is empty."""
         n = len(t_us)
         if n == 0:
             return np.zeros(0)
-        # plain Python per sample: a read carries a few samples, where numpy's per-call cost dominates
-        win_ns = self.p.window_s * 1e9
+        st = self._st
+        host = np.empty(n)
+        win_ns, slew = self._win_ns, self._slew
+        if self.compiled:
+            if len(self._tdev) < n:           # scratch for the kernel, kept between reads
+                self._tdev, self._closed = np.empty(2 * n), np.empty((2 * n, 2))
+            tdev, closed = self._tdev[:n], self._closed
+            k = self._feed(self._arg(t_us, np.int64), r0, r, st, win_ns, slew, closed, tdev, host)
+        else:
+            tdev, closed = self._scan(t_us, r0, r, win_ns)
+            k = len(closed)
+        if k or np.isnan(st[ST_A]):            # a window closed, or no line yet: fit, then map
+            for i in range(k):
+                self._close(closed[i][0], closed[i][1])
+            self._fit()
+            (self._kmap if self.compiled else self._map)(tdev, r0, r, st, slew, host)
+        elif not self.compiled:
+            self._map(tdev, r0, r, st, slew, host)
+        self._arrival[self._arrival_i % len(self._arrival)] = st[ST_LATE] / 1e6
+        self._arrival_i += 1
+        self.offset_ns = float(host[-1] - tdev[-1])
+        return host
+
+    # the reference of kernels.align (plain Python per sample: a read carries a few samples, where numpy's
+    # per-call cost dominates)
+    def _scan(self, t_us, r0: float, r: np.ndarray, win_ns: float) -> tuple[list[float], list[tuple]]:
+        """Device times (ns) of the samples, and the (time, minimum) of each window they close."""
+        st = self._st
+        n = len(t_us)
         tl = t_us.tolist()
-        rl = r if isinstance(r, list) else r.tolist()
+        rl = r.tolist() if len(r) else [r0] * n
         tdev = [0.0] * n
-        changed = self._a is None
-        last_raw, wraps = self._last_raw, self._wraps
+        closed = []
+        last_raw, wraps, win, win_min, win_t = st[ST_LAST_RAW:ST_WIN_T + 1].tolist()
+        last_raw = None if last_raw != last_raw else int(last_raw)       # NaN: none yet
+        wraps = int(wraps)
+        win = None if win != win else win
         for i in range(n):
             raw = tl[i]
             if last_raw is not None and raw - last_raw < -(WRAP_US // 2):
@@ -142,22 +182,24 @@ class ClockAligner:
             td = float(raw + wraps * WRAP_US) * 1e3
             tdev[i] = td
             y = rl[i] - td
-            w = int(td // win_ns)
-            if self._win is None or w > self._win:
-                if self._win is not None:
-                    self._close()
-                    changed = True
-                self._win = w
-                self._win_min = np.inf
-            if w == self._win and y < self._win_min:
-                self._win_min = y
-                self._win_t = td
-        self._last_raw, self._wraps = last_raw, wraps
-        if changed:
-            self._fit()
-        a, d, tref, last = self._a, self._d, self._t_ref, self._last_host
-        corr, prev, slew = self._corr, self._prev_td, self.p.slew_ppm * 1e-6
-        host = np.empty(n)
+            w = float(td // win_ns)
+            if win is None or w > win:
+                if win is not None:
+                    closed.append((win_t, win_min))
+                win = w
+                win_min = np.inf
+            if w == win and y < win_min:
+                win_min = y
+                win_t = td
+        st[ST_LAST_RAW:ST_WIN_T + 1] = (last_raw, wraps, win, win_min, win_t)
+        return tdev, closed
+
+    @staticmethod
+    def _map(tdev, r0: float, r: np.ndarray, st: np.ndarray, slew: float, host: np.ndarray) -> None:
+        """kernels.align_map's reference: host instants from the fitted line and its slewing correction."""
+        n = len(tdev)
+        rl = r.tolist() if len(r) else [r0] * n
+        a, d, tref, last, corr, prev = st[ST_A:ST_PREV_TD + 1].tolist()
         late = 0.0
         for i in range(n):
             td = tdev[i]
@@ -173,54 +215,58 @@ class ClockAligner:
             host[i] = last = h
             if rl[i] - h > late:
                 late = rl[i] - h
-        self._last_host, self._corr, self._prev_td = last, corr, prev
-        self._arrival[self._arrival_i % len(self._arrival)] = late / 1e6
-        self._arrival_i += 1
-        self.offset_ns = last - tdev[-1]
-        return host
+        st[ST_LAST_HOST:ST_LATE + 1] = (last, corr, prev, late)
 
-    def _close(self):
-        self._pts_t.append(self._win_t)
-        self._pts_y.append(self._win_min)
+    def _close(self, t: float, y: float) -> None:
+        self._pts_t.append(float(t))
+        self._pts_y.append(float(y))
         if len(self._pts_t) > self.p.history:
             del self._pts_t[0], self._pts_y[0]
 
     def _fit(self):
-        t = np.array(self._pts_t + ([self._win_t] if np.isfinite(self._win_min) else []))
-        y = np.array(self._pts_y + ([self._win_min] if np.isfinite(self._win_min) else []))
+        st = self._st
+        win_t, win_min = float(st[ST_WIN_T]), float(st[ST_WIN_MIN])
+        t = np.array(self._pts_t + ([win_t] if np.isfinite(win_min) else []))
+        y = np.array(self._pts_y + ([win_min] if np.isfinite(win_min) else []))
         self.points = len(t)
         self.span_s = float(t[-1] - t[0]) * 1e-9 if len(t) else 0.0
         if len(t) == 0:
             return
+        a0, d0, tref0, prev = float(st[ST_A]), float(st[ST_D]), float(st[ST_TREF]), float(st[ST_PREV_TD])
         old = None
-        if self._a is not None and self._prev_td is not None:   # the mapping now, at the newest sample
-            old = self._a + self._d * (self._prev_td - self._t_ref) + self._corr
+        if not np.isnan(a0) and not np.isnan(prev):       # the mapping now, at the newest sample
+            old = a0 + d0 * (prev - tref0) + float(st[ST_CORR])
         if len(self._pts_t) < self.p.min_points or self.span_s < self.p.drift_min_s:
-            self._a, self._d, self._t_ref = float(y[-self.p.recent:].min()), 0.0, 0.0
+            a, d, t_ref = float(y[-self.p.recent:].min()), 0.0, 0.0
         else:
             t = np.array(self._pts_t)
             y = np.array(self._pts_y)
-            a, d, t_ref = lower_envelope_line(t, y)
+            a, d, t_ref = lower_envelope_line(t, y, self._kline if self.compiled else None)
             # a crystal within spec drifts +-100 ppm: a steeper fit is noise over a short span
             lim = self.p.max_drift_ppm * 1e-6
             if abs(d) > lim:
                 d = float(np.clip(d, -lim, lim))
                 a = float(np.min(y - d * (t - t_ref)))
-            self._a, self._d, self._t_ref = a, d, t_ref
-        self.drift_ppm = -self._d * 1e6
+        st[ST_A], st[ST_D], st[ST_TREF] = a, d, t_ref
+        self.drift_ppm = -d * 1e6
         if old is not None:
-            c = old - (self._a + self._d * (self._prev_td - self._t_ref))
-            self._corr = c if abs(c) <= self.p.slew_max_ms * 1e6 else 0.0
+            c = old - (a + d * (prev - t_ref))
+            st[ST_CORR] = c if abs(c) <= self.p.slew_max_ms * 1e6 else 0.0
 
 
-def lower_envelope_line(t: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+def lower_envelope_line(t: np.ndarray, y: np.ndarray, kernel=None) -> tuple[float, float, float]:
     """The line below every point (t_i, y_i) that is closest to them in sum: the edge of their lower
     convex hull above the mean of t (a linear programme whose optimum is that edge).
 
-    Returns (a, d, t_ref) with line(t) = a + d (t - t_ref). Points must be sorted by t.
+    Returns (a, d, t_ref) with line(t) = a + d (t - t_ref). Points must be sorted by t. ``kernel``:
+    ``kernels.envelope_line``, which finds the same edge compiled (this is its reference).
     """
     t_ref = float(t.mean())
     tt = t - t_ref
+    if kernel is not None:
+        out = np.empty(2)
+        kernel(tt, np.ascontiguousarray(y, dtype=np.float64), out)
+        return float(out[0]), float(out[1]), t_ref
     hull: list[int] = []
     for i in range(len(tt)):   # Andrew's monotone chain, lower half
         while len(hull) >= 2:

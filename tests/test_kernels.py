@@ -295,6 +295,10 @@ m = [20, 0, -40] + rng.normal(0, 1, (2000, 3))
 out["estimate"] = fusion.estimate(g, a, m, 100.0)
 f = fusion.make_filter("zhu2004", 3)
 out["transition"] = f.transition(rng.normal(0, 1, (3, 4, 3)), np.full((3, 4), 0.01), np.array([4, 2, 0]))
+from isptrack.align import ClockAligner
+c = ClockAligner()
+out["align"] = np.concatenate([c.update(np.arange(k * 8, k * 8 + 8, dtype=np.int64) * 1000,
+                                        1e9 + k * 8e6 + rng.exponential(3e5)) for k in range(2000)])
 np.savez(sys.argv[1], backend=np.array(kernels.BACKEND or "numpy"), **out)
 '''
 
@@ -314,7 +318,7 @@ def test_the_ahead_of_time_kernels_are_the_jit_kernels_bit_for_bit(tmp_path):
         assert r.returncode == 0, r.stderr
         res[aot] = np.load(path)
     assert str(res["1"]["backend"]) == "aot" and str(res["0"]["backend"]) == "jit"
-    for key in ("zhu2004_robust", "zhu2004_fading", "estimate", "transition"):
+    for key in ("zhu2004_robust", "zhu2004_fading", "estimate", "transition", "align"):
         assert np.isfinite(res["1"][key]).all(), key
         np.testing.assert_array_equal(res["1"][key], res["0"][key], err_msg=key)
 
@@ -339,3 +343,55 @@ def test_a_module_built_from_other_sources_is_never_loaded(tmp_path):
     backend, name, reason = r.stdout.strip().split("|")
     assert backend != "aot" and name != kernels.aot_module_name()
     assert "other sources" in reason and "isptrack kernels --build" in reason
+
+
+def _deliveries(rng, drift_ppm, rate_hz, burst_ms, per_sample, n_reads=6000):
+    """Reads of one pack: (t_us (n,), receive time(s), restart marks or None), through a 32-bit wrap of its
+    clock 20 s in, with a restart (a new epoch) two thirds of the way; bursts of ``burst_ms`` and jitter."""
+    period_us = 1e6 / rate_hz
+    t0 = (1 << 32) - 20_000_000
+    k, t_host, reads = 0, 5e12, []
+    for j in range(n_reads):
+        n = int(rng.integers(1, max(2, int(burst_ms * 1e3 / period_us)) + 2))
+        idx = np.arange(k, k + n)
+        tus = ((t0 + np.floor(idx * period_us)).astype(np.int64)) % (1 << 32)
+        s = t_host + idx * period_us * 1e3 * (1 + drift_ppm * 1e-6)
+        r = s + rng.exponential(2e5, n) if per_sample else float(s[-1] + rng.exponential(2e5))
+        rs = None
+        if j == 2 * n_reads // 3:
+            rs = np.zeros(n, bool)
+            rs[n // 2] = True
+        reads.append((tus, r, rs))
+        k += n
+    return reads
+
+
+@pytest.mark.parametrize("drift_ppm,rate_hz,burst_ms,per_sample", [(80.0, 1000.0, 8.0, False),
+                                                                   (-100.0, 100.0, 16.0, False),
+                                                                   (30.0, 200.0, 2.0, True)])
+def test_compiled_clock_alignment_equals_the_reference_bit_for_bit(drift_ppm, rate_hz, burst_ms, per_sample):
+    # the I/O process maps every read through kernels.align_feed/align_map/envelope_line; the reference is
+    # ClockAligner's Python loops. Same reads (wrap, restart, one receive time a read or one a sample), the
+    # same instants, fits and arrival delays, exactly: a replay gives the same frames on either path
+    from isptrack.align import ClockAligner
+    reads = _deliveries(np.random.default_rng(7), drift_ppm, rate_hz, burst_ms, per_sample)
+    out = {}
+    for compiled in (True, False):
+        c = ClockAligner(compiled=compiled)
+        assert c.compiled is compiled
+        h = np.concatenate([c.update(t, r, rs) for t, r, rs in reads])
+        out[compiled] = (h, c.drift_ppm, c.points, c.span_s, c.offset_ns, c.epochs, c.arrival_ms(99.9))
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    assert out[True][1:] == out[False][1:]
+    assert out[True][5] == 1 and out[True][2] > 20       # the restart was seen; the new epoch fitted a line
+    assert abs(out[True][1] + drift_ppm) < 5    # and found the drift (a pack whose seconds last longer runs slow)
+
+
+def test_compiled_envelope_line_equals_the_reference():
+    from isptrack.align import lower_envelope_line
+    rng = np.random.default_rng(2)
+    for n in (1, 2, 3, 10, 120):
+        for _ in range(50):
+            t = np.sort(rng.uniform(0, 60e9, n))
+            y = 3e5 * t * 1e-9 * rng.choice([-1e-4, 0.0, 1e-4]) + rng.exponential(1e5, n)
+            assert lower_envelope_line(t, y, kernels.envelope_line) == lower_envelope_line(t, y)

@@ -43,6 +43,11 @@ def _calls() -> None:
         fusion.estimate(gyr, acc, mag, 100.0, method=method)
         f = fusion.make_filter(method, 3, compiled=True)
         f.transition(np.zeros((3, 4, 3)), np.full((3, 4), 0.01), np.array([4, 2, 0]))
+    from isptrack.align import ClockAligner
+    c = ClockAligner(compiled=True)
+    for k in range(20):         # 12 s of reads (a line fitted), one receive time a read (the usual case) ...
+        c.update(np.arange(4, dtype=np.int64) * 1000 + k * 600_000, 1e9 + k * 6e8)
+    c.update(np.arange(4, dtype=np.int64) * 1000 + 12_000_000, np.full(4, 13e9))     # ... and one a sample
     from isptrack import protocol as P
     d = P.BinaryDecoder(compiled=True)
     d.feed(P.encode_info(P.Info(1, "BUILD", 1, 0, 100, *P.REFERENCE_LSB)) + P.encode_sample(1, 0, 0, (0,) * 3, (0,) * 3,
