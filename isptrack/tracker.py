@@ -176,6 +176,8 @@ class Tracker:
         self._mag_dist = np.zeros(self.S)                     # disturbance score, 0..1, low-passed
         self.heading_held = np.zeros(self.S)                  # s each segment's heading was held
         self.saturated = np.zeros(self.S, dtype=np.int64)  # saturated samples seen, per segment
+        self._sat_n = np.zeros(self.S, dtype=np.int64)     # the compiled watch's scratch: this step's ...
+        self._quasi_u8 = np.zeros(self.S, dtype=np.uint8)  # ... saturated samples, and quasi-static or not
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, WIDTH) of isptrack.rows ([t_host_ns, gyr, acc, mag])."""
@@ -235,7 +237,9 @@ class Tracker:
             counts = np.empty(self.S, dtype=np.int64)
             K = kernels.queue_take(self._pend, kernels.arg(start, np.int64), self._p1, float(t_ns),
                                    kernels.arg(prev_ns, np.int64), rows, dt, counts, self.last_ns, self.gyr)
-            return rows[:, :K], dt[:, :K], counts
+            if K == Kmax:
+                return rows, dt, counts
+            return np.ascontiguousarray(rows[:, :K]), dt[:, :K], counts     # contiguous: what the kernels take
         ar = self._ar[:Kmax]
         idx = np.minimum(start[:, None] + ar, self._pend.shape[1] - 1)
         win = self._pend[self._seg[:, None], idx]                       # (S, K, WIDTH), a copy
@@ -359,6 +363,9 @@ class Tracker:
         (NaN for a foot without any), for contact detection."""
         if not len(self._feet):
             return
+        if self.compiled:
+            kernels.feet_scan(kernels.arg(rows), counts, self._feet, self._foot_gyr, self._foot_acc)
+            return
         n = counts[self._feet]
         if not rows.shape[1] or not n.any():
             self._foot_gyr[:] = np.nan
@@ -378,17 +385,25 @@ class Tracker:
         rest (the filter's orientation, the field, the joints) runs at most every 20 ms, or at once when
         a lost segment may restart."""
         have = counts > 0
-        valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
-        gyr_r, acc_r = rows[:, :, GYR], rows[:, :, ACC]
-        sat_rows = (np.abs(gyr_r) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
-        sat = sat_rows.any(1)
-        if sat.any():
-            self.saturated += sat_rows.sum(1)
-            self._lost |= sat
-        # quasi-static: every sample of the step near 1 g and slowly turning; the restart waits for 0.1 s of it
-        still = ((np.abs(np.sqrt((acc_r * acc_r).sum(-1)) - 9.80665) < 0.25) &
-                 ((gyr_r * gyr_r).sum(-1) < 0.6**2))
-        quasi = have & ~sat & (still | ~valid_rows).all(1)
+        if self.compiled:                       # the same scan, one call (kernels.watch_scan)
+            sat_n, q = self._sat_n, self._quasi_u8
+            kernels.watch_scan(kernels.arg(rows), counts, self.gyr_sat, sat_n, q)
+            sat, quasi = sat_n > 0, q.astype(bool)
+            if sat.any():
+                self.saturated += sat_n
+                self._lost |= sat
+        else:
+            valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
+            gyr_r, acc_r = rows[:, :, GYR], rows[:, :, ACC]
+            sat_rows = (np.abs(gyr_r) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
+            sat = sat_rows.any(1)
+            if sat.any():
+                self.saturated += sat_rows.sum(1)
+                self._lost |= sat
+            # quasi-static: every sample of the step near 1 g and slowly turning; the restart waits for 0.1 s
+            still = ((np.abs(np.sqrt((acc_r * acc_r).sum(-1)) - 9.80665) < 0.25) &
+                     ((gyr_r * gyr_r).sum(-1) < 0.6**2))
+            quasi = have & ~sat & (still | ~valid_rows).all(1)
         span = dt.sum(1)
         self._quiet = np.where(quasi, self._quiet + span, 0.0)
         self._since += span
@@ -402,7 +417,8 @@ class Tracker:
             return
         f = self.filter
         n = np.maximum(counts, 1)[:, None]
-        acc = (acc_r * valid_rows[:, :, None]).sum(1) / n        # the step's mean accelerometer and magnetometer
+        valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
+        acc = (rows[:, :, ACC] * valid_rows[:, :, None]).sum(1) / n  # the step's mean acc and mag
         mag = (rows[:, :, MAG] * valid_rows[:, :, None]).sum(1) / n
         an = np.sqrt((acc * acc).sum(-1))
         g_est = (f.matrix() if R_ws is None else R_ws)[:, 2, :]   # the world's up in sensor axes

@@ -142,7 +142,10 @@ def test_without_executable_memory_the_ahead_of_time_kernels_or_the_numpy_refere
 @pytest.mark.parametrize("correct_hz", [None, 100.0])
 def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
     # 15 segments, samples arriving up to 20 ms ahead of the tick's instant in uneven batches (and one
-    # burst that makes the queue grow), one segment silent for a while: frame by frame the same
+    # burst that makes the queue grow), one segment silent for a while; half the segments still for a
+    # while (two of them at the edge of the stillness test), one saturating its gyro meanwhile (the
+    # lost-track watch restarts it): frame by frame
+    # the same, the feet's energy, the flags and the watch's counters too
     from isptrack.body import SEGMENTS
     from isptrack.tracker import Tracker
     rng = np.random.default_rng(6)
@@ -168,17 +171,29 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
             rows[i, :n[i], 1:4] = rng.normal(0, 1.0, (n[i], 3))
             rows[i, :n[i], 4:7] = [0.0, 0.0, 9.81] + rng.normal(0, 0.3, (n[i], 3))
             rows[i, :n[i], 7:10] = [0.0, 21.0, -45.0] + rng.normal(0, 0.5, (n[i], 3))
+            if 100 <= k < 450 and i < 8:                      # still: near 1 g, turning slowly
+                rows[i, :n[i], 1:4] = rng.normal(0, 0.05, (n[i], 3))
+                rows[i, :n[i], 4:7] = [0.0, 0.0, 9.80665] + rng.normal(0, 0.12 if i >= 6 else 0.02, (n[i], 3))
+            if k in (150, 151) and i == 2 and n[i]:
+                rows[i, 0, 2] = 40.0                          # beyond the gyro's range: saturated
         res = {}
         for compiled in (True, False):
             trackers[compiled].push_many(rows, n)
             res[compiled] = trackers[compiled].tick(t_tick - 20_000_000)
         a, b = res[True], res[False]
+        np.testing.assert_array_equal(a.flags, b.flags)
+        np.testing.assert_array_equal(trackers[True]._foot_gyr, trackers[False]._foot_gyr)
+        np.testing.assert_array_equal(trackers[True]._foot_acc, trackers[False]._foot_acc)
+        np.testing.assert_array_equal(trackers[True]._quiet, trackers[False]._quiet)   # still or not, alike
         np.testing.assert_array_equal(a.valid, b.valid)
         np.testing.assert_array_equal(a.consumed, b.consumed)
         np.testing.assert_array_equal(a.last_ns, b.last_ns)
         np.testing.assert_allclose(a.pose.quat, b.pose.quat, atol=1e-9)
         np.testing.assert_allclose(a.pose.p_dist, b.pose.p_dist, atol=1e-9)
     assert a.valid.all() and trackers[True].pending() == trackers[False].pending() > 0
+    for name in ("saturated", "recoveries"):
+        np.testing.assert_array_equal(getattr(trackers[True], name), getattr(trackers[False], name), err_msg=name)
+    assert trackers[True].saturated[2] > 0 and trackers[True].recoveries[2] > 0
 
 
 def _variants():

@@ -1,11 +1,13 @@
-"""Compiled twins of isptrack.tracker.Tracker's queue of samples: adding rows, taking them up to an instant."""
+"""Compiled twins of isptrack.tracker.Tracker's queue of samples (adding rows, taking them up to an instant)
+and of its per-sample scans of a tick's rows (the feet's energy for contacts, saturation and stillness for
+the lost-track watch)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from isptrack.kernels import _jit
-from isptrack.rows import GYR0, WIDTH, T
+from isptrack.rows import ACC0, GYR0, WIDTH, T
 
 
 @_jit
@@ -47,3 +49,53 @@ def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr
                 gyr[i, c] = rows[i, n - 1, GYR0 + c]
         K = max(K, n)
     return K
+
+
+@_jit
+def feet_scan(rows, counts, feet, foot_gyr, foot_acc):
+    """``Tracker._foot_energy``: for each foot feet[j] (F,), the largest gyro rate (rad/s) and accelerometer
+    departure from 1 g (m/s^2) among rows[feet[j], :counts[feet[j]]] (S, K, WIDTH), into foot_gyr and
+    foot_acc (F,); NaN for a foot without a sample."""
+    for j in range(feet.shape[0]):
+        i = feet[j]
+        n = counts[i]
+        if n == 0:
+            foot_gyr[j] = np.nan
+            foot_acc[j] = np.nan
+            continue
+        g = 0.0
+        a = 0.0
+        for k in range(n):
+            x, y, z = rows[i, k, GYR0], rows[i, k, GYR0 + 1], rows[i, k, GYR0 + 2]
+            gg = np.sqrt(x * x + y * y + z * z)
+            x, y, z = rows[i, k, ACC0], rows[i, k, ACC0 + 1], rows[i, k, ACC0 + 2]
+            aa = abs(np.sqrt(x * x + y * y + z * z) - 9.80665)
+            if gg > g:
+                g = gg
+            if aa > a:
+                a = aa
+        foot_gyr[j] = g
+        foot_acc[j] = a
+
+
+@_jit
+def watch_scan(rows, counts, gyr_sat, sat_n, quasi):
+    """``Tracker._watch``'s per-sample scan of a Kalman step's rows (S, K, WIDTH): per segment i, sat_n[i]
+    (S,) the samples of rows[i, :counts[i]] with a gyro axis at or beyond gyr_sat[i] (rad/s), and quasi[i]
+    (S,) 1 where there are samples, none saturated, every one near 1 g (within 0.25 m/s^2) and turning
+    slowly (under 0.6 rad/s), else 0."""
+    for i in range(rows.shape[0]):
+        n = counts[i]
+        lim = gyr_sat[i]
+        s = 0
+        still = True
+        for k in range(n):
+            x, y, z = rows[i, k, GYR0], rows[i, k, GYR0 + 1], rows[i, k, GYR0 + 2]
+            if abs(x) >= lim or abs(y) >= lim or abs(z) >= lim:
+                s += 1
+            w2 = x * x + y * y + z * z
+            x, y, z = rows[i, k, ACC0], rows[i, k, ACC0 + 1], rows[i, k, ACC0 + 2]
+            if not (abs(np.sqrt(x * x + y * y + z * z) - 9.80665) < 0.25 and w2 < 0.6**2):
+                still = False
+        sat_n[i] = s
+        quasi[i] = 1 if n > 0 and s == 0 and still else 0
