@@ -22,13 +22,13 @@ def errors(pm: PortManager) -> tuple[float, float, float]:
     for p in pm.ports:
         for d in p.devices.values():
             a = d.aligner
-            if a._a is None:
+            if a.device_ns is None or a.line_ns(np.zeros(1)) is None:
                 continue
             dev = [s for _, ss in hub.bodies.values() for s in ss if s.isp.segment == d.segment][0].isp.dev
-            last = a._last_raw + a._wraps * 2**32        # unwrapped, as the aligner counts
+            last = a.device_ns / 1e3                     # unwrapped, as the aligner counts
             tus = np.arange(last - 1_000_000, last, 10_000, dtype=np.float64)
             td = tus * 1e3
-            est = td + a._a + a._d * (td - a._t_ref)
+            est = a.line_ns(td)
             true = hub.t0_ns + (tus - dev.clock0_us) / (1 + dev.drift_ppm * 1e-6) * 1e3
             errs.append(np.abs(est - true).max() / 1e6)
             drifts.append(abs(a.drift_ppm - dev.drift_ppm))

@@ -102,6 +102,20 @@ class ClockAligner:
     def converged(self) -> bool:
         return self.span_s >= self.p.converged_s
 
+    @property
+    def device_ns(self) -> float | None:
+        """The newest sample's device time, unwrapped (ns, as the fit counts it); None before any."""
+        raw = self._st[ST_LAST_RAW]
+        return None if np.isnan(raw) else float(raw + self._st[ST_WRAPS] * WRAP_US) * 1e3
+
+    def line_ns(self, t_dev_ns: np.ndarray) -> np.ndarray | None:
+        """The fitted mapping at device times t_dev_ns (unwrapped ns, as :attr:`device_ns`): host ns, without
+        the correction still slewing towards it; None before the first fit. For diagnostics and benches."""
+        a, d, tref = self._st[ST_A], self._st[ST_D], self._st[ST_TREF]
+        if np.isnan(a):
+            return None
+        return t_dev_ns + a + d * (t_dev_ns - tref)
+
     def restart(self):
         """The device restarted: forget the old epoch."""
         self.epochs += 1

@@ -21,6 +21,11 @@ def test_recovers_offset_and_drift_through_bursts_and_wrap():
     assert np.abs(err_ms[s > 30]).max() < 0.5
     assert abs(a.drift_ppm - 70) < 3
     assert np.all(np.diff(est) > 0)
+    # the fitted line, as diagnostics read it: at the newest device time (unwrapped past the wrap), the
+    # newest sample's true instant
+    assert a.device_ns == (2**32 - 5_000_000 + np.floor(s[-1] * (1 + drift) * 1e6)) * 1e3
+    assert abs(float(a.line_ns(np.array([a.device_ns]))[0]) - (5e12 + s[-1] * 1e9)) < 0.5e6
+    assert ClockAligner().line_ns(np.zeros(1)) is None and ClockAligner().device_ns is None
 
 
 def test_restart_starts_a_new_epoch():
