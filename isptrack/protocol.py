@@ -178,6 +178,9 @@ class Decoded:
     samples: SampleBatch
     infos: list[Info] = field(default_factory=list)
     restarts: list[int] = field(default_factory=list)   # device ids that restarted or were swapped
+    # what the compiled scan knows for free, so that readers skip looking (True: maybe, look)
+    several_devices: bool = True     # the samples may be of more than one device
+    any_restart: bool = True         # some sample may begin an epoch (samples.restart)
 
 
 @dataclass
@@ -318,7 +321,7 @@ class BinaryDecoder(_Decoder):
             self._ktus = np.full(256, -1, dtype=np.int64)
             self._krs = np.zeros(256, dtype=np.uint8)
             self._cnt = np.zeros(kp.N_COUNTERS, dtype=np.int64)
-            self._res = np.zeros(4, dtype=np.int64)
+            self._res = np.zeros(5, dtype=np.int64)
             self._rsdev = np.zeros(64, dtype=np.int64)
             for d, st in self._t.devs.items():
                 self._set_scale(d, st)
@@ -381,9 +384,11 @@ class BinaryDecoder(_Decoder):
             out.samples = _EMPTY
             return out
         rs = restart.view(bool)
+        out.any_restart = bool(res[4])
         if len(cuts) == 1 and not res[3]:           # the usual read: one device, no INFO
             out.samples = SampleBatch(ints[:k, 0], ints[:k, 1], ints[:k, 2], rs[:k], vals[:k, 0:3], vals[:k, 3:6],
                                       vals[:k, 6:9])
+            out.several_devices = False
             return out
         batches = []                                 # as convert makes them: per stretch, per device in
         cuts.append(k)                               # the order each first appears

@@ -444,7 +444,11 @@ class PortManager(Reader):
         if not len(s):
             return
         devs = s.dev
-        uniq = (int(devs[0]),) if (devs == devs[0]).all() else tuple(set(devs.tolist()))
+        if not out.several_devices or (devs == devs[0]).all():
+            uniq = (int(devs[0]),)
+        else:
+            uniq = tuple(set(devs.tolist()))
+        rs_all = s.restart if out.any_restart else None      # None: no sample begins an epoch
         for dev in uniq:
             d = p.devices.get(dev)
             sel = slice(None) if len(uniq) == 1 else (devs == dev)
@@ -461,7 +465,8 @@ class PortManager(Reader):
                     rec.write(r)
                 if tap is not None:
                     tap.append(r)     # deque.append: atomic, bounded (maxlen)
-            self.ingest(d, s.t_us[sel], t_rx, s.restart[sel], s.gyr[sel], s.acc[sel], s.mag[sel])
+            self.ingest(d, s.t_us[sel], t_rx, None if rs_all is None else rs_all[sel], s.gyr[sel], s.acc[sel],
+                        s.mag[sel])
 
     def ingest(self, d: DeviceStats, t_us, t_rx: int, restart, gyr, acc, mag) -> np.ndarray:
         """One read's samples of one device: host times, sensor calibration, into the segment's buffer.

@@ -171,6 +171,9 @@ def _feed_all(d, stream, cuts):
     for n in cuts + [len(stream)]:
         r = d.feed(bytes(stream[pos:pos + n]))
         pos += n
+        # what the reader skips looking at when the decoder says so ("True: maybe") must hold
+        assert r.any_restart or not r.samples.restart.any()
+        assert r.several_devices or len(set(r.samples.dev.tolist())) <= 1
         for f in out:
             out[f].append(getattr(r.samples, f))
         restarts += r.restarts

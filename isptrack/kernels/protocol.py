@@ -18,18 +18,30 @@ from isptrack.protocol import INFO_LEN, MAX_LEN, MSG_INFO, MSG_SAMPLE, SAMPLE_LE
 C_FRAMES, C_RESYNCS, C_DISCARDED, C_BAD_LENGTH, C_FALSE_SYNC, C_CRC, C_UNKNOWN = 0, 1, 2, 3, 4, 5, 6
 C_DUPLICATES, C_RESTARTS, C_GAPS, C_LOST, C_NO_INFO, C_SAMPLES, N_COUNTERS = 7, 8, 9, 10, 11, 12, 16
 # res: [samples written, restart device ids written to rsdev, offset of an INFO frame's start (-1: none),
-#       1 if the samples written are of more than one device]
+#       1 if the samples written are of more than one device, samples written that begin an epoch]
+
+
+def _crc_table() -> np.ndarray:
+    """CRC-16/CCITT-FALSE of each byte value shifted in: the byte-at-a-time table (256,)."""
+    t = np.zeros(256, dtype=np.int64)
+    for b in range(256):
+        crc = b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+            crc &= 0xFFFF
+        t[b] = crc
+    return t
+
+
+_CRC_TABLE = _crc_table()     # a global: frozen into the compiled code
 
 
 @_jit
 def _crc(buf, start, stop):
-    """CRC-16/CCITT-FALSE of buf[start:stop]."""
+    """CRC-16/CCITT-FALSE of buf[start:stop], a byte at a time by table (8x fewer steps than bit by bit)."""
     crc = 0xFFFF
     for k in range(start, stop):
-        crc ^= np.int64(buf[k]) << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-            crc &= 0xFFFF
+        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ np.int64(buf[k])) & 0xFF]
     return crc
 
 
@@ -145,6 +157,7 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
             ints[k, 1] = seq
             ints[k, 2] = t
             restart[k] = rs
+            res[4] += rs
             for c in range(9):
                 vals[k, c] = np.float64(_i16(buf, i + 11 + 2 * c)) * scale[d, c]
             res[0] = k + 1
