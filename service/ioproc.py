@@ -457,7 +457,7 @@ class IoProcess(Reader):
                 break
             self._spawn()
 
-    def _read_exact(self, f, n: int) -> bytes | None:
+    def _read_exact(self, f, n: int) -> bytearray | None:
         """n bytes from the pipe (reads may return less), or None at its end; :class:`_Hung` when nothing
         came for ``hang_s`` (the child reports its state ten times a second, so silence means it hangs)."""
         buf = bytearray()
@@ -468,7 +468,7 @@ class IoProcess(Reader):
             if not chunk:
                 return None
             buf += chunk
-        return bytes(buf)
+        return buf          # a bytearray: the sample rows read from it are writeable, as kernels take them
 
     def _receive(self, f) -> str:
         """Frames from the child until its end; one that cannot be used is counted and skipped. Returns
@@ -500,13 +500,12 @@ class IoProcess(Reader):
                     log.warning("I/O process frame %d unusable (%s: %s): skipped", self.bad_frames,
                                 type(e).__name__, e)
 
-    def _samples(self, body: bytes) -> None:
+    def _samples(self, body: bytearray) -> None:
         S = len(self.store.segments)
         K = struct.unpack_from("<q", body)[0]
         counts = np.frombuffer(body, dtype=np.int64, count=S, offset=8)
         rows = np.frombuffer(body, dtype=np.float64, count=S * K * WIDTH, offset=8 + 8 * S).reshape(S, K, WIDTH)
-        for i in np.flatnonzero(counts):
-            self.store.push(int(i), rows[i, :counts[i]])
+        self.store.push_many(rows, counts)
         self._streamed = True
 
     def _message(self, m: dict) -> None:

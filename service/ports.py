@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import serial
 
-from isptrack import recording
+from isptrack import kernels, recording
 from isptrack.align import ClockAligner
 from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
@@ -61,6 +61,7 @@ class SampleStore:
         self._lock = threading.Lock()
         self.dropped = np.zeros(S, dtype=np.int64)
         self.total = np.zeros(S, dtype=np.int64)
+        self._kernel = kernels.ENABLED
 
     def push(self, i: int, rows: np.ndarray) -> None:
         """Append rows (n, 10) to segment ``i``'s FIFO."""
@@ -83,6 +84,18 @@ class SampleStore:
                 self.dropped[i] += over
             a[have:have + n] = rows
             self._n[i] = have + n
+
+    def push_many(self, rows: np.ndarray, counts: np.ndarray) -> None:
+        """Append rows[i, :counts[i]] (S, K, 10) to every segment's FIFO at once (counts (S,) int64): one
+        lock, and one compiled copy (kernels.queue_push) when every FIFO has room; else segment by segment
+        as :meth:`push` (which drops the oldest)."""
+        with self._lock:
+            if self._kernel and int((self._n + counts).max()) <= self.cap:
+                self.total += counts
+                kernels.queue_push(self._a, self._n, kernels.arg(rows), kernels.arg(counts, np.int64))
+                return
+        for i in np.flatnonzero(counts):
+            self.push(int(i), rows[i, :counts[i]])
 
     def drain(self) -> tuple[np.ndarray, np.ndarray]:
         """Everything buffered, oldest first: rows (S, K, 10) (a copy; past each segment's count, stale)

@@ -182,6 +182,29 @@ def test_the_sample_store_drains_every_segment_at_once_and_drops_the_oldest_when
     assert list(out[0, :, 0]) == list(range(12, 20)) and st.dropped[0] == 12
 
 
+@pytest.mark.parametrize("kernel", [True, False])
+def test_the_sample_store_takes_every_segment_at_once_as_one_push_each(kernel):
+    # push_many (the I/O process's cycle frames, through the compiled copy where every FIFO has room) keeps
+    # the same rows, totals and drops as a push per segment, overflowing FIFOs included
+    rng = np.random.default_rng(4)
+    a, b = SampleStore(["head", "hand_r", "foot_l"], capacity=16), SampleStore(["head", "hand_r", "foot_l"], 16)
+    a._kernel = kernel and a._kernel
+    for k in range(40):
+        counts = rng.integers(0, 6, 3)
+        if k == 20:
+            counts[1] = 30                  # more than the capacity in one go
+        rows = rng.normal(size=(3, int(counts.max()), 10))
+        a.push_many(rows, counts)
+        for i in range(3):
+            b.push(i, rows[i, :counts[i]])
+        if k % 7 == 6:                      # the loop drains now and then; the FIFOs fill in between
+            (ra, na), (rb, nb) = a.drain(), b.drain()
+            assert list(na) == list(nb)
+            for i in range(3):
+                np.testing.assert_array_equal(ra[i, :na[i]], rb[i, :nb[i]])
+    assert list(a.total) == list(b.total) and list(a.dropped) == list(b.dropped) and a.dropped[1] > 0
+
+
 @pytest.mark.parametrize("compiled", [True, False])
 def test_the_sample_store_hands_its_rows_straight_to_the_trackers_queue(compiled):
     from isptrack.tracker import Tracker

@@ -133,15 +133,15 @@ def use(compiled: bool | None = None) -> bool:
 
 
 def arg(a, dtype=np.float64) -> np.ndarray:
-    """An array argument for a kernel: C-contiguous, writeable, of ``dtype``. numba compiles one version
+    """An array argument for a kernel: C-contiguous, writeable, aligned, of ``dtype``. numba compiles one version
     per layout, so a strided or read-only view would cost a compilation at its first use (seconds, in the
     middle of the loop); this copies such views, which are small. The usual case, an array that is all of
     that already, is checked first (np.require alone costs 0.8 us a call, a dozen calls a tick)."""
     if type(a) is np.ndarray and a.dtype == dtype:
         fl = a.flags
-        if fl.c_contiguous and fl.writeable:
+        if fl.c_contiguous and fl.writeable and fl.aligned:
             return a
-    return np.require(a, dtype, ["C", "W"])
+    return np.require(a, dtype, ["C", "W", "A"])
 
 
 def _jit(f):
