@@ -35,6 +35,7 @@ FLAG_RECOVERING = 8    # the filter lost track (gyro saturated, or disagreed wit
 FLAG_MOUNT_UNCERTAIN = 16   # the pack's turn about its segment's long axis is not yet confirmed by motion
 FLAG_HEADING_HELD = 32      # the segment's heading is held by its joints (its magnetometer is disturbed)
 FUNCTIONAL_HZ = 50.0   # rate at which ticks feed the functional calibration's statistics
+_NEVER = np.iinfo(np.int64).max   # the age of a segment without a sample (np.iinfo costs microseconds a call)
 
 
 @dataclass
@@ -306,7 +307,7 @@ class Tracker:
             if rows.shape[1]:
                 self._watch(rows, dt, counts)
         have = self.last_ns >= 0
-        age = np.where(have, t_ns - self.last_ns, np.iinfo(np.int64).max)
+        age = np.where(have, t_ns - self.last_ns, _NEVER)
         valid = have & (age <= self.timeout_ns) & f.initialised
         ahead = np.where(valid, age * 1e-9, 0.0)
         R_ws = f.matrix(ahead, self._pre, self.gyr)
