@@ -198,5 +198,12 @@ def pack(obj: dict) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
+def packer():
+    """A packing function with the bytes of :func:`pack`, for one thread's hot path: it keeps its
+    ``msgpack.Packer`` (``packb`` makes one every call: 1.8 against 0.8 us a joint message). Not to be
+    shared between threads."""
+    return msgpack.Packer(use_bin_type=True).pack
+
+
 def unpack(data: bytes) -> dict:
     return msgpack.unpackb(data, raw=False)

@@ -107,6 +107,7 @@ class ZenohApi:
                     self._on_matching((kind, k), True)
         # the per-key messages are packed and put by a thread of their own, after the frame: the loop's tick
         # hands it the frame's dict and goes on (29 puts were half of a tick's work at 240 Hz)
+        self._pack_frame = msg.packer()                # the loop's own (frames are packed on its thread only)
         self._perkey = collections.deque(maxlen=8)     # the frames still to split; a full queue drops the oldest
         ph = d.cfg.publish.perkey_hz                   # every k-th tick (29 messages a tick: ~15 % of a core at 240 Hz)
         self.perkey_every = max(1, math.ceil(d.cfg.loop.rate_hz / ph - 1e-9)) if ph > 0 else 1
@@ -171,7 +172,7 @@ class ZenohApi:
     def send_frame(self, fr: dict) -> bytes:
         """Publish one frame dict: the frame key, and the per-key messages (every perkey_every-th tick) to
         the thread that splits them. Returns the packed frame."""
-        data = msg.pack(fr)
+        data = self._pack_frame(fr)
         self.pub_frame.put(data)
         if (self.joints_on or self.segments_on) and fr["tick"] % self.perkey_every == 0:
             with self._perkey_cv:
@@ -185,6 +186,7 @@ class ZenohApi:
         """The thread that splits each frame into its per-joint and per-segment messages, in tick order."""
         if self.d.ports.rt_priority > 0:          # as the reader's (none in a replay)
             realtime.set_fifo(self.d.ports.rt_priority)
+        pack_perkey = msg.packer()                # this thread's own
         while True:
             with self._perkey_cv:
                 while not self._perkey and not self._perkey_stop:
@@ -193,12 +195,12 @@ class ZenohApi:
                     return
                 fr = self._perkey.popleft()
             try:
-                pubs = self._joint_list
+                pubs, pack = self._joint_list, pack_perkey
                 for j in self.joints_on:
-                    pubs[j].put(msg.pack(msg.joint_dict(fr, j)))
+                    pubs[j].put(pack(msg.joint_dict(fr, j)))
                 pubs = self._segment_list
                 for i in self.segments_on:
-                    pubs[i].put(msg.pack(msg.segment_dict(fr, i)))
+                    pubs[i].put(pack(msg.segment_dict(fr, i)))
             except Exception as e:  # zenoh refusing a put must not stop the thread
                 log.warning("per-key publish failed: %s", e)
 

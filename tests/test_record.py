@@ -98,6 +98,9 @@ def test_replay_is_deterministic_bit_for_bit(rec, tmp_path):
     Frame.model_validate(frames[-1])
     ticks = [x["tick"] for x in frames]
     assert ticks == list(range(len(ticks)))
+    # the loop's own packer (messages.packer) makes the bytes messages.pack makes
+    from isptrack import messages
+    assert b"".join(messages.pack(x) for x in frames) == outs[0]
 
 
 def test_sigkill_loses_at_most_the_last_second(tmp_path):
