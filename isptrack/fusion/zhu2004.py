@@ -34,6 +34,14 @@ _EYE3_5 = np.eye(3)[None, None, :, None, :]   # broadcasts to (B, 2, 3, 2, 3)
 G = 9.80665
 
 
+
+def _lanes(v, n: int) -> np.ndarray:
+    """v (a scalar or (n,)) as an (n,) float64 array for a kernel: an array that is one already is passed
+    as it is (np.broadcast_to's read-only view would be copied again by kernels.arg)."""
+    if type(v) is np.ndarray and v.shape == (n,) and v.dtype == np.float64:
+        return v
+    return np.broadcast_to(np.asarray(v, dtype=float), (n,))
+
 @dataclass(frozen=True)
 class Zhu2004Params:
     """Tunables. Noise densities so that per-sample std = density * sqrt(rate)."""
@@ -561,9 +569,9 @@ class Zhu2004:
     def _step_compiled(self, Phi, dt, acc, mag, run, navg, gyr, M):
         """:meth:`_step` in one compiled call (isptrack.kernels), the state updated in place."""
         a, n = kernels.arg, self.n
-        kernels.zhu_step(a(Phi), a(np.broadcast_to(dt, (n,))), a(acc), a(mag), a(run, np.bool_),
-                         a(np.broadcast_to(navg, (n,))), a(gyr), self._eye3_b if M is None else a(M), M is not None,
-                         self.coef, self._ridge, *self.state.arrays())
+        kernels.zhu_step(a(Phi), a(_lanes(dt, n)), a(acc), a(mag), a(run, np.bool_), a(_lanes(navg, n)), a(gyr),
+                         self._eye3_b if M is None else a(M), M is not None, self.coef, self._ridge,
+                         *self.state.arrays())
 
     def run(self, gyr, acc, mag, dt) -> tuple[np.ndarray, np.ndarray]:
         """The batch API: :meth:`update` with every lane at every sample of whole recordings, gyr, acc, mag
@@ -602,7 +610,7 @@ class Zhu2004:
         if self.compiled:
             out = np.empty((self.n, 3, 3))
             a = kernels.arg
-            ahead = a(np.broadcast_to(np.asarray(0.0 if dt_ahead is None else dt_ahead, dtype=float), (self.n,)))
+            ahead = a(_lanes(0.0 if dt_ahead is None else dt_ahead, self.n))
             kernels.zhu_orientation(self.x, a(w), ahead, self._eye3_b if pre is None else a(pre), pre is not None,
                                     out)
             return out
