@@ -206,6 +206,9 @@ class IspConfig(_Model):
     acc_lsb: float | None = Field(None, gt=0.0)
     gyr_lsb: float | None = Field(None, gt=0.0)
     mag_lsb: float | None = Field(None, gt=0.0)
+    low_latency: bool = Field(True, description="ask the serial driver to deliver bytes at once "
+                                                "(ASYNC_LOW_LATENCY: an FTDI adapter's latency timer 16 -> 1 ms); "
+                                                "skipped where the port has no such setting, and health says so")
 
     @field_validator("segment")
     @classmethod

@@ -101,6 +101,7 @@ def isp_health(daemon, res=None) -> list[dict]:
             "clock_offset_ms": d.clock_offset_ms, "clock_drift_ppm": d.clock_drift_ppm,
             "clock_converged": d.clock_converged,
             "arrival_ms_p50": _ms(d.arrival_ms_p50), "arrival_ms_p999": _ms(d.arrival_ms_p999),
+            "low_latency": d.low_latency,
             "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,
             "ignoring": ignoring, "last_error": d.last_error,
             "sensor_calibration": ({"key": d.cal_key, **d.cal.quality} if d.cal is not None else None),

@@ -64,6 +64,7 @@ class IspSpec:
     acc_lsb: float | None = None
     gyr_lsb: float | None = None
     mag_lsb: float | None = None
+    low_latency: bool = True
 
 log = logging.getLogger("isptrack.ioproc")
 

@@ -159,10 +159,27 @@ class Port:
         self.bytes = 0
         self.first_rx_after_open_ns = 0
         self.opening = False             # an open is under way in its own thread (it may block: socket://)
+        self.low_latency_wanted = isps[0].low_latency
+        self.low_latency: bool | None = None   # as the driver took it at the last open (None: no such setting)
 
     @property
     def is_open(self) -> bool:
         return self.ser is not None
+
+
+def low_latency(ser) -> tuple[bool | None, str]:
+    """Ask the serial driver to hand bytes over at once (``ASYNC_LOW_LATENCY``, pyserial's
+    ``set_low_latency_mode``): Linux's ftdi_sio then sets the adapter's latency timer to 1 ms (16 ms from
+    the factory, which delivers each ISP's samples in 16 ms bursts). (True, "") if the driver took it,
+    (False, why) if it refused (a pseudo-terminal, a driver without the setting), (None, "") for ports that
+    have no such setting (sim://, socket://, loop://, another platform)."""
+    if not hasattr(ser, "set_low_latency_mode"):
+        return None, ""
+    try:
+        ser.set_low_latency_mode(True)
+        return True, ""
+    except (ValueError, OSError) as e:
+        return False, str(e)
 
 
 def by_port(isps: list[IspConfig]) -> dict[str, list[IspConfig]]:
@@ -242,7 +259,8 @@ class PortManager(Reader):
                 d.segment, d.index, p.url, d.device, d.serial, p.is_open, d.rate_hz, d.samples,
                 c.lost_samples + c.dropped_no_info, c.crc_errors + c.malformed + c.bad_length, c.resyncs,
                 c.restarts, p.reconnects, d.aligner.offset_ns / 1e6, d.aligner.drift_ppm, d.aligner.converged,
-                p.last_error or None, d.cal_key, d.cal, d.aligner.arrival_ms(50.0), d.aligner.arrival_ms(99.9)))
+                p.last_error or None, d.cal_key, d.cal, d.aligner.arrival_ms(50.0), d.aligner.arrival_ms(99.9),
+                p.low_latency))
         return out
 
     @property
@@ -360,9 +378,9 @@ class PortManager(Reader):
                 # exclusive: a second daemon or isptrack list must not silently take this port's bytes
                 ser = serial.serial_for_url(p.url, baudrate=p.baud, timeout=0, exclusive=True)
                 ser.fileno()
-                res = (p, ser, None)
+                res = (p, ser, None, *(low_latency(ser) if p.low_latency_wanted else (None, "")))
             except Exception as e:  # SerialException, OSError, ValueError: all mean "not now"
-                res = (p, None, e)
+                res = (p, None, e, None, "")
             self._opened.append(res)
             try:
                 os.write(self._wake_w, b"o")
@@ -371,7 +389,7 @@ class PortManager(Reader):
                     res[1].close()
         threading.Thread(target=opener, name=f"isptrack-open-{p.url}", daemon=True).start()
 
-    def _opened_one(self, p: Port, ser, e) -> None:
+    def _opened_one(self, p: Port, ser, e, low: bool | None = None, why: str = "") -> None:
         p.opening = False
         if self._stop.is_set():
             if ser is not None:
@@ -386,6 +404,10 @@ class PortManager(Reader):
             return
         fd = ser.fileno()
         p.ser, p.fd = ser, fd
+        if low is False and p.low_latency is not False:      # said once, not at every reopen
+            log.info("%s: no low-latency mode (%s); an FTDI adapter then delivers in bursts of its latency "
+                     "timer (deploy/99-isptrack.rules sets it to 1 ms)", p.url, why)
+        p.low_latency = low
         p.first_rx_after_open_ns = 0
         if p.opens:
             p.reconnects += 1

@@ -44,6 +44,7 @@ class DeviceStatus:
     cal: object                 # isptrack.calib.SensorCalibration or None
     arrival_ms_p50: float | None = None    # reads' arrival delay after their oldest sample's instant, ms
     arrival_ms_p999: float | None = None   # (isptrack.align.ClockAligner.arrival_ms; None before a read)
+    low_latency: bool | None = None        # the driver delivers at once (True), refused it (False), n/a (None)
 
 
 class Reader(ABC):

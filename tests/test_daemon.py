@@ -206,6 +206,7 @@ def test_health_and_status(run):
         assert abs(by[s]["rate_hz"] - r) < 0.1 * r, (s, by[s]["rate_hz"])
         assert by[s]["corrupt"] == 0
         assert abs(by[s]["clock_drift_ppm"]) <= 150
+        assert by[s]["low_latency"] is False          # asked, and refused by a pseudo-terminal
         if h.uptime_s < 25:
             assert by[s]["clock_converged"] is False       # the clock fit spans 30 s only after 30 s
     # the loop stays on its grid: every slot since the first tick was either ticked or counted skipped

@@ -369,3 +369,27 @@ def test_the_io_thread_reads_nothing_while_the_loop_runs_a_tick():
     finally:
         pm.stop()
     assert during == 0 and after >= 100           # 150 ms of 1 kHz samples, read at once after the tick
+
+
+def test_low_latency_is_asked_of_serial_drivers_and_health_says_what_they_answered(tmp_path):
+    # a real pseudo-terminal has no ASYNC_LOW_LATENCY (the ioctl is refused): False, and it streams all the
+    # same; a port configured not to ask: None; a sim:// port has no such setting: None
+    w = start_writer(tmp_path, "--seconds", "2")
+    pm = PortManager([IspConfig(segment="head", port=str(tmp_path / "head")),
+                      IspConfig(segment="hand_r", port=str(tmp_path / "hand_r"), low_latency=False),
+                      IspConfig(segment="foot_l", port="sim://foot_l?rate=100")])
+    pm.start()
+    try:
+        wait_open(pm)
+        w.stdin.write("go\n")
+        w.stdin.flush()
+        t = time.monotonic() + 10
+        while time.monotonic() < t and not all(s.samples for s in pm.status()):
+            time.sleep(0.05)
+        got = {s.segment: (s.low_latency, s.samples) for s in pm.status()}
+    finally:
+        pm.stop()
+        w.kill()
+        w.wait(10)
+    assert got["head"][0] is False and got["hand_r"][0] is None and got["foot_l"][0] is None
+    assert all(n > 0 for _, n in got.values())
