@@ -209,6 +209,9 @@ def test_health_and_status(run):
         assert by[s]["low_latency"] is False          # asked, and refused by a pseudo-terminal
         if h.uptime_s < 25:
             assert by[s]["clock_converged"] is False       # the clock fit spans 30 s only after 30 s
+    # the operator's view says which ports deliver in bursts (every pseudo-terminal here)
+    r = subprocess.run([tool("isptrack"), "health", "-e", run.endpoint], capture_output=True, text=True, timeout=60)
+    assert "no low-latency mode on 15 port(s)" in r.stdout, r.stdout + r.stderr
     # the loop stays on its grid: every slot since the first tick was either ticked or counted skipped
     # (how many ticks overran depends on the machine's load: a shared CI runner once saw 11 %, and timing
     # goals belong to bench/bench_daemon.py)

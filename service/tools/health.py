@@ -52,4 +52,8 @@ def run(args) -> int:
             print(f"{x['segment']:<12} {'yes' if x['valid'] else 'NO':<3} {x['rate_hz']:>7.1f} {x['lost']:>6} "
                   f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}{unit} {age:>7} {arrive:>7}  "
                   f"{','.join(x['ignoring'])}")
+        slow = [x["segment"] for x in h["isp"] if x.get("low_latency") is False]
+        if slow:        # their driver refused the low-latency mode: an FTDI adapter then delivers in bursts
+            print(f"no low-latency mode on {len(slow)} port(s) ({', '.join(slow)}): deliveries in bursts of the "
+                  f"adapter's latency timer (docs/configuration.md, isp low_latency)")
     return 0 if h["state"] == "running" else 1
