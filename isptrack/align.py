@@ -93,7 +93,7 @@ class ClockAligner:
         st[ST_LAST_HOST] = -np.inf
         self._pts_t: list[float] = []          # device time (ns) of each closed window's minimum
         self._pts_y: list[float] = []          # r - t_dev (ns) there
-        self.offset_ns = 0.0
+        self._fitted = False                   # st[ST_A] is a line (not NaN)
         self.drift_ppm = 0.0
         self.points = 0
         self.span_s = 0.0
@@ -162,7 +162,7 @@ class ClockAligner:
         else:
             tdev, closed = self._scan(t_us, r0, r, win_ns)
             k = len(closed)
-        if k or np.isnan(st[ST_A]):            # a window closed, or no line yet: fit, then map
+        if k or not self._fitted:              # a window closed, or no line yet: fit, then map
             for i in range(k):
                 self._close(closed[i][0], closed[i][1])
             self._fit()
@@ -171,8 +171,13 @@ class ClockAligner:
             self._map(tdev, r0, r, st, slew, host)
         self._arrival[self._arrival_i % len(self._arrival)] = st[ST_LATE] / 1e6
         self._arrival_i += 1
-        self.offset_ns = float(host[-1] - tdev[-1])
         return host
+
+    @property
+    def offset_ns(self) -> float:
+        """Host minus device time at the newest mapped sample, ns (0 before any)."""
+        st = self._st
+        return 0.0 if self._st[ST_PREV_TD] != self._st[ST_PREV_TD] else float(st[ST_LAST_HOST] - st[ST_PREV_TD])
 
     # the reference of kernels.align (plain Python per sample: a read carries a few samples, where numpy's
     # per-call cost dominates)
@@ -262,6 +267,7 @@ class ClockAligner:
                 d = float(np.clip(d, -lim, lim))
                 a = float(np.min(y - d * (t - t_ref)))
         st[ST_A], st[ST_D], st[ST_TREF] = a, d, t_ref
+        self._fitted = True
         self.drift_ppm = -d * 1e6
         if old is not None:
             c = old - (a + d * (prev - t_ref))

@@ -351,7 +351,7 @@ class BinaryDecoder(_Decoder):
         cap = n // FRAME_LEN + 1
         if len(self._rsdev) < cap:
             self._rsdev = np.zeros(cap, dtype=np.int64)
-        ints = np.empty((cap, 3), dtype=np.int64)      # fresh each feed: the batch keeps views of them
+        ints = np.empty((3, cap), dtype=np.int64)      # fresh each feed: the batch keeps views of them
         restart = np.empty(cap, dtype=np.uint8)
         vals = np.empty((cap, 9))
         out = Decoded(_EMPTY)
@@ -386,7 +386,7 @@ class BinaryDecoder(_Decoder):
         rs = restart.view(bool)
         out.any_restart = bool(res[4])
         if len(cuts) == 1 and not res[3]:           # the usual read: one device, no INFO
-            out.samples = SampleBatch(ints[:k, 0], ints[:k, 1], ints[:k, 2], rs[:k], vals[:k, 0:3], vals[:k, 3:6],
+            out.samples = SampleBatch(ints[0, :k], ints[1, :k], ints[2, :k], rs[:k], vals[:k, 0:3], vals[:k, 3:6],
                                       vals[:k, 6:9])
             out.several_devices = False
             return out
@@ -395,11 +395,11 @@ class BinaryDecoder(_Decoder):
         for lo, hi in zip(cuts[:-1], cuts[1:]):
             if hi <= lo:
                 continue
-            dev = ints[lo:hi, 0]
+            dev = ints[0, lo:hi]
             for d in dict.fromkeys(dev.tolist()):
                 sel = np.flatnonzero(dev == d) + lo
                 v = vals[sel]
-                batches.append(SampleBatch(ints[sel, 0], ints[sel, 1], ints[sel, 2], rs[sel], v[:, 0:3], v[:, 3:6],
+                batches.append(SampleBatch(ints[0, sel], ints[1, sel], ints[2, sel], rs[sel], v[:, 0:3], v[:, 3:6],
                                            v[:, 6:9]))
         out.samples = SampleBatch.concat(batches)
         return out

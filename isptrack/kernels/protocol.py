@@ -78,10 +78,10 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
     (its start in res[2]; the caller handles it and calls again from the returned offset). Each SAMPLE
     goes through ``_Tracker.convert``'s checks against its device's state (known (256,) uint8: its
     sensitivities are known, scale (256, 9) the counts' SI factors; dseq, dtus (256,) int64, -1 for none
-    yet; rsnext (256,) uint8: the next sample begins an epoch) and, kept, into row res[0] of ints (dev,
-    seq, t_us), restart (uint8) and vals (acc xyz, gyr xyz, mag xyz in SI: counts times scale); restarts
-    found append their device to rsdev[res[1]]. Counters add into cnt. Returns the offset up to which buf
-    is consumed."""
+    yet; rsnext (256,) uint8: the next sample begins an epoch) and, kept, into column res[0] of ints (3,
+    cap): dev, seq, t_us (rows, so that each is contiguous), restart (uint8) and vals (acc xyz, gyr xyz,
+    mag xyz in SI: counts times scale); restarts found append their device to rsdev[res[1]]. Counters add
+    into cnt. Returns the offset up to which buf is consumed."""
     res[2] = -1
     while True:
         i = _find_sync(buf, p, n)
@@ -151,11 +151,11 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
             dseq[d] = seq
             dtus[d] = t
             k = res[0]
-            if k and ints[k - 1, 0] != d:
+            if k and ints[0, k - 1] != d:
                 res[3] = 1
-            ints[k, 0] = d
-            ints[k, 1] = seq
-            ints[k, 2] = t
+            ints[0, k] = d
+            ints[1, k] = seq
+            ints[2, k] = t
             restart[k] = rs
             res[4] += rs
             for c in range(9):
