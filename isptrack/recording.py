@@ -38,10 +38,11 @@ def samples(segment: str, dev: int, t_rx: int, t_us: np.ndarray, restart: np.nda
 
 
 def values(rec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(t_us, restart, gyr, acc, mag) of a sample record."""
+    """(t_us, restart, gyr, acc, mag) of a sample record; restart None where no sample begins an epoch (as
+    the record stores it, and as ``PortManager.ingest`` takes it)."""
     v = np.frombuffer(rec["v"], dtype="<f8").reshape(-1, 9)
     t_us = np.asarray(rec["t_us"], dtype=np.int64)
-    rs = np.zeros(len(t_us), dtype=bool) if rec.get("rs") is None else np.asarray(rec["rs"], dtype=bool)
+    rs = None if rec.get("rs") is None else np.asarray(rec["rs"], dtype=bool)
     return t_us, rs, v[:, 0:3], v[:, 3:6], v[:, 6:9]
 
 

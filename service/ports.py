@@ -505,7 +505,8 @@ class PortManager(Reader):
 
     def ingest(self, d: DeviceStats, t_us, t_rx: int, restart, gyr, acc, mag) -> np.ndarray:
         """One read's samples of one device: host times, sensor calibration, into the segment's buffer.
-        Shared by the live I/O thread and replay. Returns the host times."""
+        Shared by the live I/O thread and replay. ``restart`` (n,) bool marks samples that begin an epoch
+        (None: none does). Returns the host times."""
         host = d.aligner.update(t_us, t_rx, restart)
         rows = make_rows(host, gyr, acc, mag)
         cap = self._captures.get(d.segment)    # read once: a procedure may stop capturing meanwhile
