@@ -177,7 +177,7 @@ class ClockAligner:
     def offset_ns(self) -> float:
         """Host minus device time at the newest mapped sample, ns (0 before any)."""
         st = self._st
-        return 0.0 if self._st[ST_PREV_TD] != self._st[ST_PREV_TD] else float(st[ST_LAST_HOST] - st[ST_PREV_TD])
+        return 0.0 if np.isnan(st[ST_PREV_TD]) else float(st[ST_LAST_HOST] - st[ST_PREV_TD])
 
     # the reference of kernels.align (plain Python per sample: a read carries a few samples, where numpy's
     # per-call cost dominates)
