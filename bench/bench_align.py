@@ -11,6 +11,11 @@ and that fraction moves only with the drift: by the whole burst in B / |drift| (
 it has, every (device time, receive time) pair is the same as with no drift, so no estimator can tell
 the drift; the table prints the fitted drift's error at 10, 30 and 60 s beside that beat period.
 
+Then the long run of the same commensurate delivery (100 Hz and 1 kHz, 2 and 16 ms bursts, +-30 and +-10
+ppm, 300 s): the worst error of the instants in each stretch of time. The window minima saw-tooth with the
+beat period; the fit finds the drift once its history (``ClockParams.history``, 240 s) spans two teeth.
+``--history N`` runs it with N points (120: the 60 s of earlier releases) beside the default.
+
 Last, its cost: microseconds per read of 8 samples (a 1 kHz pack read every 8 ms, as the I/O process
 does), compiled (isptrack.kernels.align) against the Python reference in the same run.
 """
@@ -67,7 +72,33 @@ def drift_errors(rate_hz: float, drift_ppm: float, burst_ms: float, at=(10.0, 30
     return out
 
 
+SPANS = ((10, 30), (30, 60), (60, 120), (120, 180), (180, 300))
+
+
+def long_run(rate_hz: float, drift_ppm: float, burst_ms: float, history: int | None = None, seconds: float = 300.0,
+             seed: int = 0) -> list[float]:
+    """The worst error (ms) of the recovered instants in each of SPANS (s), delivery as :func:`run`'s."""
+    from isptrack.align import ClockParams
+    rng = np.random.default_rng(seed)
+    n = int(seconds * rate_hz)
+    s = np.arange(n) / (rate_hz * (1 + drift_ppm * 1e-6)) + rng.normal(0, 20e-6, n)
+    t_us = (12345678 + np.floor(s * (1 + drift_ppm * 1e-6) * 1e6)).astype(np.int64) % (1 << 32)
+    release = (np.floor(s / (burst_ms * 1e-3)) + 1) * burst_ms * 1e-3
+    recv = release + rng.uniform(0, 0.3e-3, n) + 0.05e-3
+    a = ClockAligner() if history is None else ClockAligner(ClockParams(history=history))
+    est = np.empty(n)
+    edges = np.flatnonzero(np.diff(release) > 0) + 1
+    for lo, hi in zip(np.r_[0, edges], np.r_[edges, n]):
+        est[lo:hi] = a.update(t_us[lo:hi], 1e12 + recv[hi - 1] * 1e9)
+    err = np.abs(est - (1e12 + s * 1e9)) / 1e6
+    return [float(err[(s > lo) & (s <= hi)].max()) for lo, hi in SPANS]
+
+
 def main():
+    import sys
+    hist = [None]
+    if "--history" in sys.argv[1:]:
+        hist.append(int(sys.argv[sys.argv.index("--history") + 1]))
     print("errors of recovered sample instants after 30 s; 'early' is the worst in 2-30 s")
     print(f"{'rate':>6} {'drift':>7} {'burst':>6} | {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} | drift est"
           f" | early ms")
@@ -88,6 +119,15 @@ def main():
             print(f"{rate:6.0f} {drift:+7.0f} | {2e-3 / abs(drift * 1e-6):7.0f} | " + " ".join(f"{x:+7.1f}" for x in e))
     print("after its beat period the drift is found; before it, what the aligner reports is not the drift "
           "(clock_converged says only that the fit spans 30 s)")
+    print("\ncommensurate delivery, the long run: the instants' worst error, ms, in each stretch (s)")
+    print(f"{'history':>8} {'rate':>6} {'drift':>7} {'burst':>6} | " + " ".join(f"{f'{a}-{b}':>7}" for a, b in SPANS))
+    for h in hist:
+        for rate in (100.0, 1000.0):
+            for drift in (-30.0, -10.0, 10.0, 30.0):
+                for burst in (2.0, 16.0):
+                    e = long_run(rate, drift, burst, history=h)
+                    print(f"{h or ClockAligner().p.history:8d} {rate:6.0f} {drift:+7.0f} {burst:6.0f} | "
+                          + " ".join(f"{x:7.3f}" for x in e))
     print(f"\ncost per read of 8 samples (kernels: {kernels.describe(kernels.status())})")
     print(f"{'path':>10} | {'us/read':>8} | reads/s")
     for compiled in ([True] if kernels.ENABLED else []) + [False]:

@@ -28,7 +28,10 @@ _SCALARS = (int, float, np.integer, np.floating)
 @dataclass
 class ClockParams:
     window_s: float = 0.5       # device-time window whose minimum delay is one envelope point
-    history: int = 120          # envelope points kept for the line fit (60 s at the default window)
+    history: int = 480          # envelope points kept for the line fit (240 s at the default window): when
+                                # delivery and sampling are commensurate the minima saw-tooth with the
+                                # beat period (B / drift: 67 s for 2 ms and 30 ppm), and only a fit over two
+                                # of its teeth has the drift's slope (60 s kept: 1-2 ms off for good)
     min_points: int = 3         # below this, drift is taken as 0
     drift_min_s: float = 5.0    # ... and below this span too: over a shorter one, the minima's scatter
                                 # (0.1 ms under a loaded host) gives drifts of +-100 ppm; until then the
@@ -287,6 +290,11 @@ def lower_envelope_line(t: np.ndarray, y: np.ndarray, kernel=None) -> tuple[floa
         out = np.empty(2)
         kernel(tt, np.ascontiguousarray(y, dtype=np.float64), out)
         return float(out[0]), float(out[1]), t_ref
+    if len(tt) > 2:    # no point above the chord from the first to the last is a vertex: the chain skips them
+        keep = (tt[-1] - tt[0]) * (y - y[0]) - (y[-1] - y[0]) * (tt - tt[0]) <= 0.0
+        keep[0] = keep[-1] = True
+        tt, y = tt[keep], y[keep]
+    tt, y = tt.tolist(), np.asarray(y, dtype=np.float64).tolist()   # Python floats: the loop's arithmetic
     hull: list[int] = []
     for i in range(len(tt)):   # Andrew's monotone chain, lower half
         while len(hull) >= 2:

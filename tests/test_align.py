@@ -120,3 +120,28 @@ def test_a_young_epoch_fits_no_drift_and_a_new_fit_moves_the_instants_gradually(
     assert np.abs(step_us[s[1:] > 0.5]).max() < 60        # the slew: 5000 ppm of 5 ms is 25 us
     err_ms = (est - (7e12 + s * 1e9)) / 1e6
     assert np.abs(err_ms[s > 2]).max() < 0.2
+
+
+def test_commensurate_delivery_is_found_once_the_history_spans_two_teeth_of_its_beat():
+    # 100 Hz in 2 ms bursts (a sample period of five bursts), +30 ppm: every sample waits the same fraction
+    # of a burst, and that fraction slides by the drift, a whole burst in 67 s; the window minima saw-tooth
+    # with that period. A fit over 60 s of them (the earlier history) stayed 1-2 ms off for good; over
+    # 240 s (two teeth) it finds the drift: after 150 s the instants are within 0.3 ms
+    from isptrack.align import ClockParams
+    rng = np.random.default_rng(0)
+    rate, drift, burst = 100.0, 30e-6, 2e-3
+    n = int(240 * rate)
+    s = np.arange(n) / (rate * (1 + drift)) + rng.normal(0, 20e-6, n)
+    t_us = (12345678 + np.floor(s * (1 + drift) * 1e6)).astype(np.int64)
+    release = (np.floor(s / burst) + 1) * burst
+    recv = release + rng.uniform(0, 0.3e-3, n) + 0.05e-3
+    edges = np.flatnonzero(np.diff(release) > 0) + 1
+    errs = {}
+    for history in (120, ClockParams().history):
+        a = ClockAligner(ClockParams(history=history))
+        est = np.empty(n)
+        for lo, hi in zip(np.r_[0, edges], np.r_[edges, n]):
+            est[lo:hi] = a.update(t_us[lo:hi], 1e12 + recv[hi - 1] * 1e9)
+        errs[history] = np.abs(est - (1e12 + s * 1e9))[s > 150] / 1e6
+    assert errs[ClockParams().history].max() < 0.3
+    assert errs[120].max() > 1.0            # what the test stands on: the short history does not see it

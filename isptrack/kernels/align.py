@@ -105,7 +105,10 @@ def envelope_line(tt, y, out):
     n = tt.shape[0]
     hull = np.empty(n, dtype=np.int64)
     h = 0
+    dt, dy = tt[n - 1] - tt[0], y[n - 1] - y[0]
     for i in range(n):   # Andrew's monotone chain, lower half
+        if 0 < i < n - 1 and dt * (y[i] - y[0]) - dy * (tt[i] - tt[0]) > 0.0:
+            continue     # above the chord from the first point to the last: never a vertex (as the reference)
         while h >= 2:
             o, a = hull[h - 2], hull[h - 1]
             cross = (tt[a] - tt[o]) * (y[i] - y[o]) - (y[a] - y[o]) * (tt[i] - tt[o])
