@@ -1,8 +1,9 @@
-"""Clock alignment measured end to end: 15 sim:// ISPs (drift 0, delivered in bursts) read by the real
+"""Clock alignment measured end to end: 15 sim:// ISPs (drift 0 unless told, delivered in bursts) read by the real
 PortManager thread, as the daemon reads them; the simulator knows every sample's true instant, so each
 device's fitted mapping from device time to host time is compared with the truth at 10, 30 and 60 s.
 Prints the worst and median error of the mapped instants over the newest second and the worst drift
-error. `python bench/bench_align_live.py [--rate 100] [--burst-ms 2] [--seconds 61] [--io-ms 8]`.
+error. `python bench/bench_align_live.py [--rate 100] [--burst-ms 2] [--seconds 61] [--io-ms 8]
+[--drift-ppm 0]` (past 60 s it also reports at 120, 180 and 240 s).
 Targets (issue #20): instants within 0.5 ms after 10 s and 0.2 ms after 60 s; drift within 5 ppm."""
 
 import argparse
@@ -41,16 +42,17 @@ def main():
     ap.add_argument("--burst-ms", type=float, default=2.0)
     ap.add_argument("--seconds", type=float, default=61.0)
     ap.add_argument("--io-ms", type=float, default=8.0)
+    ap.add_argument("--drift-ppm", type=float, default=0.0, help="every pack's clock drift")
     ap.add_argument("--wrap-at", type=float, default=None, help="every pack's t_us wraps this many s in")
     a = ap.parse_args()
     wrap = f"&clock0_us={2**32 - int(a.wrap_at * 1e6)}" if a.wrap_at is not None else ""
-    isps = [IspConfig(segment=s, port=f"sim://{s}?rate={a.rate:g}&drift_ppm=0&burst_ms={a.burst_ms:g}"
+    isps = [IspConfig(segment=s, port=f"sim://{s}?rate={a.rate:g}&drift_ppm={a.drift_ppm:g}&burst_ms={a.burst_ms:g}"
                                        "&noise=0&motion=npose" + wrap) for s in SEGMENTS]
     pm = PortManager(isps, io_period_s=a.io_ms / 1e3, segments=list(SEGMENTS))
     pm.start()
     t0 = time.monotonic()
     try:
-        for mark in (10.0, 30.0, 60.0):
+        for mark in (10.0, 30.0, 60.0, 120.0, 180.0, 240.0):
             if mark > a.seconds:
                 break
             while time.monotonic() - t0 < mark:
@@ -58,7 +60,8 @@ def main():
                 pm.store.drain()
             mx, med, dr = errors(pm)
             w = "" if a.wrap_at is None else f", wrap at {a.wrap_at:g} s"
-            print(f"{a.rate:g} Hz, {a.burst_ms:g} ms bursts{w}, {a.io_ms:g} ms I/O cycle, {mark:.0f} s: instants "
+            print(f"{a.rate:g} Hz, {a.drift_ppm:+g} ppm, {a.burst_ms:g} ms bursts{w}, {a.io_ms:g} ms I/O cycle, "
+                  f"{mark:.0f} s: instants "
                   f"max {mx:.3f} ms, median {med:.3f} ms; drift error max {dr:.1f} ppm", flush=True)
     finally:
         pm.stop()
