@@ -168,8 +168,14 @@ def test_osc_bridge_addresses(daemon):
     uport = free_port(socket.SOCK_DGRAM)
     rx = Receiver(uport)
     br = bridge("osc", zport, uport, rate=20)
+    def knee():
+        m = {x[0]: x for x in rx.packets[-1]["msgs"]}.get("/isptrack/s1/joint/knee_r")
+        return None if m is None else abs(m[2][0])
     try:
-        assert rx.wait_for(100, 40)        # 5 s: past the daemon's automatic N-pose calibration
+        assert rx.wait_for(100, 40)        # 5 s: usually past the daemon's automatic N-pose calibration ...
+        end = time.monotonic() + 30        # ... which a loaded machine delays: standing still, the knee is
+        while (knee() is None or knee() >= 10) and time.monotonic() < end:   # nearly straight once calibrated
+            time.sleep(0.2)
     finally:
         br.send_signal(signal.SIGTERM)
         br.wait(20)

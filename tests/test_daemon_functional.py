@@ -59,7 +59,13 @@ def test_functional_procedure_over_zenoh(tmp_path):
         while sim_t() < HOLD - 2.5:                  # every ISP streaming, the subject still in the N-pose
             assert daemon.poll() is None, log()
             time.sleep(0.1)
-        r = list(session.get("body/s1/calibrate?procedure=functional", timeout=8.0))
+        while True:
+            r = list(session.get("body/s1/calibrate?procedure=functional", timeout=8.0))
+            moved = bool(r) and r[0].ok is None and b"subject moved" in r[0].err.payload.to_bytes()
+            if moved and sim_t() < HOLD - 1.5:    # a daemon that started late on a loaded machine: its filters
+                time.sleep(0.3)                     # were still settling; the subject is still for a while yet
+                continue
+            break
         assert r and r[0].ok is not None, (r and r[0].err.payload.to_bytes(), log())
         started = json.loads(r[0].ok.payload.to_bytes())
         assert started["started"] == "functional" and set(started["hinges"]) == {"knee_r", "knee_l", "elbow_r",
