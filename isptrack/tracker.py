@@ -448,6 +448,12 @@ class Tracker:
         f = self.filter
         mag = rows[self._seg, np.maximum(counts - 1, 0), MAG]
         R_ws = f.matrix()
+        if self.compiled:                       # the learning below, one call (kernels.field_watch)
+            a = kernels.arg
+            if not kernels.field_watch(mag, a(R_ws[:, 2, :]), a(have, np.bool_), a(f.initialised, np.bool_),
+                                       a(span), self._field, self._mag_dist):
+                return R_ws
+            return self._turn_headings(R_ws, span)
         up = R_ws[:, 2, :]
         hn = np.sqrt((mag * mag).sum(-1))
         dip = np.degrees(np.arcsin(np.clip(-(up * mag).sum(-1) / np.maximum(hn, 1e-9), -1.0, 1.0)))
@@ -466,6 +472,11 @@ class Tracker:
                                self._field + k * (np.stack([hn, dip], -1) - self._field))
         if not (self._mag_dist > 0.05).any():
             return R_ws
+        return self._turn_headings(R_ws, span)
+
+    def _turn_headings(self, R_ws: np.ndarray, span: np.ndarray) -> np.ndarray:
+        """The heading hold proper (:meth:`_hold_heading`), once some pack's field is disturbed."""
+        f = self.filter
         R_seg = self.calibration.apply(R_ws)
         p, c = self._knees[:, 0], self._knees[:, 1]
         xp, xc = R_seg[p, :, 0], R_seg[c, :, 0]                       # the hinge axes, in the world

@@ -155,6 +155,7 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
                                      compiled=compiled)
     assert trackers[True].filter.compiled and not trackers[False].body.compiled
     next_t = np.full(15, 1_000_000.0)
+    thigh = list(SEGMENTS).index("thigh_r")
     for k in range(700):
         t_tick = (k + 1) * 1_000_000
         n = rng.integers(0, 4, 15)
@@ -176,6 +177,8 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
                 rows[i, :n[i], 4:7] = [0.0, 0.0, 9.80665] + rng.normal(0, 0.12 if i >= 6 else 0.02, (n[i], 3))
             if k in (150, 151) and i == 2 and n[i]:
                 rows[i, 0, 2] = 40.0                          # beyond the gyro's range: saturated
+            if 520 <= k < 620 and i == thigh:                 # a magnet by one thigh: its heading is held
+                rows[i, :n[i], 7:10] += [12.0, 0.0, 0.0]
         res = {}
         for compiled in (True, False):
             trackers[compiled].push_many(rows, n)
@@ -185,6 +188,9 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
         np.testing.assert_array_equal(trackers[True]._foot_gyr, trackers[False]._foot_gyr)
         np.testing.assert_array_equal(trackers[True]._foot_acc, trackers[False]._foot_acc)
         np.testing.assert_array_equal(trackers[True]._quiet, trackers[False]._quiet)   # still or not, alike
+        for name in ("_field", "_mag_dist"):          # the field watch's state (numpy's arcsin: within ulps)
+            np.testing.assert_allclose(getattr(trackers[True], name), getattr(trackers[False], name), rtol=1e-12,
+                                       atol=1e-12, err_msg=name)
         np.testing.assert_array_equal(a.valid, b.valid)
         np.testing.assert_array_equal(a.consumed, b.consumed)
         np.testing.assert_array_equal(a.last_ns, b.last_ns)
@@ -194,6 +200,7 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
     for name in ("saturated", "recoveries"):
         np.testing.assert_array_equal(getattr(trackers[True], name), getattr(trackers[False], name), err_msg=name)
     assert trackers[True].saturated[2] > 0 and trackers[True].recoveries[2] > 0
+    assert trackers[True]._mag_dist[thigh] > 0.05 or trackers[True].heading_held[thigh] > 0   # it was disturbed
 
 
 def _variants():

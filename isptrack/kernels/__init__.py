@@ -11,8 +11,9 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
   kinematics of the body (``BodyModel.pose``);
 - :func:`zhu_step` and :func:`zhu_gather`: the Kalman step of every [g; H] filter variant
   (``Zhu2004._step``) and the gathering of several samples into one step (``Zhu2004.update_many``);
-- :func:`feet_scan` and :func:`watch_scan`: the tracker's scans of a tick's samples, for contacts
-  (``Tracker._foot_energy``) and for a lost track (``Tracker._watch``);
+- :func:`feet_scan`, :func:`watch_scan` and :func:`field_watch`: the tracker's scans of a tick's samples,
+  for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``) and for disturbed fields
+  (``Tracker._hold_heading``);
 - :func:`isp_scan`: the binary wire protocol's frame scan and per-sample checks
   (``BinaryDecoder._scan`` and ``_Tracker.convert``), on the reading thread's path;
 - :func:`align_feed`, :func:`align_map` and :func:`envelope_line`: the clock alignment's per-sample loops
@@ -50,7 +51,7 @@ import numpy as np
 _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
-           "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan")
+           "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch")
 _SOURCES = ("align.py", "body.py", "protocol.py", "rotations.py", "tracker.py", "zhu2004.py")
 
 
@@ -158,11 +159,11 @@ def _jit(f):
 from isptrack.kernels.align import align_feed, align_map, envelope_line  # noqa: E402
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
-from isptrack.kernels.tracker import feet_scan, queue_push, queue_take, watch_scan  # noqa: E402
+from isptrack.kernels.tracker import feet_scan, field_watch, queue_push, queue_take, watch_scan  # noqa: E402
 from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
-     align_feed, align_map, envelope_line, feet_scan, watch_scan) = (getattr(_aot, n) for n in KERNELS)
+     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch) = (getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -99,3 +99,38 @@ def watch_scan(rows, counts, gyr_sat, sat_n, quasi):
                 still = False
         sat_n[i] = s
         quasi[i] = 1 if n > 0 and s == 0 and still else 0
+
+
+@_jit
+def field_watch(mag, up, have, init, span, field, dist):
+    """``Tracker._hold_heading``'s field learning, per segment i: its newest magnetometer sample mag[i] (S, 3)
+    uT, the world's up in its axes up[i] (S, 3), whether it had samples have[i] and its filter is running
+    init[i] (S,) bool, the time since the last watch span[i] (S,) s; updates in place the learned field
+    field[i] (S, 2: norm uT, dip deg; NaN until learned) and the low-passed disturbance score dist[i] (S,)
+    0..1. Returns 1 if any score is above 0.05 (then the heading hold runs), else 0."""
+    out = 0
+    for i in range(mag.shape[0]):
+        x, y, z = mag[i, 0], mag[i, 1], mag[i, 2]
+        hn = np.sqrt(x * x + y * y + z * z)
+        v = -(up[i, 0] * x + up[i, 1] * y + up[i, 2] * z) / max(hn, 1e-9)
+        dip = np.degrees(np.arcsin(min(max(v, -1.0), 1.0)))
+        new = have[i] and np.isnan(field[i, 0]) and init[i]
+        if new:
+            field[i, 0] = hn
+            field[i, 1] = dip
+        dn = abs(hn - field[i, 0])
+        dd = abs(dip - field[i, 1])
+        score = 0.0
+        if have[i] and not (np.isnan(dn) or np.isnan(dd)):
+            score = min(max(max((dn - 2.0) / 4.0, (dd - 2.5) / 4.0), 0.0), 1.0)
+        d = max(score, dist[i] * np.exp(-span[i] / 1.0))
+        dist[i] = d
+        # learned over 30 s while undisturbed, over 10 min while not
+        k = min(1.0, span[i] / (30.0 if d < 0.05 else 600.0)) if have[i] and not new else 0.0
+        if not np.isnan(field[i, 0]):
+            field[i, 0] = field[i, 0] + k * (hn - field[i, 0])
+        if not np.isnan(field[i, 1]):
+            field[i, 1] = field[i, 1] + k * (dip - field[i, 1])
+        if d > 0.05:
+            out = 1
+    return out
