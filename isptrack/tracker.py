@@ -448,13 +448,18 @@ class Tracker:
         f = self.filter
         mag = rows[self._seg, np.maximum(counts - 1, 0), MAG]
         R_ws = f.matrix()
-        if self.compiled:                       # the learning below, one call (kernels.field_watch)
+        if self.compiled:                       # the fields learned in one call (_learn_fields: its reference)
             a = kernels.arg
-            if not kernels.field_watch(mag, a(R_ws[:, 2, :]), a(have, np.bool_), a(f.initialised, np.bool_),
-                                       a(span), self._field, self._mag_dist):
-                return R_ws
-            return self._turn_headings(R_ws, span)
-        up = R_ws[:, 2, :]
+            disturbed = kernels.field_watch(mag, a(R_ws[:, 2, :]), a(have, np.bool_), a(f.initialised, np.bool_),
+                                            a(span), self._field, self._mag_dist)
+        else:
+            disturbed = self._learn_fields(mag, R_ws[:, 2, :], have, span)
+        return self._turn_headings(R_ws, span) if disturbed else R_ws
+
+    def _learn_fields(self, mag: np.ndarray, up: np.ndarray, have: np.ndarray, span: np.ndarray) -> bool:
+        """kernels.field_watch's reference: each pack's field learned, its disturbance scored; whether any
+        pack is disturbed."""
+        f = self.filter
         hn = np.sqrt((mag * mag).sum(-1))
         dip = np.degrees(np.arcsin(np.clip(-(up * mag).sum(-1) / np.maximum(hn, 1e-9), -1.0, 1.0)))
         new = have & np.isnan(self._field[:, 0]) & f.initialised
@@ -470,9 +475,7 @@ class Tracker:
         k = np.minimum(1.0, span / tau)[:, None] * (have & ~new)[:, None]
         self._field = np.where(np.isnan(self._field), self._field,
                                self._field + k * (np.stack([hn, dip], -1) - self._field))
-        if not (self._mag_dist > 0.05).any():
-            return R_ws
-        return self._turn_headings(R_ws, span)
+        return bool((self._mag_dist > 0.05).any())
 
     def _turn_headings(self, R_ws: np.ndarray, span: np.ndarray) -> np.ndarray:
         """The heading hold proper (:meth:`_hold_heading`), once some pack's field is disturbed."""

@@ -105,9 +105,9 @@ class ZenohApi:
                     lambda st, key=(kind, k): self._on_matching(key, st.matching)))
                 if pub.matching_status.matching:
                     self._on_matching((kind, k), True)
+        self._pack_frame = msg.packer()                # the loop's own (frames are packed on its thread only)
         # the per-key messages are packed and put by a thread of their own, after the frame: the loop's tick
         # hands it the frame's dict and goes on (29 puts were half of a tick's work at 240 Hz)
-        self._pack_frame = msg.packer()                # the loop's own (frames are packed on its thread only)
         self._perkey = collections.deque(maxlen=8)     # the frames still to split; a full queue drops the oldest
         ph = d.cfg.publish.perkey_hz                   # every k-th tick (29 messages a tick: ~15 % of a core at 240 Hz)
         self.perkey_every = max(1, math.ceil(d.cfg.loop.rate_hz / ph - 1e-9)) if ph > 0 else 1
@@ -186,7 +186,7 @@ class ZenohApi:
         """The thread that splits each frame into its per-joint and per-segment messages, in tick order."""
         if self.d.ports.rt_priority > 0:          # as the reader's (none in a replay)
             realtime.set_fifo(self.d.ports.rt_priority)
-        pack_perkey = msg.packer()                # this thread's own
+        pack = msg.packer()                       # this thread's own
         while True:
             with self._perkey_cv:
                 while not self._perkey and not self._perkey_stop:
@@ -195,7 +195,7 @@ class ZenohApi:
                     return
                 fr = self._perkey.popleft()
             try:
-                pubs, pack = self._joint_list, pack_perkey
+                pubs = self._joint_list
                 for j in self.joints_on:
                     pubs[j].put(pack(msg.joint_dict(fr, j)))
                 pubs = self._segment_list

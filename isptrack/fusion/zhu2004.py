@@ -34,13 +34,13 @@ _EYE3_5 = np.eye(3)[None, None, :, None, :]   # broadcasts to (B, 2, 3, 2, 3)
 G = 9.80665
 
 
-
 def _lanes(v, n: int) -> np.ndarray:
     """v (a scalar or (n,)) as an (n,) float64 array for a kernel: an array that is one already is passed
     as it is (np.broadcast_to's read-only view would be copied again by kernels.arg)."""
     if type(v) is np.ndarray and v.shape == (n,) and v.dtype == np.float64:
         return v
     return np.broadcast_to(np.asarray(v, dtype=float), (n,))
+
 
 @dataclass(frozen=True)
 class Zhu2004Params:
