@@ -42,6 +42,9 @@ class ClockParams:
     slew_max_ms: float = 2.0    # ... not in one step; a change larger than this is applied at once
     max_drift_ppm: float = 150.0  # fitted drift is clipped to this (PROTOCOL.md: crystals within 100 ppm)
     converged_s: float = 30.0   # the fit spans this much device time: its drift is trustworthy
+    carry: bool = True          # a restart of the same pack keeps the drift its last converged epoch fitted
+                                # (the same crystal): the new epoch fits only its offset under that slope
+                                # until it spans as much device time itself
     arrival_reads: int = 2048   # reads whose arrival delay is kept for its quantiles (about 10-30 s)
 
 
@@ -52,6 +55,12 @@ class ClockAligner:
     ``epochs`` (restarts seen), ``points`` (envelope points in the fit), ``span_s`` (device time they
     cover) and ``converged`` (span of at least ``converged_s``: before that the drift may be far off when
     delivery is periodic, see docs/daemon.md).
+
+    Restarts: the drift is the crystal's, so a restart of the same pack (:meth:`restart`) carries the drift
+    of the epoch before when that one had converged (``carry``): the new epoch's line then has that slope,
+    only its offset fitted, until its own points span as much device time as the carried fit did, and it
+    is ``converged`` once it spans ``drift_min_s``. ``carried_ppm`` is that drift (None: none carried).
+    Another pack answering for the device (:meth:`swapped`, its INFO's serial changed) drops it.
 
     Arrival delay: for each read, how long after its oldest sample's host instant it was received (ms),
     over the last ``arrival_reads`` reads (:meth:`arrival_ms`): what a loop describing the past must wait
@@ -67,6 +76,8 @@ class ClockAligner:
         self._win_ns, self._slew = params.window_s * 1e9, params.slew_ppm * 1e-6
         self._tdev, self._closed = np.empty(64), np.empty((64, 2))
         self.epochs = 0
+        self._prior: tuple[float, float] | None = None   # (slope, span s) carried from an earlier epoch
+        self._no_carry = False                 # the current epoch is another pack's: its restart carries nothing
         self._arrival = np.full(params.arrival_reads, np.nan)
         self._arrival_i = 0
         self._arrival_cache: tuple[int, dict] | None = None
@@ -97,13 +108,22 @@ class ClockAligner:
         self._pts_t: list[float] = []          # device time (ns) of each closed window's minimum
         self._pts_y: list[float] = []          # r - t_dev (ns) there
         self._fitted = False                   # st[ST_A] is a line (not NaN)
+        self._own = False                      # ... and its slope is this epoch's own fit (not carried)
         self.drift_ppm = 0.0
         self.points = 0
         self.span_s = 0.0
 
     @property
     def converged(self) -> bool:
+        if self._prior is not None and not self._own:          # the carried slope: the offset needs a few s
+            return self.span_s >= self.p.drift_min_s
         return self.span_s >= self.p.converged_s
+
+    @property
+    def carried_ppm(self) -> float | None:
+        """The drift carried from an earlier epoch of this pack (ppm), while the line uses it; else None."""
+        pr = self._prior
+        return None if pr is None or self._own else -pr[0] * 1e6
 
     @property
     def device_ns(self) -> float | None:
@@ -120,9 +140,23 @@ class ClockAligner:
         return t_dev_ns + a + d * (t_dev_ns - tref)
 
     def restart(self):
-        """The device restarted: forget the old epoch."""
+        """The device restarted: a new epoch. Its drift is carried (``ClockParams.carry``) when the old epoch's
+        own fit had converged over at least as long as the one carried before."""
+        pr = self._prior
+        if self._no_carry or not self.p.carry:
+            pr = None
+        elif self._own and self.span_s >= self.p.converged_s and (pr is None or self.span_s >= pr[1]):
+            pr = (float(self._st[ST_D]), self.span_s)
+        self._prior, self._no_carry = pr, False
         self.epochs += 1
         self._reset()
+
+    def swapped(self):
+        """Another pack answers for this device (its INFO's serial changed): no drift is carried to it. The
+        decoder's restart flag starts its epoch; if that has happened already (the port was reopened, the new
+        epoch has no sample yet), the drop applies at once."""
+        self._prior = None
+        self._no_carry = not np.isnan(self._st[ST_PREV_TD])
 
     def update(self, t_us: np.ndarray, r_ns: np.ndarray | int, restart: np.ndarray | None = None) -> np.ndarray:
         """Feed samples (raw device t_us (n,), receive times r_ns) and return their host times (n,) ns.
@@ -258,7 +292,13 @@ class ClockAligner:
         old = None
         if not np.isnan(a0) and not np.isnan(prev):       # the mapping now, at the newest sample
             old = a0 + d0 * (prev - tref0) + float(st[ST_CORR])
-        if len(self._pts_t) < self.p.min_points or self.span_s < self.p.drift_min_s:
+        pr = self._prior
+        own = pr is None or self.span_s >= pr[1]
+        if not own:                         # the carried slope, the offset below every point
+            d = pr[0]
+            t_ref = float(t[-1])
+            a = float(np.min(y - d * (t - t_ref)))
+        elif len(self._pts_t) < self.p.min_points or self.span_s < self.p.drift_min_s:
             a, d, t_ref = float(y[-self.p.recent:].min()), 0.0, 0.0
         else:
             t = np.array(self._pts_t)
@@ -270,7 +310,7 @@ class ClockAligner:
                 d = float(np.clip(d, -lim, lim))
                 a = float(np.min(y - d * (t - t_ref)))
         st[ST_A], st[ST_D], st[ST_TREF] = a, d, t_ref
-        self._fitted = True
+        self._fitted, self._own = True, own
         self.drift_ppm = -d * 1e6
         if old is not None:
             c = old - (a + d * (prev - t_ref))

@@ -7,6 +7,8 @@ A recording file is a header record followed by sample records, each a msgpack m
 - ``{"k": "s", "seg": segment, "dev": id, "rx": receive time (host monotonic ns), "t_us": [...],
   "rs": [restart flags] | None, "v": float64 bytes of (n, 9) [gyr, acc, mag] in SI units, before sensor
   calibration}``: the samples of one read, exactly as the decoder produced them.
+- ``{"k": "swap", "seg": segment, "dev": id, "rx": receive time, "serial": str}``: another pack answers for
+  the device from here on (its INFO's serial changed), so replay carries no clock drift over to it.
 
 The reader stops quietly at a truncated tail, so a recording cut by SIGKILL loses only what was not
 flushed (the daemon flushes every second).
@@ -35,6 +37,10 @@ def samples(segment: str, dev: int, t_rx: int, t_us: np.ndarray, restart: np.nda
     return {"k": "s", "seg": segment, "dev": int(dev), "rx": int(t_rx), "t_us": np.asarray(t_us).tolist(),
             "rs": None if restart is None or not np.any(restart) else np.asarray(restart).tolist(),
             "v": v.tobytes()}
+
+
+def swap(segment: str, dev: int, t_rx: int, serial: str) -> dict:
+    return {"k": "swap", "seg": segment, "dev": int(dev), "rx": int(t_rx), "serial": serial}
 
 
 def values(rec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -99,7 +99,7 @@ def isp_health(daemon, res=None) -> list[dict]:
             "lost": d.lost + int(dropped[d.index]), "corrupt": d.corrupt,
             "resyncs": d.resyncs, "restarts": d.restarts, "reconnects": d.reconnects,
             "clock_offset_ms": d.clock_offset_ms, "clock_drift_ppm": d.clock_drift_ppm,
-            "clock_converged": d.clock_converged,
+            "clock_converged": d.clock_converged, "clock_drift_carried": d.clock_carried,
             "arrival_ms_p50": _ms(d.arrival_ms_p50), "arrival_ms_p999": _ms(d.arrival_ms_p999),
             "low_latency": d.low_latency,
             "last_sample_age_s": age, "valid": bool(res.valid[i]) if res is not None else False,

@@ -525,7 +525,7 @@ class IoProcess(Reader):
             for r in m["records"]:
                 if rec is not None:
                     rec.write(r)
-                if tap is not None:
+                if tap is not None and r["k"] == "s":       # a swap record is the recording's alone
                     tap.append(r)
         elif kind == "capture":
             cap = self._captures.get(m["segment"])

@@ -260,7 +260,7 @@ class PortManager(Reader):
                 c.lost_samples + c.dropped_no_info, c.crc_errors + c.malformed + c.bad_length, c.resyncs,
                 c.restarts, p.reconnects, d.aligner.offset_ns / 1e6, d.aligner.drift_ppm, d.aligner.converged,
                 p.last_error or None, d.cal_key, d.cal, d.aligner.arrival_ms(50.0), d.aligner.arrival_ms(99.9),
-                p.low_latency))
+                p.low_latency, d.aligner.carried_ppm is not None))
         return out
 
     @property
@@ -472,8 +472,9 @@ class PortManager(Reader):
             return
         for info in out.infos:
             d = p.devices.get(info.dev)
-            if d is not None:
-                d.serial = info.serial
+            if d is not None and info.serial != d.serial:
+                if self.identify(d, info.serial) and self._recorder is not None:
+                    self._recorder.write(recording.swap(d.segment, d.device, t_rx, info.serial))
                 self._load_cal(p, d)
         s = out.samples
         if not len(s):
@@ -502,6 +503,18 @@ class PortManager(Reader):
                     tap.append(r)     # deque.append: atomic, bounded (maxlen)
             self.ingest(d, s.t_us[sel], t_rx, None if rs_all is None else rs_all[sel], s.gyr[sel], s.acc[sel],
                         s.mag[sel])
+
+    def identify(self, d: DeviceStats, serial: str, swapped: bool | None = None) -> bool:
+        """The device's INFO names ``serial``. Returns whether another pack now answers for it (a serial known
+        before and different; replay passes what the recording says): then its clock drift is not carried
+        over (``ClockAligner.swapped``). Shared by the live I/O thread and replay."""
+        if swapped is None:
+            swapped = d.serial is not None and serial != d.serial
+        d.serial = serial
+        if swapped:
+            log.info("%s: device %d is another pack now (serial %s)", d.segment, d.device, serial)
+            d.aligner.swapped()
+        return swapped
 
     def ingest(self, d: DeviceStats, t_us, t_rx: int, restart, gyr, acc, mag) -> np.ndarray:
         """One read's samples of one device: host times, sensor calibration, into the segment's buffer.

@@ -45,6 +45,7 @@ class DeviceStatus:
     arrival_ms_p50: float | None = None    # reads' arrival delay after their oldest sample's instant, ms
     arrival_ms_p999: float | None = None   # (isptrack.align.ClockAligner.arrival_ms; None before a read)
     low_latency: bool | None = None        # the driver delivers at once (True), refused it (False), n/a (None)
+    clock_carried: bool = False            # the clock fit's drift is carried from this pack's previous epoch
 
 
 class Reader(ABC):

@@ -39,13 +39,16 @@ class ReplayFeeder:
                     self.done = True
                     return
             r = self.pending
-            if r.get("k") != "s":
+            k = r.get("k")
+            if k != "s" and k != "swap":
                 self.pending = None
                 continue
             if r["rx"] > until_ns:
                 return
             d = self.devs.get(r["seg"])
-            if d is not None:
+            if d is not None and k == "swap":
+                self.ports.identify(d, r["serial"], swapped=True)
+            elif d is not None:
                 t_us, rs, gyr, acc, mag = recording.values(r)
                 self.ports.ingest(d, t_us, r["rx"], rs, gyr, acc, mag)
                 self.samples += len(t_us)

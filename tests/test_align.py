@@ -145,3 +145,91 @@ def test_commensurate_delivery_is_found_once_the_history_spans_two_teeth_of_its_
         errs[history] = np.abs(est - (1e12 + s * 1e9))[s > 150] / 1e6
     assert errs[ClockParams().history].max() < 0.3
     assert errs[120].max() > 1.0            # what the test stands on: the short history does not see it
+
+
+def _power_cycled(rate=100.0, drift=-60e-6, burst=2e-3, before=60.0, after=40.0, seed=1):
+    """A pack sampling at rate_hz with a clock ``drift`` off, delivered in ``burst`` s chunks, power-cycled
+    after ``before`` s (its clock starts again from near 0, 2 s later) and running ``after`` s more. Returns
+    (t_us, restart flags, true instants s, receive times s, index of the first sample after the cycle)."""
+    rng = np.random.default_rng(seed)
+    k = 1 + drift
+    s1 = np.arange(int(before * rate)) / (rate * k)
+    s2 = before + 2.0 + np.arange(int(after * rate)) / (rate * k)
+    t_us = np.r_[777_000 + np.floor(s1 * k * 1e6), 3000 + np.floor((s2 - s2[0]) * k * 1e6)].astype(np.int64)
+    s = np.r_[s1, s2] + rng.normal(0, 20e-6, len(s1) + len(s2))
+    rs = np.zeros(len(s), dtype=bool)
+    rs[len(s1)] = True
+    recv = (np.floor(s / burst) + 1) * burst + rng.uniform(0.05e-3, 0.35e-3, len(s))
+    return t_us, rs, s, recv, len(s1)
+
+
+def _feed_each(a: ClockAligner, t_us, rs, recv, lo: int, hi: int, each=None) -> np.ndarray:
+    """Feed samples lo:hi one read each (a burst holds at most one at 100 Hz): their host instants, s.
+    ``each(i)`` is called after sample i."""
+    out = np.empty(hi - lo)
+    for i in range(lo, hi):
+        out[i - lo] = a.update(t_us[i:i + 1], 1e12 + recv[i] * 1e9, rs[i:i + 1])[0]
+        if each is not None:
+            each(i)
+    return (out - 1e12) / 1e9
+
+
+def test_a_restart_of_the_same_pack_carries_its_drift_and_a_swapped_pack_gets_none():
+    # 100 Hz in 2 ms bursts at -60 ppm: the commensurate case, where a new epoch's own fit cannot see the
+    # drift for a beat period (33 s). Power-cycled after 60 s, the pack has the same crystal: the new epoch
+    # keeps the drift fitted before and fits its offset under it
+    from isptrack.align import ClockParams
+    t_us, rs, s, recv, cut = _power_cycled()
+    n = len(s)
+    errs, seen = {}, {}
+    for carry in (True, False):
+        a = ClockAligner(ClockParams(carry=carry))
+        _feed_each(a, t_us, rs, recv, 0, cut)
+        assert a.converged and a.carried_ppm is None and abs(a.drift_ppm + 60) < 3
+
+        def look(i, a=a, carry=carry):
+            if s[i] - s[cut] >= 6.0 and carry not in seen:
+                seen[carry] = (a.carried_ppm, a.converged, a.drift_ppm)
+        h = _feed_each(a, t_us, rs, recv, cut, n, look)
+        assert a.epochs == 1
+        errs[carry] = np.abs(h - s[cut:]) * 1e3
+    after = s[cut:] - s[cut]
+    assert errs[True][after > 1.0].max() < 0.3
+    assert errs[False][(after > 10) & (after < 30)].max() > 0.5    # what the test stands on
+    carried, converged, drift = seen[True]
+    assert abs(carried + 60) < 3 and drift == carried and converged        # converged after drift_min_s (5 s)
+    assert seen[False][0] is None and not seen[False][1]
+    # the carried slope holds until the epoch spans as much device time as the fit it came from (60 s)
+    a = ClockAligner()
+    _feed_each(a, t_us, rs, recv, 0, cut)
+    a.restart()
+    t2 = (3000 + np.arange(int(70 * 100)) * 10_000).astype(np.int64)
+    for i in range(len(t2)):
+        a.update(t2[i:i + 1], 2e12 + i * 1e7 + 1e5)
+        if i == 50 * 100:
+            assert a.carried_ppm is not None
+    assert a.carried_ppm is None and abs(a.drift_ppm) < 1        # its own fit now: this pack has no drift
+    # a restart after that carries the newer epoch's drift
+    a.restart()
+    a.update(t2[:1], 3e12)
+    assert abs(a.carried_ppm) < 1
+    # another pack: its INFO's serial changed before its first sample (the decoder's restart flag follows)
+    a = ClockAligner()
+    _feed_each(a, t_us, rs, recv, 0, cut)
+    a.swapped()
+    _feed_each(a, t_us, rs, recv, cut, cut + 400)
+    assert a.epochs == 1 and a.carried_ppm is None and a.drift_ppm == 0.0
+    # ... or after the port was reopened (the reopen restarted the aligners; the INFO came next)
+    a = ClockAligner()
+    _feed_each(a, t_us, rs, recv, 0, cut)
+    a.restart()
+    a.swapped()
+    _feed_each(a, t_us, np.zeros(n, dtype=bool), recv, cut, cut + 400)
+    assert a.carried_ppm is None and a.drift_ppm == 0.0
+    # a young epoch (under converged_s) has nothing to carry, and does not drop what was carried before
+    a = ClockAligner()
+    _feed_each(a, t_us, rs, recv, 0, cut)
+    _feed_each(a, t_us, rs, recv, cut, cut + 1000)          # 10 s of the new epoch, on the carried drift
+    a.restart()
+    a.update(t2[:1], 3e12)
+    assert abs(a.carried_ppm + 60) < 3

@@ -42,9 +42,10 @@ def drain_counts(pm, counts, keep=None):
             keep[s].append((time.monotonic_ns(), rows[i, :k].copy()))
 
 
-def run(tmp_path, seconds, extra=(), keep=None, meanwhile=None):
+def run(tmp_path, seconds, extra=(), keep=None, meanwhile=None, recorder=None):
     w = start_writer(tmp_path, "--seconds", str(seconds), *extra)
     pm = PortManager([IspConfig(segment=s, port=str(tmp_path / s)) for s in SEGMENTS])
+    pm.set_recorder(recorder)
     pm.start()
     if meanwhile is not None:
         threading.Thread(target=meanwhile, args=(pm,), daemon=True).start()
@@ -137,8 +138,14 @@ def test_unplug_and_replug_recovers_one_port_only(tmp_path):
 def test_a_pack_swapped_on_its_port_starts_a_new_clock_epoch(tmp_path):
     # another pack on the same port: a new INFO (serial), its clock 30 s ahead, its seq going on (no jump
     # backwards to give it away): its samples must not be mapped with the old pack's clock fit
+    from isptrack import recording
+    from service.recorder import Recorder
+    from service.replay import ReplayFeeder
     keep = {"head": []}
-    pm, counts, lines = run(tmp_path, 6, ("--rate", "200", "--swap", "head:3"), keep)
+    rec = Recorder(tmp_path / "rec", lambda: recording.header({}, None, {}, 0, 0), 1 << 30, 3600.0)
+    rec.open()
+    pm, counts, lines = run(tmp_path, 6, ("--rate", "200", "--swap", "head:3"), keep, recorder=rec)
+    rec.close()
     swapped_ns = int([x for x in lines if x[0] == "swapped"][0][1])
     d = pm.device("head")
     assert d.serial == "SWAP" and d.restarts >= 1
@@ -148,6 +155,19 @@ def test_a_pack_swapped_on_its_port_starts_a_new_clock_epoch(tmp_path):
     # within a few ms of their arrival (the old fit would pile them up at their receive times)
     after = np.concatenate([r for t, r in keep["head"] if t > swapped_ns + 1e9])[:, 0]
     assert np.allclose(np.diff(after), 5e6, atol=0.5e6)
+    # the recording says another pack answers from the swap on, and its replay maps every instant as the
+    # live reader did (a swap record missing or misplaced would carry the old pack's clock over)
+    with open(rec.files[0], "rb") as f:
+        swaps = [r for r in recording.read(f) if r["k"] == "swap"]
+    assert [(r["seg"], r["serial"]) for r in swaps] == [("head", "SWAP")]
+    re = PortManager([IspConfig(segment=s, port=str(tmp_path / s)) for s in SEGMENTS])
+    feeder = ReplayFeeder(rec.files[0], re, fast=True)
+    feeder.feed(1 << 62)
+    assert feeder.done and re.device("head").serial == "SWAP"
+    rows, k = re.store.drain()
+    i = re.store.segments.index("head")
+    live = np.concatenate([r for t, r in keep["head"]])[:, 0]
+    assert np.array_equal(rows[i, :k[i], 0], live)
 
 
 @pytest.mark.parametrize("url", ["/nonexistent/isp0", "sim://no_such_segment"])
