@@ -207,6 +207,7 @@ def test_health_and_status(run):
         assert by[s]["corrupt"] == 0
         assert abs(by[s]["clock_drift_ppm"]) <= 150
         assert by[s]["low_latency"] is False          # asked, and refused by a pseudo-terminal
+        assert by[s]["clock_drift_carried"] is False  # nothing restarted: no drift carried over
         if h.uptime_s < 25:
             assert by[s]["clock_converged"] is False       # the clock fit spans 30 s only after 30 s
     # the operator's view says which ports deliver in bursts (every pseudo-terminal here)
