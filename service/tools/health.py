@@ -48,6 +48,8 @@ def run(args) -> int:
         for x in h["isp"]:
             age = "-" if x["last_sample_age_s"] is None else f"{x['last_sample_age_s']:.3f}"
             unit = "p" if x.get("clock_converged", True) else "?"      # ?: the clock fit is still young
+            if x.get("clock_drift_carried"):
+                unit = "c"              # carried over from the pack's epoch before its restart
             arrive = "-" if x.get("arrival_ms_p999") is None else f"{x['arrival_ms_p999']:.1f}"   # ms, p99.9
             print(f"{x['segment']:<12} {'yes' if x['valid'] else 'NO':<3} {x['rate_hz']:>7.1f} {x['lost']:>6} "
                   f"{x['corrupt']:>5} {x['clock_drift_ppm']:>7.1f}{unit} {age:>7} {arrive:>7}  "
