@@ -48,3 +48,47 @@ def test_the_io_process_reads_the_ports_without_the_configurations_models():
                           "print(sorted(m for m in ('pydantic', 'isptrack.config', 'isptrack.body', 'isptrack.fusion') "
                           "if m in sys.modules))"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out
+
+
+def test_a_swapped_pack_is_noted_in_the_recording_and_not_on_the_raw_tap(tmp_path):
+    # the child writes its raw records through the parent: the swap record (another pack answers for the
+    # device, replay must carry no drift over to it) goes to the recording, the raw tap's consumers get
+    # sample records only
+    import collections
+    import subprocess
+    import sys
+
+    from isptrack import recording
+    from isptrack.body import SEGMENTS
+    from service.recorder import Recorder
+    from tests.conftest import ROOT
+    w = subprocess.Popen([sys.executable, str(ROOT / "tests" / "ptywriter.py"), str(tmp_path), "--names",
+                          ",".join(SEGMENTS), "--rate", "200", "--seconds", "5", "--swap", "head:2"],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert w.stdout.readline().strip() == "ready"
+    io = IoProcess([IspConfig(segment=s, port=str(tmp_path / s)) for s in SEGMENTS], list(SEGMENTS), 0.004,
+                   spare=False)
+    rec = Recorder(tmp_path / "rec", lambda: recording.header({}, None, {}, 0, 0), 1 << 30, 3600.0)
+    rec.open()
+    tap = collections.deque(maxlen=100_000)
+    io.set_recorder(rec)
+    io.set_raw_tap(tap)
+    io.start()
+    try:
+        t = time.monotonic() + 20
+        while not all(d.open for d in io.status()) and time.monotonic() < t:
+            time.sleep(0.05)
+        w.stdin.write("go\n")
+        w.stdin.flush()
+        for line in w.stdout:
+            if line.startswith("done"):
+                break
+        time.sleep(0.5)
+    finally:
+        io.stop()
+        rec.close()
+        w.wait(10)
+    with open(rec.files[0], "rb") as f:
+        kinds = collections.Counter((r["k"], r.get("serial")) for r in recording.read(f))
+    assert kinds[("swap", "SWAP")] == 1 and kinds[("s", None)] > 15 * 10
+    assert len(tap) > 15 * 10 and {r["k"] for r in tap} == {"s"}
