@@ -41,6 +41,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isptrack import kernels
+
 G = 9.80665
 FEET = ("foot_r", "foot_l")
 
@@ -192,8 +194,8 @@ class LocomotionState:
     w: list = field(default_factory=lambda: [0.0, 0.0])         # each foot's weight in the root last tick
     corr: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # the root's fading offset after a lift, m
     corr_w: float = 0.0
-    lock_e: list = field(default_factory=lambda: [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # each foot's last lock
-    lock_w: list = field(default_factory=lambda: [0.0, 0.0])    # correction, m, and its weight (fading)
+    lock_e: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))   # each foot's last lock correction,
+    lock_w: np.ndarray = field(default_factory=lambda: np.zeros(2))        # m, and its weight (fading)
     dt: float = 0.01              # the last tick's length, s
     sole_w: list = field(default_factory=lambda: [None, None])  # each sole's centre in the world last tick
 
@@ -203,7 +205,8 @@ class Locomotion:
     feet. ``mode``: ``"contacts"`` (the root moves through the room) or ``"fixed"`` (contacts and the
     centre of mass only; the root stays)."""
 
-    def __init__(self, body, params: LocomotionParams | None = None, mode: str = "contacts"):
+    def __init__(self, body, params: LocomotionParams | None = None, mode: str = "contacts",
+                 compiled: bool | None = None):
         if mode not in ("contacts", "fixed"):
             raise ValueError(f"locomotion mode must be 'contacts' or 'fixed', not {mode!r}")
         self.p = params or LocomotionParams()
@@ -220,6 +223,9 @@ class Locomotion:
                 for i in self.feet]
         self._legs = legs if all(x is not None for x in legs) else None
         self._sole_l = self._pts.mean(-1).tolist()          # (2, 3)
+        self.compiled = kernels.use(compiled)               # the foot lock in one call (kernels.foot_lock)
+        self._legs_a = np.array(self._legs if self._legs is not None else [(0, 0, 0)] * 2, dtype=np.int64)
+        self._sole_a = np.ascontiguousarray(self._pts.mean(-1))
         self.locked = 0                                     # ticks on which a foot was put on its pin
         self.mass, self.c_seg = com_points(body.segments, body.distal)
         self.state = LocomotionState()
@@ -363,13 +369,31 @@ class Locomotion:
         world (the root's offset added) of this tick. Returns (the orientations with each locked leg's
         thigh and shank turned, a new array; the body's shift (3,) m, nonzero where a straight leg could not
         reach its pin: the hips move towards it by up to ``lock_hip_m``, the other leg bends), or None when
-        no foot needs it (no contact, off, or too far). In Python floats (two legs of 3-vectors: numpy's
-        per-call cost would be nearly all of it)."""
+        no foot needs it (no contact, off, or too far). Compiled: one call (kernels.foot_lock); else in
+        Python floats (two legs of 3-vectors: numpy's per-call cost would be nearly all of it), the kernel's
+        reference."""
         st, p = self.state, self.p
-        lw = st.lock_w
         if (self._legs is None or p.lock_max_m <= 0.0 or self.mode != "contacts"
-                or not (st.contact.any() or lw[0] > 0.0 or lw[1] > 0.0)):
+                or not (st.contact.any() or st.lock_w[0] > 0.0 or st.lock_w[1] > 0.0)):
             return None
+        if self.compiled:
+            a = kernels.arg
+            out, sh = np.empty(R_world_seg.shape), np.empty(3)
+            if not kernels.foot_lock(a(R_world_seg), a(p_prox), self._legs_a, self._sole_a, a(st.pin),
+                                     a(st.contact, np.bool_), st.lock_e, st.lock_w, float(st.dt), float(p.lock_max_m),
+                                     float(p.lock_release_s), float(p.lock_hip_m), out, sh):
+                return None
+            self.locked += 1
+            return out, sh.tolist()
+        lw, lock_e = st.lock_w.tolist(), st.lock_e.tolist()
+        try:
+            return self._lock(R_world_seg, p_prox, lw, lock_e)
+        finally:
+            st.lock_w[:], st.lock_e[:] = lw, lock_e
+
+    def _lock(self, R_world_seg: np.ndarray, p_prox: np.ndarray, lw: list, lock_e: list):
+        """:meth:`lock`'s Python reference past its early exits, the lock's state in lists lw, lock_e."""
+        st, p = self.state, self.p
         contact = st.contact.tolist()
         legs = []
         for j in (0, 1):
@@ -384,10 +408,10 @@ class Locomotion:
                 if n > p.lock_max_m:
                     lw[j] = 0.0
                     continue
-                st.lock_e[j], lw[j] = e, 1.0
+                lock_e[j], lw[j] = e, 1.0
             elif lw[j] > 0.0:       # lifted: the last correction fades out
                 lw[j] = max(0.0, lw[j] - st.dt / max(p.lock_release_s, 1e-9))
-                e = [x * lw[j] for x in st.lock_e[j]]
+                e = [x * lw[j] for x in lock_e[j]]
                 n = _norm(e)
             else:
                 continue

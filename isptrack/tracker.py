@@ -136,7 +136,7 @@ class Tracker:
         self._fn_fit_every = max(1, int(round(self.hinges.params.update_s * loop_hz)))
         self._mount_flags = np.zeros(self.S, dtype=np.uint8)
         # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
-        self.locomotion = (Locomotion(self.body, locomotion_params, locomotion) if locomotion is not None
+        self.locomotion = (Locomotion(self.body, locomotion_params, locomotion, self.compiled) if locomotion is not None
                            else None)
         # the feet's rows (the body model's order is the tracker's): none unless both are there
         lo = self.locomotion

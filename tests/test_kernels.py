@@ -417,3 +417,63 @@ def test_compiled_envelope_line_equals_the_reference():
             t = np.sort(rng.uniform(0, 60e9, n))
             y = 3e5 * t * 1e-9 * rng.choice([-1e-4, 0.0, 1e-4]) + rng.exponential(1e5, n)
             assert lower_envelope_line(t, y, kernels.envelope_line) == lower_envelope_line(t, y)
+
+
+def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
+    # a simulated course (walking, stairs) with every pack askew, the lower trunk's too, facing anywhere, a
+    # tall body of its own dimensions and realistic sensor errors, tracked at 100 Hz: at every tick the foot
+    # lock's inputs and state are copied, and the
+    # compiled lock and its Python reference are run from them side by side
+    import copy
+
+    from isptrack.body import SEGMENTS, Geometry
+    from isptrack.locomotion import Locomotion
+    from isptrack.sim.gait import Course
+    from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, random_mounts
+    from isptrack.tracker import Tracker
+    geom = Geometry.from_dimensions(1.91, {"hip_height": 1.0, "knee_height": 0.53, "foot_length": 0.29})
+    motion = Course(hold_s=2.0, heading_deg=-70.0, geometry=geom, seed=3,
+                    legs=(("straight", 2.0), ("stairs", 4, 0.15, 0.3), ("straight", 1.5)))
+    mounts = random_mounts(3, 30.0, root="any")
+    isps = [EmulatedIsp(motion, s, DeviceParams(dev=i, rate_hz=200.0), SensorParams(), seed=3, mounts=mounts)
+            for i, s in enumerate(SEGMENTS)]
+    sim = BodySim(isps)
+    tr = Tracker(list(SEGMENTS), "zhu2004_robust", body=BodyModel(list(SEGMENTS), motion.geometry), rate_hz=200.0,
+                 loop_hz=100.0, still_s=0.5, compiled=True)
+    lo = tr.locomotion
+    calls = []
+    real = lo.lock
+
+    def spy(R, p):
+        calls.append((R.copy(), p.copy(), copy.deepcopy(lo.state)))
+        return real(R, p)
+    lo.lock = spy
+    for k in range(1, int(motion.end_s * 100)):
+        sim.step(k / 100.0)
+        for i, e in enumerate(isps):
+            if e.last_rows is not None and len(e.last_rows):
+                tr.push(i, e.last_rows)
+        tr.tick(int(round(k / 100.0 * 1e9)))
+        if k == 190:
+            tr.calibrate(None)
+    pair = {c: Locomotion(tr.body, compiled=c) for c in (True, False)}
+    assert pair[True].compiled and not pair[False].compiled
+    locked = shifted = faded = 0
+    for R, p, state in calls:
+        out = {}
+        for c, loc in pair.items():
+            loc.state = copy.deepcopy(state)
+            out[c] = loc.lock(R, p)
+        a, b = out[True], out[False]
+        assert (a is None) == (b is None)
+        for name in ("lock_w", "lock_e"):
+            np.testing.assert_array_equal(getattr(pair[True].state, name), getattr(pair[False].state, name))
+        if a is None:
+            continue
+        locked += 1
+        shifted += any(a[1])
+        faded += bool(((state.lock_w > 0) & ~state.contact).any())
+        np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-12)   # numpy's 3x3 product: within ulps
+        assert a[1] == b[1]
+    assert locked > 500 and faded > 10, (locked, faded)
+    assert shifted > 5, shifted                # straight legs short of their pins: the hips moved

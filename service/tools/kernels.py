@@ -43,6 +43,13 @@ def _calls() -> None:
         fusion.estimate(gyr, acc, mag, 100.0, method=method)
         f = fusion.make_filter(method, 3, compiled=True)
         f.transition(np.zeros((3, 4, 3)), np.full((3, 4), 0.01), np.array([4, 2, 0]))
+    from isptrack.body import BodyModel
+    from isptrack.locomotion import Locomotion
+    b = BodyModel(list(SEGMENTS), compiled=True)
+    lo = Locomotion(b, compiled=True)
+    lo.state.contact[:] = True
+    pose = b.pose(np.tile(np.eye(3), (len(SEGMENTS), 1, 1)))
+    lo.lock(pose.R_world_seg, pose.p_prox)
     from isptrack.align import ClockAligner
     c = ClockAligner(compiled=True)
     for k in range(20):         # 12 s of reads (a line fitted), one receive time a read (the usual case) ...
