@@ -422,8 +422,8 @@ def test_compiled_envelope_line_equals_the_reference():
 def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
     # a simulated course (walking, stairs) with every pack askew, the lower trunk's too, facing anywhere, a
     # tall body of its own dimensions and realistic sensor errors, tracked at 100 Hz: at every tick the foot
-    # lock's inputs and state are copied, and the
-    # compiled lock and its Python reference are run from them side by side
+    # lock's inputs and state are copied, and the compiled lock and its Python reference are run from them
+    # side by side
     import copy
 
     from isptrack.body import SEGMENTS, Geometry
