@@ -122,6 +122,11 @@ def _carried(w: list, pin: list, sole: list) -> list:
     return [(w[0] * (pin[0][k] - sole[0][k]) + w[1] * (pin[1][k] - sole[1][k])) / sw for k in range(3)]
 
 
+def _nearest(floors: list, z: float) -> float:
+    """The floor of ``floors`` (heights, m) closest to height z (m): the first of equals."""
+    return min(floors, key=lambda f: abs(z - f))
+
+
 def _norm(a: list) -> float:
     return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
 
@@ -172,32 +177,74 @@ class LocomotionParams:
     lock_release_s: float = 0.10  # a lifting foot's last correction fades out over this (no pop at lift-off)
 
 
+# LocomotionState.sc, the scalars of the state (one float64 array, shared with kernels.locomotion): floors
+# learned, root positions in the velocity's history, flights seen, time since the last foot lifted (s), the
+# root's fading correction's weight, the last tick's length (s), whether each sole's world position is known
+SC_FLOORS, SC_HIST, SC_FLIGHTS, SC_AIR, SC_CORR_W, SC_DT, SC_SOLE = 0, 1, 2, 3, 4, 5, 6
+SC_N = 8
+
+
+def _scalars() -> np.ndarray:
+    sc = np.zeros(SC_N)
+    sc[SC_FLOORS], sc[SC_DT] = 1.0, 0.01          # the N-pose's floor; a tick of 10 ms until the first
+    return sc
+
+
 @dataclass
 class LocomotionState:
     """What evolves: the root's offset from its N-pose place ``root`` (3,) m and velocity ``vel`` (3,) m/s,
     per foot the contact flag, confidence, time down, time still, pin (its sole centre's world position),
     and the floors learned (heights, m; the N-pose's floor 0 first); the fading corrections of the root
-    after a lift and of each foot's lock."""
+    after a lift and of each foot's lock. Arrays throughout (the compiled update's arguments), the scalars
+    in ``sc`` (SC_*), read through the properties below."""
 
     root: np.ndarray = field(default_factory=lambda: np.zeros(3))
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
     contact: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=bool))
     conf: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    down_s: list = field(default_factory=lambda: [0.0, 0.0])
-    still_s: list = field(default_factory=lambda: [0.0, 0.0])
+    down_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    still_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
     pin: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))
-    floor: list = field(default_factory=lambda: [0.0, 0.0])
-    floors: list = field(default_factory=lambda: [0.0])
-    hist: list = field(default_factory=list)   # the last vel_ticks root positions, for the velocity
-    flights: int = 0              # flight phases seen (no foot down after one was)
-    air_s: float = 0.0            # time since the last foot lifted
-    w: list = field(default_factory=lambda: [0.0, 0.0])         # each foot's weight in the root last tick
-    corr: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # the root's fading offset after a lift, m
-    corr_w: float = 0.0
+    floor: np.ndarray = field(default_factory=lambda: np.zeros(2))       # the floor each foot stands on, m
+    floors_buf: np.ndarray = field(default_factory=lambda: np.zeros(16))  # the floors learned: the first
+                                                                          # sc[SC_FLOORS]
+    hist: np.ndarray = field(default_factory=lambda: np.zeros((10, 3)))  # the last root positions (vel_ticks
+                                                                         # rows; the first sc[SC_HIST] used)
+    w: np.ndarray = field(default_factory=lambda: np.zeros(2))           # each foot's weight in the root
+    corr: np.ndarray = field(default_factory=lambda: np.zeros(3))        # the root's fading offset after a lift
     lock_e: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))   # each foot's last lock correction,
     lock_w: np.ndarray = field(default_factory=lambda: np.zeros(2))        # m, and its weight (fading)
-    dt: float = 0.01              # the last tick's length, s
-    sole_w: list = field(default_factory=lambda: [None, None])  # each sole's centre in the world last tick
+    sole_w: np.ndarray = field(default_factory=lambda: np.zeros((2, 3)))   # each sole's centre in the world
+                                                                           # last tick (sc[SC_SOLE + j]: known)
+    sc: np.ndarray = field(default_factory=_scalars)
+
+    @property
+    def floors(self) -> list:
+        """The floors learned (heights, m), in the order learned."""
+        return self.floors_buf[:int(self.sc[SC_FLOORS])].tolist()
+
+    @property
+    def flights(self) -> int:
+        """Flight phases seen (no foot down after one was)."""
+        return int(self.sc[SC_FLIGHTS])
+
+    @property
+    def air_s(self) -> float:
+        """Time since the last foot lifted, s."""
+        return float(self.sc[SC_AIR])
+
+    @property
+    def dt(self) -> float:
+        """The last tick's length, s."""
+        return float(self.sc[SC_DT])
+
+    @property
+    def n_hist(self) -> int:
+        return int(self.sc[SC_HIST])
+
+    @n_hist.setter
+    def n_hist(self, n: int) -> None:
+        self.sc[SC_HIST] = n
 
 
 class Locomotion:
@@ -228,34 +275,62 @@ class Locomotion:
         self._sole_a = np.ascontiguousarray(self._pts.mean(-1))
         self.locked = 0                                     # ticks on which a foot was put on its pin
         self.mass, self.c_seg = com_points(body.segments, body.distal)
-        self.state = LocomotionState()
+        p = self.p
+        self._prm = np.array([p.gyr_on, p.acc_on, p.gyr_off, p.acc_off, p.hold_on_s, p.height_max_m, p.blend_s,
+                              p.floor_snap_m, p.landing_snap_m, p.new_floor_s, p.new_floor_speed, p.flight_max_s,
+                              p.glide_tau_s, p.lock_release_s, float(p.vel_ticks)])   # kernels.loco_update's
+        self._vw_table: tuple[float, np.ndarray] | None = None
+        self.reset()
 
     def reset(self) -> None:
         """Forget the root's travel and the floors (a new N-pose: the subject stands on floor 0)."""
-        self.state = LocomotionState()
+        self.state = LocomotionState(hist=np.zeros((max(1, self.p.vel_ticks), 3)))
 
     def update(self, R_world_seg: np.ndarray, p_prox: np.ndarray, gyr_max: np.ndarray, acc_dev: np.ndarray,
                dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One tick: orientations (S, 3, 3), proximal ends (S, 3) with the root at its N-pose place, each
         foot pack's largest gyro rate (2,) rad/s and accelerometer departure from 1 g (2,) m/s^2 among the
         tick's samples (NaN: none), the tick's length s. Returns (the root's offset (3,) to add to every
-        position, contact (2,) bool, confidence (2,)).
+        position, contact (2,) bool, confidence (2,)), new arrays.
 
-        Per tick on the loop's path: one numpy product for the feet's points, the rest in Python floats
-        (two feet: numpy's per-call cost would be most of it)."""
-        st, p = self.state, self.p
-        st.dt = dt
+        Per tick on the loop's path: compiled, one call (kernels.loco_update); else :meth:`_update`, its
+        reference, in Python floats (two feet: numpy's per-call cost would be most of it)."""
+        st = self.state
+        st.sc[SC_DT] = dt
         if not self.has_feet:
-            return st.root, st.contact, st.conf
+            return st.root.copy(), st.contact.copy(), st.conf.copy()
+        if self.compiled:
+            if st.sc[SC_FLOORS] + 2 > len(st.floors_buf):      # room for this tick's touch-downs
+                st.floors_buf = np.concatenate([st.floors_buf, np.zeros(len(st.floors_buf))])
+            a = kernels.arg
+            kernels.loco_update(a(R_world_seg), a(p_prox), self._fi, self._pts, a(gyr_max), a(acc_dev), float(dt),
+                                self.mode == "contacts", self._prm, st.root, st.vel, st.contact, st.conf, st.down_s,
+                                st.still_s, st.pin, st.floor, st.floors_buf, st.hist, st.w, st.corr, st.sole_w, st.sc,
+                                self._vel_weights(dt))
+        else:
+            self._update(R_world_seg, p_prox, gyr_max, acc_dev, dt)
+        return st.root.copy(), st.contact.copy(), st.conf.copy()
+
+    def _update(self, R_world_seg: np.ndarray, p_prox: np.ndarray, gyr_max: np.ndarray, acc_dev: np.ndarray,
+                dt: float) -> None:
+        """kernels.loco_update's reference: :meth:`update` in Python floats, the state read into them and
+        written back."""
+        st, p = self.state, self.p
+        sc = st.sc
         e = (R_world_seg[self._fi] @ self._pts + p_prox[self._fi][:, :, None]).tolist()   # (2, 3, [heel, toe])
         g, acc = gyr_max.tolist(), acc_dev.tolist()
         was = st.contact.tolist()
         any_was = was[0] or was[1]
         rx, ry, rz = st.root.tolist()
+        vel = st.vel.tolist()
         if not any_was and self.mode != "fixed":          # flight: ballistic; else held by the feet below
-            vx, vy, vz = st.vel.tolist()
+            vx, vy, vz = vel
             rx, ry, rz = rx + vx * dt, ry + vy * dt, rz + vz * dt - 0.5 * G * dt * dt
-        still_s, down_s = st.still_s, st.down_s
+        still_s, down_s = st.still_s.tolist(), st.down_s.tolist()
+        floors, floor, pin, w_last = st.floors, st.floor.tolist(), st.pin.tolist(), st.w.tolist()
+        n_floors = len(floors)
+        sole_w = st.sole_w.tolist()
+        known_sole = sc[SC_SOLE:SC_SOLE + 2].tolist()
         contact, conf, sole, low, z_low = [False, False], [0.0, 0.0], [None, None], [0.0, 0.0], [0.0, 0.0]
         # in the air, the ballistic height is only as good as the take-off's velocity: a still foot (which
         # free fall cannot fake: the accelerometer reads 0 g) lands within landing_snap_m of a floor
@@ -266,14 +341,14 @@ class Locomotion:
         # where the feet down last tick put the root now (as below; in the air, the ballistic step above):
         # each sole's world speed, so that a foot still away from every floor (a stair) is taken as down
         # only if the kinematics see it stopped too (a swing foot is never that slow)
-        wl = [st.w[j] if was[j] and self.mode == "contacts" else 0.0 for j in (0, 1)]
-        rw = _carried(wl, st.pin.tolist(), sole) if wl[0] + wl[1] > 0.0 else [rx, ry, rz]
+        wl = [w_last[j] if was[j] and self.mode == "contacts" else 0.0 for j in (0, 1)]
+        rw = _carried(wl, pin, sole) if wl[0] + wl[1] > 0.0 else [rx, ry, rz]
         speed = [0.0, 0.0]
         for j in (0, 1):
             w_ = [sole[j][k] + rw[k] for k in range(3)]
-            o = st.sole_w[j]
-            speed[j] = _norm([w_[k] - o[k] for k in range(3)]) / dt if o is not None else 9.0
-            st.sole_w[j] = w_
+            o = sole_w[j]
+            speed[j] = _norm([w_[k] - o[k] for k in range(3)]) / dt if known_sole[j] else 9.0
+            sole_w[j] = w_
         for j in (0, 1):
             hz, tz = e[j][2]
             low[j] = min(hz, tz)                                          # the foot's lowest point
@@ -283,7 +358,7 @@ class Locomotion:
             if known:       # zero-velocity detection with hysteresis; no sample: as it was
                 still_s[j] = still_s[j] + dt if gj < p.gyr_on and aj < p.acc_on else 0.0
             z_low[j] = zl = low[j] + rz
-            above = zl - self._floor_near(zl)
+            above = zl - _nearest(floors, zl)
             if was[j]:
                 c = not moving
             else:           # gated by the height above the nearest floor; still for longer: down anywhere
@@ -295,59 +370,87 @@ class Locomotion:
                 conf[j] = max(q * _unit(1.0 - above / (2 * p.height_max_m)), 0.05)
             contact[j] = c
         snap = p.floor_snap_m if any_was else p.landing_snap_m   # a landing: the flight's drift too
+        landed = False
         for j in (0, 1):
             if contact[j] and not was[j]:                 # touch-down: the sole lands on a floor
-                fl = self._floor_near(z_low[j])
+                landed = True
+                fl = _nearest(floors, z_low[j])
                 if abs(z_low[j] - fl) > snap:
                     fl = z_low[j]
-                    st.floors.append(fl)
-                st.floor[j] = fl
-                st.pin[j] = (sole[j][0] + rx, sole[j][1] + ry, fl + (sole[j][2] - low[j]))
+                    floors.append(fl)
+                floor[j] = fl
+                pin[j] = [sole[j][0] + rx, sole[j][1] + ry, fl + (sole[j][2] - low[j])]
                 down_s[j] = 0.0
             down_s[j] = down_s[j] + dt if contact[j] else 0.0
+        corr, corr_w = st.corr.tolist(), float(sc[SC_CORR_W])
+        hist = st.hist[:int(sc[SC_HIST])].tolist()
+        hist_in = len(hist)
+        corr_in = corr
         if self.mode == "contacts" and (contact[0] or contact[1]):
-            pin = st.pin.tolist()
             w = [conf[j] * min(1.0, max(0.05, down_s[j] / p.blend_s)) if contact[j] else 0.0 for j in (0, 1)]
             rx, ry, rz = _carried(w, pin, sole)
-            lifted = [was[j] and not contact[j] and st.w[j] > 0.0 for j in (0, 1)]
+            lifted = [was[j] and not contact[j] and w_last[j] > 0.0 for j in (0, 1)]
             if (lifted[0] or lifted[1]) and p.lock_release_s > 0.0:
                 # a foot lifted while the other stands: the root would jump by the lifted foot's share of
                 # the feet's disagreement; that jump fades out over lock_release_s instead
-                old = _carried(st.w, pin, sole)
-                c = st.corr
-                st.corr = [c[k] * st.corr_w + old[k] - (rx, ry, rz)[k] for k in range(3)]
-                st.corr_w = 1.0
-            if st.corr_w > 0.0:
-                st.corr_w = max(0.0, st.corr_w - dt / p.lock_release_s)
-                c, cw = st.corr, st.corr_w
-                rx, ry, rz = rx + c[0] * cw, ry + c[1] * cw, rz + c[2] * cw
-            st.w = w
-            st.hist.append((rx, ry, rz))
-            if len(st.hist) > p.vel_ticks:
-                del st.hist[0]
-            st.vel = self._velocity(st.hist, dt)
+                old = _carried(w_last, pin, sole)
+                corr = [corr[k] * corr_w + old[k] - (rx, ry, rz)[k] for k in range(3)]
+                corr_w = 1.0
+            if corr_w > 0.0:
+                corr_w = max(0.0, corr_w - dt / p.lock_release_s)
+                rx, ry, rz = rx + corr[0] * corr_w, ry + corr[1] * corr_w, rz + corr[2] * corr_w
+            w_last = w
+            hist.append([rx, ry, rz])
+            if len(hist) > p.vel_ticks:
+                del hist[0]
+            vel = self._velocity(hist, dt).tolist()
         elif self.mode == "contacts":
-            st.w, st.corr_w = [0.0, 0.0], 0.0
+            w_last, corr_w = [0.0, 0.0], 0.0
             if any_was:     # take-off: this tick is the flight's first (the ballistic step above waited on it)
-                st.flights += 1
-                st.air_s = 0.0
-                vx, vy, vz = st.vel.tolist()
+                sc[SC_FLIGHTS] += 1
+                sc[SC_AIR] = 0.0
+                vx, vy, vz = vel
                 rx, ry, rz = rx + vx * dt, ry + vy * dt, rz + vz * dt - 0.5 * G * dt * dt
-            st.air_s += dt
-            st.vel[2] -= G * dt
-            st.hist.clear()
+            sc[SC_AIR] += dt
+            vel[2] -= G * dt
+            hist = []
             # no foot goes through the floor it left (feet that never stand still, a shuffle, must not
             # make the body fall), and a "flight" longer than any jump glides to a stop
-            below = max(st.floor[0], st.floor[1]) - (min(low) + rz)
+            below = max(floor[0], floor[1]) - (min(low) + rz)
             if below > 0:
                 rz += below
-                st.vel[2] = max(st.vel[2], 0.0)
-            if st.air_s > p.flight_max_s:
-                st.vel[:2] *= math.exp(-dt / p.glide_tau_s)
-        st.root = np.array((rx, ry, rz))
-        st.contact = np.array(contact)
-        st.conf = np.array(conf)
-        return st.root, st.contact, st.conf
+                vel[2] = max(vel[2], 0.0)
+            if sc[SC_AIR] > p.flight_max_s:
+                f = math.exp(-dt / p.glide_tau_s)
+                vel[0], vel[1] = vel[0] * f, vel[1] * f
+        # written back (what may have changed: numpy's assignment from lists costs 1-2 us each)
+        st.root[:], st.vel[:], st.contact[:], st.conf[:] = (rx, ry, rz), vel, contact, conf
+        st.still_s[:], st.down_s[:], st.w[:], sc[SC_CORR_W] = still_s, down_s, w_last, corr_w
+        if landed:
+            st.floor[:], st.pin[:] = floor, pin
+        if corr is not corr_in:
+            st.corr[:] = corr
+        if len(floors) != n_floors:                      # a new floor this tick
+            if len(floors) > len(st.floors_buf):
+                st.floors_buf = np.concatenate([st.floors_buf, np.zeros(len(st.floors_buf))])
+            st.floors_buf[:len(floors)], sc[SC_FLOORS] = floors, len(floors)
+        if hist and (len(hist) != hist_in or len(hist) == p.vel_ticks):   # a position added
+            st.hist[:len(hist)] = hist
+        sc[SC_HIST] = len(hist)
+        st.sole_w[:] = sole_w
+        sc[SC_SOLE:SC_SOLE + 2] = 1.0
+
+    def _vel_weights(self, dt: float) -> np.ndarray:
+        """The velocity fit's slope weights for this tick's length (:meth:`_velocity`): row n for n positions,
+        (vel_ticks + 1, vel_ticks), rows below 3 zero; once per tick length."""
+        t = self._vw_table
+        if t is None or t[0] != dt:
+            n_max = max(1, self.p.vel_ticks)
+            W = np.zeros((n_max + 1, n_max))
+            for n in range(3, n_max + 1):
+                W[n, :n] = self._weights(n, dt)
+            t = self._vw_table = (dt, W)
+        return t[1]
 
     _VW: dict = {}
 
@@ -358,11 +461,16 @@ class Locomotion:
         n = len(hist)
         if n < 3:
             return (np.subtract(hist[-1], hist[0]) / (dt * (n - 1))) if n > 1 else np.zeros(3)
+        return cls._weights(n, dt) @ np.array(hist)
+
+    @classmethod
+    def _weights(cls, n: int, dt: float) -> np.ndarray:
+        """The least-squares quadratic's slope weights (n,) at the newest of n positions dt apart."""
         w = cls._VW.get((n, dt))
-        if w is None:                     # the fit's slope weights, once per length and tick
+        if w is None:                     # once per length and tick
             t = (np.arange(n) - (n - 1)) * dt
             w = cls._VW[(n, dt)] = np.linalg.pinv(np.stack([np.ones(n), t, t * t], -1))[1]
-        return w @ np.array(hist)
+        return w
 
     def lock(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> tuple[np.ndarray, list] | None:
         """The foot lock (module docstring, 4): orientations (S, 3, 3) and proximal ends (S, 3) in the
@@ -434,9 +542,6 @@ class Locomotion:
         self.locked += 1
         return out, shift
 
-    def _floor_near(self, z: float) -> float:
-        """The known floor closest to height z (m)."""
-        return min(self.state.floors, key=lambda f: abs(z - f))
 
     def com(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> np.ndarray:
         """The centre of mass (3,) m of a pose."""

@@ -419,11 +419,12 @@ def test_compiled_envelope_line_equals_the_reference():
             assert lower_envelope_line(t, y, kernels.envelope_line) == lower_envelope_line(t, y)
 
 
-def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
+@pytest.mark.parametrize("case", ["stairs", "jumps"])
+def test_the_compiled_locomotion_equals_the_reference_over_a_walk_on_stairs_and_jumps(case):
     # a simulated course (walking, stairs) with every pack askew, the lower trunk's too, facing anywhere, a
     # tall body of its own dimensions and realistic sensor errors, tracked at 100 Hz: at every tick the foot
-    # lock's inputs and state are copied, and the compiled lock and its Python reference are run from them
-    # side by side
+    # locomotion's inputs and state are copied (its update's and its foot lock's), and the compiled calls
+    # and their Python references are run from them side by side
     import copy
 
     from isptrack.body import SEGMENTS, Geometry
@@ -432,8 +433,10 @@ def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
     from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, random_mounts
     from isptrack.tracker import Tracker
     geom = Geometry.from_dimensions(1.91, {"hip_height": 1.0, "knee_height": 0.53, "foot_length": 0.29})
-    motion = Course(hold_s=2.0, heading_deg=-70.0, geometry=geom, seed=3,
-                    legs=(("straight", 2.0), ("stairs", 4, 0.15, 0.3), ("straight", 1.5)))
+    from isptrack.sim.gait import ForwardJumps
+    motion = (Course(hold_s=2.0, heading_deg=-70.0, geometry=geom, seed=3,
+                     legs=(("straight", 2.0), ("stairs", 4, 0.15, 0.3), ("straight", 1.5))) if case == "stairs"
+              else ForwardJumps(hold_s=2.0, heading_deg=115.0, geometry=geom, seed=4))
     mounts = random_mounts(3, 30.0, root="any")
     isps = [EmulatedIsp(motion, s, DeviceParams(dev=i, rate_hz=200.0), SensorParams(), seed=3, mounts=mounts)
             for i, s in enumerate(SEGMENTS)]
@@ -441,13 +444,17 @@ def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
     tr = Tracker(list(SEGMENTS), "zhu2004_robust", body=BodyModel(list(SEGMENTS), motion.geometry), rate_hz=200.0,
                  loop_hz=100.0, still_s=0.5, compiled=True)
     lo = tr.locomotion
-    calls = []
-    real = lo.lock
+    calls, updates = [], []
+    real, real_update = lo.lock, lo.update
 
     def spy(R, p):
         calls.append((R.copy(), p.copy(), copy.deepcopy(lo.state)))
         return real(R, p)
-    lo.lock = spy
+
+    def spy_update(R, p, g, a, dt):
+        updates.append((R.copy(), p.copy(), g.copy(), a.copy(), dt, copy.deepcopy(lo.state)))
+        return real_update(R, p, g, a, dt)
+    lo.lock, lo.update = spy, spy_update
     for k in range(1, int(motion.end_s * 100)):
         sim.step(k / 100.0)
         for i, e in enumerate(isps):
@@ -458,6 +465,26 @@ def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
             tr.calibrate(None)
     pair = {c: Locomotion(tr.body, compiled=c) for c in (True, False)}
     assert pair[True].compiled and not pair[False].compiled
+    downs = set()
+    for R, p, g, acc, dt, state in updates:
+        out = {}
+        for c, loc in pair.items():
+            loc.state = copy.deepcopy(state)
+            out[c] = loc.update(R, p, g, acc, dt)
+        a, b = pair[True].state, pair[False].state
+        np.testing.assert_array_equal(out[True][1], out[False][1])             # contacts
+        np.testing.assert_allclose(out[True][0], out[False][0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(out[True][2], out[False][2], rtol=0, atol=1e-12)
+        for name in ("vel", "down_s", "still_s", "pin", "floor", "w", "corr", "sole_w", "hist"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(a.floors, b.floors, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(a.sc[[0, 1, 2, 6, 7]], b.sc[[0, 1, 2, 6, 7]])   # counts and flags
+        np.testing.assert_allclose(a.sc, b.sc, rtol=0, atol=1e-12)
+        downs.add(tuple(out[True][1].tolist()))
+    if case == "stairs":                                # the stairs' floors learned, each foot down alone
+        assert len(updates[-1][5].floors) >= 4 and {(True, False), (False, True), (True, True)} <= downs
+    else:                                               # the flights: no foot down
+        assert (False, False) in downs and updates[-1][5].flights >= 4
     locked = shifted = faded = 0
     for R, p, state in calls:
         out = {}
@@ -475,5 +502,6 @@ def test_the_compiled_foot_lock_equals_the_reference_over_a_walk_on_stairs():
         faded += bool(((state.lock_w > 0) & ~state.contact).any())
         np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-12)   # numpy's 3x3 product: within ulps
         assert a[1] == b[1]
-    assert locked > 500 and faded > 10, (locked, faded)
-    assert shifted > 5, shifted                # straight legs short of their pins: the hips moved
+    assert locked > 300 and faded > 10, (locked, faded)
+    if case == "stairs":
+        assert shifted > 5, shifted            # straight legs short of their pins: the hips moved

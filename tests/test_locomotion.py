@@ -102,7 +102,7 @@ def test_the_flights_first_tick_moves_on_the_take_off_velocity():
         lo.update(pose.R_world_seg, pose.p_prox, still, moving, 0.01)
     assert lo.state.contact.all()
     lo.state.vel[:] = (0.0, 1.0, 1.5)   # as the push off the pinned feet left it
-    lo.state.hist.clear()
+    lo.state.n_hist = 0
     y0 = float(lo.state.root[1])
     lift = np.array([9.0, 9.0])      # both feet turning fast: lifted
     lo.update(pose.R_world_seg, pose.p_prox, lift, np.array([9.8, 9.8]), 0.01)

@@ -14,7 +14,8 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 - :func:`feet_scan`, :func:`watch_scan` and :func:`field_watch`: the tracker's scans of a tick's samples,
   for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``) and for disturbed fields
   (``Tracker._hold_heading``);
-- :func:`foot_lock`: the foot lock's two-bone IK of both legs (``Locomotion.lock``);
+- :func:`loco_update` and :func:`foot_lock`: a tick of contacts, floors and the root's travel
+  (``Locomotion._update``) and the foot lock's two-bone IK of both legs (``Locomotion.lock``);
 - :func:`isp_scan`: the binary wire protocol's frame scan and per-sample checks
   (``BinaryDecoder._scan`` and ``_Tracker.convert``), on the reading thread's path;
 - :func:`align_feed`, :func:`align_map` and :func:`envelope_line`: the clock alignment's per-sample loops
@@ -53,7 +54,7 @@ _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
-           "foot_lock")
+           "foot_lock", "loco_update")
 _SOURCES = ("align.py", "body.py", "locomotion.py", "protocol.py", "rotations.py", "tracker.py", "zhu2004.py")
 
 
@@ -160,14 +161,14 @@ def _jit(f):
 # functions take their place when it is loaded
 from isptrack.kernels.align import align_feed, align_map, envelope_line  # noqa: E402
 from isptrack.kernels.body import pose  # noqa: E402
-from isptrack.kernels.locomotion import foot_lock  # noqa: E402
+from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
 from isptrack.kernels.tracker import feet_scan, field_watch, queue_push, queue_take, watch_scan  # noqa: E402
 from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
-     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock) = (getattr(_aot, n)
-                                                                                             for n in KERNELS)
+     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update) = (
+        getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -128,3 +128,172 @@ def foot_lock(R, p_prox, legs, sole, pin, contact, lock_e, lock_w, dt, lock_max,
                     for c in range(3):
                         out[i, r, c] = T[r, 0] * R[i, 0, c] + T[r, 1] * R[i, 1, c] + T[r, 2] * R[i, 2, c]
     return 1
+
+
+@_jit
+def _unit(x):
+    return 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
+
+
+@_jit
+def _nearest(floors, n, z):
+    """``locomotion._nearest``: the first of floors[:n] closest to height z."""
+    best = floors[0]
+    for i in range(1, n):
+        if abs(z - floors[i]) < abs(z - best):
+            best = floors[i]
+    return best
+
+
+@_jit
+def loco_update(R, p_prox, fi, pts, g, acc, dt, contacts, prm, root, vel, contact, conf, down_s, still_s, pin, floor,
+                floors, hist, w, corr, sole_w, sc, vw):
+    """``Locomotion._update``: one tick of contacts, floors and the root's travel, the state (the arrays of
+    LocomotionState and its scalars sc, SC_*) updated in place. R (S, 3, 3), p_prox (S, 3), fi (2,) the feet's
+    rows, pts (2, 3, 2) their heel and toe, g and acc (2,) each foot pack's largest gyro rate and
+    accelerometer departure (NaN: no sample), dt s, ``contacts`` the mode (else fixed), prm the tunables
+    (Locomotion._prm), floors with room for two more, vw (vel_ticks + 1, vel_ticks) the velocity's weights."""
+    gyr_on, acc_on, gyr_off, acc_off, hold_on_s, height_max = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+    blend_s, floor_snap, landing_snap, new_floor_s, new_floor_speed = prm[6], prm[7], prm[8], prm[9], prm[10]
+    flight_max_s, glide_tau_s, release_s, vel_ticks = prm[11], prm[12], prm[13], int(prm[14])
+    G = 9.80665
+    e = np.empty((2, 3, 2))
+    for j in range(2):
+        f = fi[j]
+        for r in range(3):
+            for c in range(2):
+                e[j, r, c] = (R[f, r, 0] * pts[j, 0, c] + R[f, r, 1] * pts[j, 1, c] + R[f, r, 2] * pts[j, 2, c]
+                              + p_prox[f, r])
+    was0, was1 = contact[0], contact[1]
+    any_was = was0 or was1
+    rx, ry, rz = root[0], root[1], root[2]
+    if not any_was and contacts:
+        rx, ry, rz = rx + vel[0] * dt, ry + vel[1] * dt, rz + vel[2] * dt - 0.5 * G * dt * dt
+    n_floors = int(sc[0])
+    h_max = height_max if any_was else max(height_max, landing_snap)
+    sole = np.empty((2, 3))
+    for j in range(2):
+        for k in range(3):
+            sole[j, k] = 0.5 * (e[j, k, 0] + e[j, k, 1])
+    wl0 = w[0] if was0 and contacts else 0.0
+    wl1 = w[1] if was1 and contacts else 0.0
+    rw = np.empty(3)
+    if wl0 + wl1 > 0.0:
+        sw = wl0 + wl1
+        for k in range(3):
+            rw[k] = (wl0 * (pin[0, k] - sole[0, k]) + wl1 * (pin[1, k] - sole[1, k])) / sw
+    else:
+        rw[0], rw[1], rw[2] = rx, ry, rz
+    speed = np.empty(2)
+    for j in range(2):
+        d0, d1, d2 = sole[j, 0] + rw[0], sole[j, 1] + rw[1], sole[j, 2] + rw[2]
+        if sc[6 + j] != 0.0:
+            a0, a1, a2 = d0 - sole_w[j, 0], d1 - sole_w[j, 1], d2 - sole_w[j, 2]
+            speed[j] = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2) / dt
+        else:
+            speed[j] = 9.0
+        sole_w[j, 0], sole_w[j, 1], sole_w[j, 2] = d0, d1, d2
+        sc[6 + j] = 1.0
+    low = np.empty(2)
+    z_low = np.empty(2)
+    new = np.zeros(2, dtype=np.bool_)
+    new_conf = np.zeros(2)
+    for j in range(2):
+        hz, tz = e[j, 2, 0], e[j, 2, 1]
+        low[j] = min(hz, tz)
+        gj, aj = g[j], acc[j]
+        known = gj == gj and aj == aj
+        moving = known and (gj > gyr_off or aj > acc_off)
+        if known:
+            still_s[j] = still_s[j] + dt if gj < gyr_on and aj < acc_on else 0.0
+        zl = low[j] + rz
+        z_low[j] = zl
+        above = zl - _nearest(floors, n_floors, zl)
+        was = was0 if j == 0 else was1
+        if was:
+            c = not moving
+        else:
+            c = still_s[j] > hold_on_s and (above < h_max or (still_s[j] >= new_floor_s
+                                                              and speed[j] < new_floor_speed))
+        if c:
+            q = min(_unit((gyr_off - (gj if gj == gj else 9.0)) / (gyr_off - gyr_on)),
+                    _unit((acc_off - (aj if aj == aj else 99.0)) / (acc_off - acc_on)))
+            new_conf[j] = max(q * _unit(1.0 - above / (2 * height_max)), 0.05)
+        new[j] = c
+    snap = floor_snap if any_was else landing_snap
+    for j in range(2):
+        was = was0 if j == 0 else was1
+        if new[j] and not was:
+            fl = _nearest(floors, n_floors, z_low[j])
+            if abs(z_low[j] - fl) > snap:
+                fl = z_low[j]
+                floors[n_floors] = fl
+                n_floors += 1
+            floor[j] = fl
+            pin[j, 0], pin[j, 1], pin[j, 2] = sole[j, 0] + rx, sole[j, 1] + ry, fl + (sole[j, 2] - low[j])
+            down_s[j] = 0.0
+        down_s[j] = down_s[j] + dt if new[j] else 0.0
+    sc[0] = n_floors
+    corr_w = sc[4]
+    if contacts and (new[0] or new[1]):
+        w0 = new_conf[0] * min(1.0, max(0.05, down_s[0] / blend_s)) if new[0] else 0.0
+        w1 = new_conf[1] * min(1.0, max(0.05, down_s[1] / blend_s)) if new[1] else 0.0
+        sw = w0 + w1
+        c0 = (w0 * (pin[0, 0] - sole[0, 0]) + w1 * (pin[1, 0] - sole[1, 0])) / sw
+        c1 = (w0 * (pin[0, 1] - sole[0, 1]) + w1 * (pin[1, 1] - sole[1, 1])) / sw
+        c2 = (w0 * (pin[0, 2] - sole[0, 2]) + w1 * (pin[1, 2] - sole[1, 2])) / sw
+        rx, ry, rz = c0, c1, c2
+        lifted = (was0 and not new[0] and w[0] > 0.0) or (was1 and not new[1] and w[1] > 0.0)
+        if lifted and release_s > 0.0:
+            so = w[0] + w[1]
+            o0 = (w[0] * (pin[0, 0] - sole[0, 0]) + w[1] * (pin[1, 0] - sole[1, 0])) / so
+            o1 = (w[0] * (pin[0, 1] - sole[0, 1]) + w[1] * (pin[1, 1] - sole[1, 1])) / so
+            o2 = (w[0] * (pin[0, 2] - sole[0, 2]) + w[1] * (pin[1, 2] - sole[1, 2])) / so
+            corr[0] = corr[0] * corr_w + o0 - rx
+            corr[1] = corr[1] * corr_w + o1 - ry
+            corr[2] = corr[2] * corr_w + o2 - rz
+            corr_w = 1.0
+        if corr_w > 0.0:
+            corr_w = max(0.0, corr_w - dt / release_s)
+            rx, ry, rz = rx + corr[0] * corr_w, ry + corr[1] * corr_w, rz + corr[2] * corr_w
+        w[0], w[1] = w0, w1
+        n = int(sc[1])
+        if n >= vel_ticks:                      # the oldest position goes
+            for i in range(1, n):
+                for k in range(3):
+                    hist[i - 1, k] = hist[i, k]
+            n -= 1
+        hist[n, 0], hist[n, 1], hist[n, 2] = rx, ry, rz
+        n += 1
+        sc[1] = n
+        if n < 3:
+            for k in range(3):
+                vel[k] = (hist[n - 1, k] - hist[0, k]) / (dt * (n - 1)) if n > 1 else 0.0
+        else:
+            for k in range(3):
+                v = 0.0
+                for i in range(n):
+                    v += vw[n, i] * hist[i, k]
+                vel[k] = v
+    elif contacts:
+        w[0], w[1] = 0.0, 0.0
+        corr_w = 0.0
+        if any_was:
+            sc[2] += 1.0
+            sc[3] = 0.0
+            rx, ry, rz = rx + vel[0] * dt, ry + vel[1] * dt, rz + vel[2] * dt - 0.5 * G * dt * dt
+        sc[3] += dt
+        vel[2] -= G * dt
+        sc[1] = 0.0
+        below = max(floor[0], floor[1]) - (min(low[0], low[1]) + rz)
+        if below > 0:
+            rz += below
+            vel[2] = max(vel[2], 0.0)
+        if sc[3] > flight_max_s:
+            f = math.exp(-dt / glide_tau_s)
+            vel[0], vel[1] = vel[0] * f, vel[1] * f
+    sc[4] = corr_w
+    root[0], root[1], root[2] = rx, ry, rz
+    for j in range(2):
+        contact[j] = new[j]
+        conf[j] = new_conf[j]
