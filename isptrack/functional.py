@@ -194,13 +194,16 @@ class AxisStats:
     (forgetting) second moment of the other segment's long axis and the mean of z x it, in the frames of
     a fixed base calibration. ``add`` once a tick, ``solve`` whenever wanted."""
 
-    def __init__(self, segments: list[str], params: FunctionalParams = FunctionalParams()):
+    def __init__(self, segments: list[str], params: FunctionalParams = FunctionalParams(),
+                 compiled: bool | None = None):
+        from isptrack import kernels
         self.params = params
         self.segments = list(segments)
         idx = {s: i for i, s in enumerate(segments)}
         self.joints = [j for j, (p, c, _, _) in JOINTS.items() if p in idx and c in idx]
-        self.parent = np.array([idx[JOINTS[j][0]] for j in self.joints], dtype=int)
-        self.child = np.array([idx[JOINTS[j][1]] for j in self.joints], dtype=int)
+        self.parent = np.array([idx[JOINTS[j][0]] for j in self.joints], dtype=np.int64)
+        self.child = np.array([idx[JOINTS[j][1]] for j in self.joints], dtype=np.int64)
+        self.compiled = kernels.use(compiled)     # add_sensor in one call (kernels.axis_add)
         self.reset()
 
     def reset(self) -> None:
@@ -233,6 +236,23 @@ class AxisStats:
         self.m += zu * w[:, None]
         self.wj *= lam
         self.wj += w
+        self.weight = self.weight * lam + dt
+        self.seconds += dt
+
+    def add_sensor(self, R_ws: np.ndarray, R_sensor_seg: np.ndarray, dt: float, valid: np.ndarray) -> None:
+        """:meth:`add` of the packs' orientations R_ws (S, 3, 3) turned into their segments' by R_sensor_seg
+        (S, 3, 3), valid (S,) bool. Compiled: one call (kernels.axis_add); else ``add(R_ws @ R_sensor_seg)``,
+        its reference."""
+        if not self.compiled:
+            self.add(R_ws @ R_sensor_seg, dt, valid)
+            return
+        if not self.joints:
+            return
+        from isptrack import kernels
+        a = kernels.arg
+        lam = float(np.exp(-dt / self.params.tau_s))
+        kernels.axis_add(a(R_ws), a(R_sensor_seg), self.parent, self.child, a(valid, np.bool_), float(dt), lam,
+                         self.S, self.m, self.wj)
         self.weight = self.weight * lam + dt
         self.seconds += dt
 

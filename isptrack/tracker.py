@@ -129,7 +129,7 @@ class Tracker:
         if functional not in ("online", "off"):
             raise ValueError(f"functional must be 'online' or 'off', not {functional!r}")
         self.functional = functional
-        self.hinges = AxisStats(self.segments, functional_params or FunctionalParams())
+        self.hinges = AxisStats(self.segments, functional_params or FunctionalParams(), self.compiled)
         self.functional_result: FunctionalResult | None = None
         self._fn_every = max(1, int(round(loop_hz / FUNCTIONAL_HZ)))
         self._fn_dt = self._fn_every / loop_hz
@@ -317,7 +317,7 @@ class Tracker:
         self.last_R = R_seg
         self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
         if self.functional == "online" and self.calibrated and self.tick_no % self._fn_every == 0:
-            self.hinges.add(R_ws @ self.calibration.npose_R_sensor_seg, self._fn_dt, valid)
+            self.hinges.add_sensor(R_ws, self.calibration.npose_R_sensor_seg, self._fn_dt, valid)
             if self.tick_no % self._fn_fit_every == 0:
                 self.refine()
         pose = self.body.pose(R_seg)

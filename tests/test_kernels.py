@@ -505,3 +505,24 @@ def test_the_compiled_locomotion_equals_the_reference_over_a_walk_on_stairs_and_
     assert locked > 300 and faded > 10, (locked, faded)
     if case == "stairs":
         assert shifted > 5, shifted            # straight legs short of their pins: the hips moved
+
+
+def test_the_compiled_joint_statistics_equal_the_reference():
+    # the functional calibration's online statistics (isptrack.functional.AxisStats), fed as the tracker
+    # feeds them: the packs' orientations and their mounting rotations, some segments invalid at times
+    from isptrack.body import SEGMENTS
+    from isptrack.functional import AxisStats
+    rng = np.random.default_rng(8)
+    stats = {c: AxisStats(list(SEGMENTS), compiled=c) for c in (True, False)}
+    assert stats[True].compiled and not stats[False].compiled
+    mount = _rotations(rng, 15)
+    for _ in range(300):
+        R = rot.rotvec_to_matrix(rng.normal(0, 1.0, (15, 3)))
+        valid = rng.random(15) > 0.1
+        for s in stats.values():
+            s.add_sensor(R, mount, 0.02, valid)
+    a, b = stats[True], stats[False]
+    for name in ("S", "m", "wj"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-12, err_msg=name)
+    assert a.weight == b.weight and a.seconds == b.seconds and (a.wj < b.weight).any()   # some joint missed
+    np.testing.assert_allclose([f.axis for f in a.fits()], [f.axis for f in b.fits()], atol=1e-9)

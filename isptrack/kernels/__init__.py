@@ -14,6 +14,7 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 - :func:`feet_scan`, :func:`watch_scan` and :func:`field_watch`: the tracker's scans of a tick's samples,
   for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``) and for disturbed fields
   (``Tracker._hold_heading``);
+- :func:`axis_add`: a tick's share of the functional calibration's joint statistics (``AxisStats.add``);
 - :func:`loco_update` and :func:`foot_lock`: a tick of contacts, floors and the root's travel
   (``Locomotion._update``) and the foot lock's two-bone IK of both legs (``Locomotion.lock``);
 - :func:`isp_scan`: the binary wire protocol's frame scan and per-sample checks
@@ -23,7 +24,7 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 
 Each is the numpy reference's arithmetic written out per segment, in a module named after the one it
 mirrors (``kernels.rotations``, ``kernels.zhu2004``, ``kernels.body``, ``kernels.tracker``, ``kernels.locomotion``,
-``kernels.protocol``, ``kernels.align``); the tests hold
+``kernels.functional``, ``kernels.protocol``, ``kernels.align``); the tests hold
 the two to 1e-12, over every tunable of the filter.
 Three ways to run them, chosen once at import (:data:`BACKEND`):
 
@@ -54,8 +55,9 @@ _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
-           "foot_lock", "loco_update")
-_SOURCES = ("align.py", "body.py", "locomotion.py", "protocol.py", "rotations.py", "tracker.py", "zhu2004.py")
+           "foot_lock", "loco_update", "axis_add")
+_SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "rotations.py", "tracker.py",
+            "zhu2004.py")
 
 
 def aot_module_name() -> str:
@@ -161,6 +163,7 @@ def _jit(f):
 # functions take their place when it is loaded
 from isptrack.kernels.align import align_feed, align_map, envelope_line  # noqa: E402
 from isptrack.kernels.body import pose  # noqa: E402
+from isptrack.kernels.functional import axis_add  # noqa: E402
 from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
 from isptrack.kernels.tracker import feet_scan, field_watch, queue_push, queue_take, watch_scan  # noqa: E402
@@ -168,7 +171,7 @@ from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, z
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
-     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update) = (
+     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add) = (
         getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

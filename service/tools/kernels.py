@@ -50,6 +50,9 @@ def _calls() -> None:
     lo.state.contact[:] = True
     pose = b.pose(np.tile(np.eye(3), (len(SEGMENTS), 1, 1)))
     lo.lock(pose.R_world_seg, pose.p_prox)
+    from isptrack.functional import AxisStats
+    eye = np.tile(np.eye(3), (len(SEGMENTS), 1, 1))
+    AxisStats(list(SEGMENTS), compiled=True).add_sensor(eye, eye, 0.02, np.ones(len(SEGMENTS), dtype=bool))
     from isptrack.align import ClockAligner
     c = ClockAligner(compiled=True)
     for k in range(20):         # 12 s of reads (a line fitted), one receive time a read (the usual case) ...
