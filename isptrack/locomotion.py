@@ -584,11 +584,12 @@ class AccelAid:
     def update(self, lo: Locomotion, calibrated: bool, dt: float) -> None:
         """After the locomotion's update of a tick of ``dt`` s."""
         p, st = self.p, lo.state
-        if not calibrated or lo.mode != "contacts" or (not st.contact.any() and st.air_s > lo.p.flight_max_s):
+        c0, c1 = st.contact.tolist()
+        if not calibrated or lo.mode != "contacts" or (not (c0 or c1) and st.air_s > lo.p.flight_max_s):
             self.reset()                        # no path to trust (a glide), or none at all
             self.weight = 0.0
             return
-        stance = max(st.down_s) >= p.stance_s
+        stance = max(st.down_s.tolist()) >= p.stance_s
         self.share += min(1.0, dt / p.share_tau_s) * (float(stance) - self.share)
         self.weight = min(1.0, max(0.0, (self.share - p.share_on) / p.share_ramp)) if stance else 0.0
         root = st.root.tolist()
