@@ -240,6 +240,7 @@ class LocomotionState:
 
     @property
     def n_hist(self) -> int:
+        """Root positions in the velocity's history (the first rows of ``hist``)."""
         return int(self.sc[SC_HIST])
 
     @n_hist.setter
@@ -270,7 +271,8 @@ class Locomotion:
                 for i in self.feet]
         self._legs = legs if all(x is not None for x in legs) else None
         self._sole_l = self._pts.mean(-1).tolist()          # (2, 3)
-        self.compiled = kernels.use(compiled)               # the foot lock in one call (kernels.foot_lock)
+        self.compiled = kernels.use(compiled)               # the update and the foot lock in one call each
+                                                            # (kernels.loco_update, kernels.foot_lock)
         self._legs_a = np.array(self._legs if self._legs is not None else [(0, 0, 0)] * 2, dtype=np.int64)
         self._sole_a = np.ascontiguousarray(self._pts.mean(-1))
         self.locked = 0                                     # ticks on which a foot was put on its pin
