@@ -233,3 +233,15 @@ def test_a_restart_of_the_same_pack_carries_its_drift_and_a_swapped_pack_gets_no
     a.restart()
     a.update(t2[:1], 3e12)
     assert abs(a.carried_ppm + 60) < 3
+
+
+def test_the_arrival_quantiles_are_numpys_percentiles_to_the_bit():
+    # health and the automatic delay read them ten times a second for every ISP: one partition instead of
+    # np.percentile, which must not move a bit (replays and the delay would change)
+    from isptrack.align import percentiles
+    rng = np.random.default_rng(1)
+    qs = (50.0, 99.9, 0.0, 100.0, 25.0, 99.0, 12.5)
+    for n in list(range(1, 40)) + [2047, 2048]:
+        for trial in range(6):
+            a = rng.uniform(0, 3, n) if trial % 2 else np.round(rng.uniform(0, 3, n), 1)     # ties too
+            assert percentiles(a, qs) == np.percentile(a, qs).tolist(), (n, trial)
