@@ -67,7 +67,7 @@ def test_compiled_orientation_and_transitions_equal_the_reference():
     ahead = rng.uniform(0, 0.02, 8)
     gyr = rng.normal(0, 3, (8, 6, 3))
     new = rng.normal(0, 3, (8, 3))
-    for args in ((ahead, pre, new), (ahead, None, None), (0.005, pre, None)):
+    for args in ((ahead, pre, new), (ahead, None, None), (0.005, pre, None), ()):   # (): the state's own
         a, b = both(lambda c: filters[c].matrix(*args))         # noqa: B023
         np.testing.assert_allclose(a, b, atol=1e-12)
         assert np.allclose(a @ np.swapaxes(a, 1, 2), np.eye(3), atol=1e-12)

@@ -234,6 +234,7 @@ class Zhu2004:
         self._eye6 = np.eye(6)
         self._eye_b = np.repeat(np.eye(ns)[None], n, axis=0)
         self._eye3_b = np.repeat(np.eye(3)[None], n, axis=0)
+        self._zeros3_b, self._zeros_b = np.zeros((n, 3)), np.zeros(n)    # matrix()'s rates and interval: none
         self._eye3 = np.eye(3)
 
     @property
@@ -605,6 +606,10 @@ class Zhu2004:
         ``gyr`` (B, 3), rad/s), after the transition ``pre`` (B, 3, 3) from :meth:`transition` of samples
         the filter has not consumed yet. The state is not changed."""
         if dt_ahead is None and pre is None:
+            if self.compiled:       # the kernel's TRIAD, propagated by nothing (numpy's: 53 against 18 us)
+                out = np.empty((self.n, 3, 3))
+                kernels.zhu_orientation(self.x, self._zeros3_b, self._zeros_b, self._eye3_b, False, out)
+                return out
             return rot.triad(self.x[:, :3], self.x[:, 3:6])
         w = (self.last_gyr if gyr is None else gyr) - self.bias
         if self.compiled:
