@@ -606,7 +606,7 @@ class Zhu2004:
         ``gyr`` (B, 3), rad/s), after the transition ``pre`` (B, 3, 3) from :meth:`transition` of samples
         the filter has not consumed yet. The state is not changed."""
         if dt_ahead is None and pre is None:
-            if self.compiled:       # the kernel's TRIAD, propagated by nothing (numpy's: 53 against 18 us)
+            if self.compiled:       # the kernel's TRIAD, propagated by nothing (1.9 us against numpy's 55)
                 out = np.empty((self.n, 3, 3))
                 kernels.zhu_orientation(self.x, self._zeros3_b, self._zeros_b, self._eye3_b, False, out)
                 return out
