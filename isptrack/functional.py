@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from isptrack import kernels
 from isptrack import rotations as rot
 
 # joint -> (parent segment, child segment, sign of flexion about the parent's +x; 0: either way,
@@ -196,7 +197,6 @@ class AxisStats:
 
     def __init__(self, segments: list[str], params: FunctionalParams = FunctionalParams(),
                  compiled: bool | None = None):
-        from isptrack import kernels
         self.params = params
         self.segments = list(segments)
         idx = {s: i for i, s in enumerate(segments)}
@@ -248,7 +248,6 @@ class AxisStats:
             return
         if not self.joints:
             return
-        from isptrack import kernels
         a = kernels.arg
         lam = float(np.exp(-dt / self.params.tau_s))
         kernels.axis_add(a(R_ws), a(R_sensor_seg), self.parent, self.child, a(valid, np.bool_), float(dt), lam,

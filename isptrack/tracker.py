@@ -345,7 +345,7 @@ class Tracker:
                     pose.p_prox += shift
                     pose.p_dist += shift
                     res.pose = pose
-                res.contact, res.contact_conf = contact.copy(), conf.copy()
+                res.contact, res.contact_conf = contact, conf      # new arrays (Locomotion.update)
                 res.com = self.locomotion.com(pose.R_world_seg, pose.p_prox)
                 if self.aid is not None:
                     self.aid.update(self.locomotion, self.calibrated, self._tick_s)
