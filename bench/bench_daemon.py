@@ -82,6 +82,9 @@ def daemon_cmd(base: Path | None):
     return [sys.executable, "-c", "from service.daemon import main; main()"], str(base)
 
 
+PROFILE: Path | None = None     # --profile DIR
+
+
 def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto", subs: int = 1,
          key: str = "body/**", seconds: float = 8.0, base: Path | None = None, slow_ms: float = 0.0,
          nice: int = 0, kenv: dict | None = None, rt: int = 0, perkey_hz: float | None = None,
@@ -146,7 +149,17 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         pids = [d.pid] + ([h["io"]["process"]] if h.get("io", {}).get("process") else [])   # and the I/O process
         c0, t0, m0 = [cpu_s(p) for p in pids], time.monotonic(), cpu_times()
         s0 = h["loop"]["skipped"]
+        spies = []
+        if PROFILE:   # py-spy on the daemon and its I/O process over the measured span (raw stacks)
+            PROFILE.mkdir(parents=True, exist_ok=True)
+            for p, name in zip(pids, ("daemon", "io")):
+                spies.append(subprocess.Popen(
+                    [str(BIN / "py-spy"), "record", "-p", str(p), "-d", str(int(seconds)), "-r", "997", "-f", "raw",
+                     "--nonblocking", "-o", str(PROFILE / f"{name}-{loop_hz:.0f}-{int(time.time())}.raw")],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         time.sleep(seconds)
+        for s in spies:
+            s.wait(30)
         c1, t1, m1 = [cpu_s(p) for p in pids], time.monotonic(), cpu_times()
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         rss, pss = sum(rss_mb(p) for p in pids), sum(pss_mb(p) for p in pids)
@@ -203,7 +216,12 @@ def main():
                     help="comma-separated loop.delay_max_ms values: the cases with each (this tree)")
     ap.add_argument("--kernels", default="default",
                     help="comma-separated: the cases with each of aot, jit, numpy (default: what loads)")
+    ap.add_argument("--profile", type=Path, default=None,
+                    help="py-spy (if installed in the venv) records the daemon and its I/O process over each "
+                         "case's measured span: raw stacks into this directory (it costs CPU: not for figures)")
     a = ap.parse_args()
+    global PROFILE
+    PROFILE = a.profile
     kenvs = {"default": {}, "aot": {"ISPTRACK_AOT": "1"}, "jit": {"ISPTRACK_AOT": "0"}, "numpy": {"ISPTRACK_JIT": "0"}}
     print(__doc__.strip().splitlines()[0])
     cases = [c for c in CASES if a.only is None or a.only in c[-1]]

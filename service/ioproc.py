@@ -165,6 +165,7 @@ def child_main() -> int:
     """``python -m service.ioproc``: the first stdin line is the set-up (JSON), then commands. Everything is
     imported before the set-up is read, so that a spare child waiting for it starts at once."""
     from service import sensorcal, systemd
+    realtime.name_thread("isptrack-io")                  # ps and top tell it from the daemon's threads
     # Ctrl-C and systemd's SIGTERM are the daemon's to handle: it stops this process (or, gone, closes stdin)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -424,6 +425,7 @@ class IoProcess(Reader):
 
     # --- the receiving thread
     def _run(self) -> None:
+        realtime.name_thread()
         if self.rt_priority > 0:
             realtime.set_fifo(self.rt_priority)
         backoff = RESTART_MIN_S

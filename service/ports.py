@@ -309,6 +309,7 @@ class PortManager(Reader):
         return time.monotonic() - self.last_cycle
 
     def _run(self) -> None:
+        realtime.name_thread()
         if self.rt_priority > 0:
             realtime.set_fifo(self.rt_priority)
         while not self._stop.is_set():

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import msgpack
 
+from service import realtime
+
 log = logging.getLogger("isptrack.record")
 
 QUEUE_RECORDS = 20_000     # records waiting for the disk (a record is one read of one ISP: about 8 s here)
@@ -76,7 +78,7 @@ class Recorder:
             self.dir.mkdir(parents=True, exist_ok=True)
             self._check_space()
             self._open()
-            self._thread = threading.Thread(target=self._run, name="isptrack-recorder", daemon=True)
+            self._thread = threading.Thread(target=self._run, name="isptrack-record", daemon=True)
             self._thread.start()
 
     def close(self, timeout: float = 5.0) -> None:
@@ -185,6 +187,7 @@ class Recorder:
             return False
 
     def _run(self) -> None:
+        realtime.name_thread()
         next_try = 0.0
         while True:
             try:

@@ -184,6 +184,7 @@ class ZenohApi:
 
     def _perkey_run(self) -> None:
         """The thread that splits each frame into its per-joint and per-segment messages, in tick order."""
+        realtime.name_thread()
         if self.d.ports.rt_priority > 0:          # as the reader's (none in a replay)
             realtime.set_fifo(self.d.ports.rt_priority)
         pack = msg.packer()                       # this thread's own

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -485,6 +486,13 @@ def test_the_loop_and_its_lock_sharing_threads_run_under_real_time_priority(tmp_
         def policy(tid):
             return os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK
 
+        def comm(pid, tid=None):
+            return Path(f"/proc/{pid}/task/{tid or pid}/comm").read_text().strip()
+
+        # the threads carry their names in the kernel (top -H, ps -L): the loop, the receiver, the publisher
+        names = {comm(d.pid, t) for t in os.listdir(f"/proc/{d.pid}/task")}
+        assert {"isptrackd", "isptrack-io-rx", "isptrack-perkey"} <= names, names
+        assert comm(h["io"]["process"]) == comm(h["io"]["spare"]) == "isptrack-io"
         if not lp["realtime"]:
             assert "not permitted" in lp["realtime_reason"], lp
             assert policy(d.pid) == os.SCHED_OTHER
