@@ -44,6 +44,24 @@ def cpu_s(pid):
     return (int(f[11]) + int(f[12])) / TICK
 
 
+def thread_cpu_s(pids) -> dict:
+    """CPU seconds by thread name over these processes (zenoh's threads together as "zenoh"; the I/O
+    process's main thread is "isptrack-io")."""
+    out: dict[str, float] = {}
+    for pid in pids:
+        for t in os.listdir(f"/proc/{pid}/task"):
+            try:
+                st = open(f"/proc/{pid}/task/{t}/stat").read()
+            except OSError:
+                continue
+            name = st[st.index("(") + 1:st.rindex(")")]
+            if name.split("-")[0] in ("tx", "rx", "net", "acc", "app") or name.startswith("zenoh"):
+                name = "zenoh"
+            f = st.rsplit(")", 1)[1].split()
+            out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / TICK
+    return out
+
+
 def rss_mb(pid):
     for line in open(f"/proc/{pid}/status"):
         if line.startswith("VmRSS:"):
@@ -148,6 +166,7 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         pids = [d.pid] + ([h["io"]["process"]] if h.get("io", {}).get("process") else [])   # and the I/O process
         c0, t0, m0 = [cpu_s(p) for p in pids], time.monotonic(), cpu_times()
+        th0 = thread_cpu_s(pids)
         s0 = h["loop"]["skipped"]
         spies = []
         if PROFILE:   # py-spy on the daemon and its I/O process over the measured span (raw stacks)
@@ -161,6 +180,7 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         for s in spies:
             s.wait(30)
         c1, t1, m1 = [cpu_s(p) for p in pids], time.monotonic(), cpu_times()
+        th1 = thread_cpu_s(pids)
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         rss, pss = sum(rss_mb(p) for p in pids), sum(pss_mb(p) for p in pids)
         dm = [b - a for a, b in zip(m0, m1)]
@@ -177,7 +197,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     lp = h["loop"]
     got = [r["frames"] / max(r["span"], 1) for r in res]
     fast = res[1:] if slow_ms else res
-    return dict(cpu=100 * (sum(c1) - sum(c0)) / (t1 - t0), rss=rss, pss=pss, steal=steal,
+    threads = {k: 100 * (v - th0.get(k, 0.0)) / (t1 - t0) for k, v in th1.items()}
+    return dict(cpu=100 * (sum(c1) - sum(c0)) / (t1 - t0), rss=rss, pss=pss, steal=steal, threads=threads,
                 io=100 * (c1[1] - c0[1]) / (t1 - t0) if len(pids) > 1 else None,
                 jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
                 work50=lp["work_us_p50"], work99=lp["work_us_p99"],
@@ -216,6 +237,9 @@ def main():
                     help="comma-separated loop.delay_max_ms values: the cases with each (this tree)")
     ap.add_argument("--kernels", default="default",
                     help="comma-separated: the cases with each of aot, jit, numpy (default: what loads)")
+    ap.add_argument("--threads", action="store_true",
+                    help="under each case, its CPU by thread (the daemon's threads carry their names: "
+                         "isptrackd is the loop; zenoh's threads summed)")
     ap.add_argument("--profile", type=Path, default=None,
                     help="py-spy (if installed in the venv) records the daemon and its I/O process over each "
                          "case's measured span: raw stacks into this directory (it costs CPU: not for figures)")
@@ -264,6 +288,10 @@ def main():
                           f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {r['fps']:6.1f} {slow_s} | "
                           f"{r['lat50']:6.2f}ms {r['lat99']:6.2f}ms | {r['steal']:4.1f}%"
                           + (" (normal: SCHED_FIFO refused)" if r["refused"] else ""), flush=True)
+                    if a.threads:
+                        print(" " * 14 + "threads, % of a core: " + ", ".join(
+                            f"{k} {v:.1f}" for k, v in sorted(r["threads"].items(), key=lambda kv: -kv[1])
+                            if v >= 0.05), flush=True)
         finally:
             sim.send_signal(signal.SIGTERM)
             sim.wait(10)

@@ -194,6 +194,180 @@ def status_dict(subject: str, health: dict, t_wall_ns: int) -> dict:
             "loop_hz": lp["measured_hz"], "overruns": lp["overruns"], "skipped": lp["skipped"], "isp": isp}
 
 
+def _int_len(b0: int) -> int:
+    """The length of the msgpack integer whose first byte is ``b0``."""
+    if b0 < 0x80 or b0 >= 0xe0:
+        return 1
+    return {0xcc: 2, 0xcd: 3, 0xce: 5, 0xcf: 9, 0xd0: 2, 0xd1: 3, 0xd2: 5, 0xd3: 9}[b0]
+
+
+class FramePacker:
+    """The daemon's frames packed without a dict: the bytes ``pack(frame_dict(...))`` gives, in a fraction
+    of its cost (a tick's frame: 33 us as a dict packed by msgpack, a few us here), and the per-joint and
+    per-segment messages cut out of a packed frame: the bytes ``pack(joint_dict(...))`` and
+    ``pack(segment_dict(...))`` give (tests/test_messages.py holds the three equal).
+
+    The static fields (subject, names, which optional fields) fix the frame's layout once: msgpack packs
+    every float as a float64 (0xcb and 8 bytes), every bool in one byte and the flags (< 128) as positive
+    fixints, so each value has its place in a template, and a tick writes them all with one numpy
+    assignment. Only the three integers at the head (tick, t_ns, t_wall_ns) change width; they are packed
+    on their own. A frame whose flags reach 128 (no flag does) is packed the general way instead."""
+
+    def __init__(self, subject: str, segments: list[str], joints: list[str], parent: list[str], child: list[str],
+                 contact: bool = False, com: bool = False):
+        pk = msgpack.Packer(use_bin_type=True).pack
+        self._pk = msgpack.Packer(use_bin_type=True).pack      # pack()'s own: one thread packs with a packer
+        self._args = (subject, list(segments), list(joints), list(parent), list(child))
+        self.contact, self.com = bool(contact), bool(com)
+        S, J = len(segments), len(joints)
+        n_keys = 18 + 2 * self.contact + self.com
+        head = bytearray()
+        head += (bytes([0x80 | n_keys]) if n_keys < 16 else b"\xde" + n_keys.to_bytes(2, "big"))
+        head += pk("v") + pk(VERSION) + pk("subject") + pk(subject) + pk("tick")
+        self._head = bytes(head)
+        self._k_tns, self._k_wall = pk("t_ns"), pk("t_wall_ns")
+        body = bytearray()
+        fields: list[tuple] = []      # (name, offset, shape, strides, dtype) of each value field in the body
+        rows: dict[str, list[int]] = {}   # where each row (2-D) or value (1-D) of a field starts, by name
+
+        def arr(n):
+            return bytes([0x90 | n]) if n < 16 else b"\xdc" + n.to_bytes(2, "big")
+
+        def floats(name, n, width=None):
+            """n floats, or n rows of ``width`` floats: (0xcb, 8 bytes) each, big-endian."""
+            body.extend(pk(name) + arr(n))
+            starts = []
+            for _ in range(n):
+                starts.append(len(body))
+                if width is not None:
+                    body.extend(arr(width))
+                for _ in range(width or 1):
+                    body.append(0xcb)
+                    body.extend(bytes(8))
+            rows[name] = starts
+            if width is None:
+                fields.append((name, starts[0] + 1, (n,), (9,), ">f8"))
+            else:
+                fields.append((name, starts[0] + 2, (n, width), (1 + 9 * width, 9), ">f8"))
+
+        def small(name, n):
+            """n bools (0xc2 + value) or positive fixints (< 128), a byte each."""
+            body.extend(pk(name) + arr(n))
+            rows[name] = list(range(len(body), len(body) + n))
+            fields.append((name, len(body), (n,), (1,), "u1"))
+            body.extend(bytes([0xc2]) * n)
+
+        body.extend(pk("segments") + pk(list(segments)))
+        floats("q", S, 4)
+        floats("p_prox", S, 3)
+        floats("p_dist", S, 3)
+        small("valid", S)
+        small("flags", S)
+        body.extend(pk("joints") + pk(list(joints)) + pk("parent") + pk(list(parent)) + pk("child") + pk(list(child)))
+        floats("angle", J)
+        floats("axis", J, 3)
+        small("joint_valid", J)
+        small("limit", J)
+        if self.contact:
+            small("contact", 2)
+            floats("contact_conf", 2)
+        if self.com:
+            floats("com", 3)
+        self._buf = bytearray(body)
+        # every field a strided (unaligned, big-endian) view of the template: a tick assigns each at once
+        self._views = {name: np.ndarray(shape, dtype, buffer=self._buf, offset=off, strides=strides)
+                       for name, off, shape, strides, dtype in fields}
+        self._rows = rows
+        self._cut_setup(S, J, parent, child, pk)
+
+    def pack(self, tick: int, t_ns: int, t_wall_ns: int, q, p_prox, p_dist, valid, flags, angle, axis,
+             joint_valid, limit, contact=None, contact_conf=None, com=None) -> bytes:
+        """The frame's bytes: arrays as :func:`frame_dict` takes them (q (S, 4), p_prox and p_dist (S, 3),
+        valid and flags (S,), angle (J,), axis (J, 3), joint_valid and limit (J,), contact (2,),
+        contact_conf (2,) rounded here to 3 decimals as there, com (3,))."""
+        if (contact is not None) != self.contact or (com is not None) != self.com or \
+                (len(flags) and max(np.asarray(flags, np.uint8).tobytes()) >= 128):
+            return pack(frame_dict(*self._args[:1], tick, t_ns, t_wall_ns, *self._args[1:], q, p_prox, p_dist,
+                                   valid, flags, angle, axis, joint_valid, limit, contact, contact_conf, com))
+        v = self._views
+        v["q"][...] = q
+        v["p_prox"][...] = p_prox
+        v["p_dist"][...] = p_dist
+        v["flags"][...] = flags
+        v["angle"][...] = angle
+        v["axis"][...] = axis
+        for name, x in ((("valid", valid), ("joint_valid", joint_valid), ("limit", limit), ("contact", contact))
+                        if self.contact else (("valid", valid), ("joint_valid", joint_valid), ("limit", limit))):
+            b = v[name]
+            b[...] = x               # 0 or 1, then the msgpack bool: 0xc2 (false) or 0xc3 (true)
+            b += 0xc2
+        if self.contact:
+            v["contact_conf"][...] = contact_conf.round(3)
+        if self.com:
+            v["com"][...] = com
+        pk = self._pk
+        return b"".join((self._head, pk(int(tick)), self._k_tns, pk(int(t_ns)), self._k_wall, pk(int(t_wall_ns)),
+                         self._buf))
+
+    def _cut_setup(self, S: int, J: int, parent, child, pk) -> None:
+        """The per-key messages' plan: after its head (the same for every joint, or every segment, up to
+        t_ns), each message is its static bytes and bytes of the frame's body; one gather of
+        [static bytes; body] makes all of them, cut at fixed lengths."""
+        r = self._rows
+        vtick = pk("v") + pk(VERSION) + pk("tick")
+        self._joint_head, self._seg_head = bytes([0x89]) + vtick, bytes([0x88]) + vtick
+        static = bytearray()
+        B = len(self._buf)
+
+        def plan(items):
+            idx, ends = [], []
+            for pieces in items:
+                for piece in pieces:
+                    if isinstance(piece, bytes):          # static: from the static part (after the body)
+                        idx.extend(range(B + len(static), B + len(static) + len(piece)))
+                        static.extend(piece)
+                    else:                                  # (start, length) in the body
+                        idx.extend(range(piece[0], piece[0] + piece[1]))
+                ends.append(len(idx))
+            return np.array(idx, np.intp), ends
+
+        self._jplan = plan([(pk("parent") + pk(parent[j]) + pk("child") + pk(child[j]) + pk("angle"),
+                             (r["angle"][j], 9), pk("axis"), (r["axis"][j], 28), pk("valid"),
+                             (r["joint_valid"][j], 1), pk("limit"), (r["limit"][j], 1)) for j in range(J)])
+        self._splan = plan([(pk("q"), (r["q"][i], 37), pk("p_prox"), (r["p_prox"][i], 28), pk("p_dist"),
+                             (r["p_dist"][i], 28), pk("valid"), (r["valid"][i], 1), pk("flags"), (r["flags"][i], 1))
+                            for i in range(S)])
+        self._static = np.frombuffer(bytes(static), np.uint8)
+
+    def _split(self, frame: bytes) -> tuple[bytes, bytes, int]:
+        """(tick's bytes, t_ns's bytes, where the body starts) of a packed frame."""
+        o = len(self._head)
+        n = _int_len(frame[o])
+        tick = frame[o:o + n]
+        o += n + len(self._k_tns)
+        n = _int_len(frame[o])
+        tns = frame[o:o + n]
+        o += n + len(self._k_wall)
+        return tick, tns, o + _int_len(frame[o])
+
+    def _cut(self, frame: bytes, plan, head: bytes, which) -> list[bytes]:
+        tick, tns, o = self._split(frame)
+        src = np.concatenate([np.frombuffer(frame, np.uint8, offset=o), self._static])
+        idx, ends = plan
+        tails = src[idx].tobytes()
+        pre = b"".join((head, tick, self._k_tns, tns))
+        return [pre + tails[(ends[k - 1] if k else 0):ends[k]] for k in which]
+
+    def joints(self, frame: bytes, which) -> list[bytes]:
+        """The ``body/<subject>/joint/<joint>`` messages of joints ``which`` (indices), cut out of a frame
+        this packer packed (or ``pack(frame_dict(...))`` of the same layout)."""
+        return self._cut(frame, self._jplan, self._joint_head, which)
+
+    def segments(self, frame: bytes, which) -> list[bytes]:
+        """The ``body/<subject>/segment/<segment>`` messages of segments ``which`` (indices), as :meth:`joints`."""
+        return self._cut(frame, self._splan, self._seg_head, which)
+
+
 def pack(obj: dict) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 

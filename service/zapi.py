@@ -106,6 +106,7 @@ class ZenohApi:
                 if pub.matching_status.matching:
                     self._on_matching((kind, k), True)
         self._pack_frame = msg.packer()                # the loop's own (frames are packed on its thread only)
+        self._fp: msg.FramePacker | None = None        # made at the first frame (its optional fields)
         # the per-key messages are packed and put by a thread of their own, after the frame: the loop's tick
         # hands it the frame's dict and goes on (29 puts were half of a tick's work at 240 Hz)
         self._perkey = collections.deque(maxlen=8)     # the frames still to split; a full queue drops the oldest
@@ -160,25 +161,36 @@ class ZenohApi:
         d, st, p = self.d, self.static, res.pose
         body = d.tracker.body
         jv = res.valid[body.joint_parent] & res.valid[body.joint_child]
+        sm = d.smoother
+        if sm is None:       # packed straight from the arrays (msg.FramePacker: the bytes of the dict's msgpack)
+            fp = self._fp
+            if fp is None or fp.contact != (res.contact is not None) or fp.com != (res.com is not None):
+                fp = self._fp = msg.FramePacker(d.subject, st["segments"], st["joints"], st["parent"], st["child"],
+                                                contact=res.contact is not None, com=res.com is not None)
+            data = fp.pack(res.tick, res.t_ns, t_wall_ns, p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
+                           p.joint_angle, p.joint_axis, jv, p.joint_limit, res.contact, res.contact_conf, res.com)
+            return self._send(data, res.tick, None, fp)
         fr = msg.frame_dict(d.subject, res.tick, res.t_ns, t_wall_ns, st["segments"], st["joints"],
                             st["parent"], st["child"], p.quat, p.p_prox, p.p_dist, res.valid, res.flags,
                             p.joint_angle, p.joint_axis, jv, p.joint_limit, res.contact, res.contact_conf,
                             res.com)
-        sm = d.smoother
-        if sm is None:
-            return self.send_frame(fr)
         return b"".join([self.send_frame(f) for f in sm.push(fr)])   # a replay's smoother: lag_s later
 
     def send_frame(self, fr: dict) -> bytes:
-        """Publish one frame dict: the frame key, and the per-key messages (every perkey_every-th tick) to
-        the thread that splits them. Returns the packed frame."""
-        data = self._pack_frame(fr)
+        """Publish one frame dict (a replay's smoother revises them): the frame key, and the per-key messages
+        (every perkey_every-th tick) to the thread that splits them. Returns the packed frame."""
+        return self._send(self._pack_frame(fr), fr["tick"], fr, None)
+
+    def _send(self, data: bytes, tick: int, fr: dict | None, fp: msg.FramePacker | None) -> bytes:
+        """The packed frame on the frame key; every perkey_every-th tick handed to the per-key thread, which
+        cuts the messages out of its bytes with the packer ``fp`` that made them (or splits ``fr``, when the
+        frame came as a dict)."""
         self.pub_frame.put(data)
-        if (self.joints_on or self.segments_on) and fr["tick"] % self.perkey_every == 0:
+        if (self.joints_on or self.segments_on) and tick % self.perkey_every == 0:
             with self._perkey_cv:
                 if len(self._perkey) == self._perkey.maxlen:
                     self.perkey_dropped += 1
-                self._perkey.append(fr)
+                self._perkey.append((data, fr, fp))
                 self._perkey_cv.notify()
         return data
 
@@ -194,14 +206,21 @@ class ZenohApi:
                     self._perkey_cv.wait()
                 if self._perkey_stop:
                     return
-                fr = self._perkey.popleft()
+                data, fr, fp = self._perkey.popleft()
             try:
+                joints_on, segments_on = self.joints_on, self.segments_on
+                if fr is None:            # cut out of the packed frame (msg.FramePacker: the same bytes)
+                    jm = fp.joints(data, joints_on) if joints_on else ()
+                    sg = fp.segments(data, segments_on) if segments_on else ()
+                else:
+                    jm = [pack(msg.joint_dict(fr, j)) for j in joints_on]
+                    sg = [pack(msg.segment_dict(fr, i)) for i in segments_on]
                 pubs = self._joint_list
-                for j in self.joints_on:
-                    pubs[j].put(pack(msg.joint_dict(fr, j)))
+                for j, m in zip(joints_on, jm):
+                    pubs[j].put(m)
                 pubs = self._segment_list
-                for i in self.segments_on:
-                    pubs[i].put(pack(msg.segment_dict(fr, i)))
+                for i, m in zip(segments_on, sg):
+                    pubs[i].put(m)
             except Exception as e:  # zenoh refusing a put must not stop the thread
                 log.warning("per-key publish failed: %s", e)
 
