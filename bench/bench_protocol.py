@@ -1,7 +1,8 @@
 """Decoder throughput: decoded SAMPLE frames per second on one core, from one large buffer and from
 small reads (2 and 8 frames: a 1 kHz ISP read every 2 or 8 ms, the I/O cycle), clean and with 1 % of
-frames corrupted; with the compiled scan (isptrack.kernels.isp_scan, the default) and with the Python
-scan it mirrors. Target: >= 150,000 frames/s (ten times what 15 ISPs at 1 kHz need). Baseline in the
+frames corrupted; with the compiled scan (isptrack.kernels.isp_scan, the default), with the Python
+scan it mirrors (runs of intact samples taken at once: ``fast``) and with that scan frame by frame
+(``fast=False``: "loop"). Target: >= 150,000 frames/s (ten times what 15 ISPs at 1 kHz need). Baseline in the
 same run: CRC alone (binascii.crc_hqx over every frame), what a decoder in Python pays at least.
 """
 
@@ -34,29 +35,29 @@ def main():
         bad[31 * k + 10] ^= 0x40
     bad = bytes(bad)
     rows = []
-    for compiled in (True, False):
+    for compiled, fast in ((True, True), (False, True), (False, False)):
         if compiled and not kernels.ENABLED:
             continue
-        d = P.BinaryDecoder(compiled=compiled)
+        d = P.BinaryDecoder(compiled=compiled, fast=fast)
         d.feed(info)
         t0 = time.perf_counter()
         n = len(d.feed(frames).samples)
         big = n / (time.perf_counter() - t0)
-        d = P.BinaryDecoder(compiled=compiled)
+        d = P.BinaryDecoder(compiled=compiled, fast=fast)
         d.feed(info)
         t0 = time.perf_counter()
         n_bad = len(d.feed(bad).samples)
         corrupt = n_bad / (time.perf_counter() - t0)
         small = {}
         for per in (2, 8):
-            d = P.BinaryDecoder(compiled=compiled)
+            d = P.BinaryDecoder(compiled=compiled, fast=fast)
             d.feed(info)
             m = 48_000
             t0 = time.perf_counter()
             for k in range(0, m, per):
                 d.feed(frames[31 * k:31 * (k + per)])
             small[per] = m / (time.perf_counter() - t0)
-        rows.append(("compiled" if compiled else "python", big, corrupt, n_bad, small))
+        rows.append(("compiled" if compiled else "python" if fast else "loop", big, corrupt, n_bad, small))
     print(f"CRC only (baseline)                 {base:10,.0f} frames/s")
     for kind, big, corrupt, n_bad, small in rows:
         print(f"{kind:<9} one large buffer         {big:10,.0f} frames/s  ({big / base:.2f}x baseline) target 150,000: "

@@ -32,6 +32,10 @@ _SAMPLE = struct.Struct("<BBHI9h")      # type, dev, seq, t_us, acc[3], gyr[3], 
 _SAMPLE_BODY = struct.Struct("<BHI9h")  # after the type byte
 _INFO = struct.Struct("<BB12sBBHfff")
 FRAME_LEN = SAMPLE_LEN + 5               # a whole SAMPLE frame: SYNC, LEN, payload, CRC
+# a whole SAMPLE frame as numpy reads a run of them (the numpy scan's fast path)
+_SAMPLE_DT = np.dtype([("sync", "<u2"), ("len", "u1"), ("type", "u1"), ("dev", "u1"), ("seq", "<u2"),
+                       ("t_us", "<u4"), ("v", "<i2", (9,)), ("crc", "<u2")])
+assert _SAMPLE_DT.itemsize == FRAME_LEN
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
@@ -304,14 +308,17 @@ class BinaryDecoder(_Decoder):
     With the compiled kernels (``compiled``, default :data:`isptrack.kernels.ENABLED`) the frames are
     scanned and checked by ``kernels.isp_scan`` (about 10x less interpreter work per frame); the Python
     scan (:meth:`_scan`) is its reference, and the tests hold the two to the same samples and counters on
-    damaged streams fed in arbitrary chunks.
+    damaged streams fed in arbitrary chunks. Without them, the run of intact SAMPLE frames of one device
+    that begins a read is checked and converted at once (``fast``, :meth:`_run_of_samples`: 3x less work
+    a read), the rest frame by frame; ``fast=False`` is the plain loop, held equal to it the same way.
     """
 
     def __init__(self, sensitivities: dict[int, tuple[float, float, float]] | None = None,
-                 compiled: bool | None = None):
+                 compiled: bool | None = None, fast: bool = True):
         super().__init__(sensitivities)
         from isptrack import kernels
         self.compiled = kernels.use(compiled)
+        self.fast = fast
         if self.compiled:
             from isptrack.kernels import protocol as kp
             self._isp_scan = kernels.isp_scan
@@ -421,8 +428,80 @@ class BinaryDecoder(_Decoder):
         self._krs[d] = st.restart_next
         self._set_scale(d, st)
 
+    def _run_of_samples(self, buf: bytearray, mv, out: Decoded, batches: list) -> int:
+        """The numpy scan's fast path: the run of intact SAMPLE frames of one announced device that
+        begins the buffer (what a read of a healthy port is, but for its last partial frame), checked
+        frame by frame by their header and CRC alone, then decoded at once, with the per-sample
+        bookkeeping of ``_Tracker.convert`` (tests/test_protocol.py holds the two equal on damaged
+        streams). Returns the bytes it took; the loop goes on from there."""
+        m = len(buf) // FRAME_LEN
+        if m < 2 or buf[0] != 0xA5:
+            return 0
+        d = buf[4]
+        st = self._t.devs.get(d)
+        if st is None or st.lsb is None:
+            return 0
+        head = bytes((0xA5, 0x5A, SAMPLE_LEN, MSG_SAMPLE, d))
+        k, o = 0, 0
+        while k < m and buf[o:o + 5] == head and \
+                crc_hqx(mv[o + 2:o + FRAME_LEN - 2], 0xFFFF) == buf[o + FRAME_LEN - 2] | (buf[o + FRAME_LEN - 1] << 8):
+            k += 1
+            o += FRAME_LEN
+        if k == 0:
+            return 0
+        rec = np.frombuffer(buf, dtype=_SAMPLE_DT, count=k)
+        seqs, ts = rec["seq"].tolist(), rec["t_us"].tolist()
+        vals = rec["v"].astype(np.float64)
+        del rec
+        c = self.counters
+        c.frames += k
+        rs_first = st.restart_next
+        st.restart_next = False
+        ps, pt = st.seq, st.t_us
+        restarts: list[int] = []
+        dups: list[int] = []
+        for j in range(k):
+            sq, t = seqs[j], ts[j]
+            if ps is not None:
+                dseq = ((sq - ps + 0x8000) & 0xFFFF) - 0x8000
+                dt = ((t - pt + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+                if dseq != 1 or dt < 0:          # anything but the next sample
+                    if dseq == 0 and dt == 0:
+                        dups.append(j)
+                        continue
+                    if dt < 0 or dseq < 0:
+                        restarts.append(j)
+                        c.restarts += 1
+                        out.restarts.append(d)
+                    elif dseq > 1:
+                        c.seq_gaps += 1
+                        c.lost_samples += dseq - 1
+            ps, pt = sq, t
+        st.seq, st.t_us = ps, pt
+        restart = np.zeros(k, dtype=bool)
+        if restarts:
+            restart[restarts] = True
+        restart[0] |= rs_first
+        seq, t = np.array(seqs, dtype=np.int64), np.array(ts, dtype=np.int64)
+        if dups:
+            c.duplicates += len(dups)
+            keep = np.ones(k, dtype=bool)
+            keep[dups] = False
+            seq, t, restart, vals = seq[keep], t[keep], restart[keep], vals[keep]
+        if st.scale_of is not st.lsb:
+            a, g, mm = st.lsb
+            st.scale, st.scale_of = np.array([a, a, a, g, g, g, mm, mm, mm]), st.lsb
+        vals *= st.scale
+        n = len(seq)
+        c.samples += n
+        if n:
+            batches.append(SampleBatch(np.full(n, d, dtype=np.int64), seq, t, restart, vals[:, 0:3], vals[:, 3:6],
+                                       vals[:, 6:9]))
+        return o
+
     def _scan(self, buf: bytearray) -> Decoded:
-        """Frame by frame in Python: the reference of the compiled scan."""
+        """Frame by frame in Python (after the run of intact samples that begins the buffer, taken at once:
+        ``fast``): the reference of the compiled scan."""
         c = self.counters
         n = len(buf)
         mv = memoryview(buf)
@@ -433,6 +512,9 @@ class BinaryDecoder(_Decoder):
         p = 0
         discarded = 0
         try:
+            if self.fast:
+                p = self._run_of_samples(buf, mv, out, batches)
+            lead = batches[0] if batches else None   # the fast path's run: first in its device's group
             while True:
                 i = buf.find(SYNC, p)
                 if i < 0:
@@ -481,8 +563,9 @@ class BinaryDecoder(_Decoder):
                 elif typ == MSG_INFO:
                     if length == INFO_LEN:
                         if raw:
-                            self._t.convert(raw, False, out, batches)
+                            self._convert(raw, out, batches, lead)
                             raw = []
+                        lead = None                  # the samples after an INFO are grouped anew
                         self._info(mv[i + 3:end - 2], out)
                     else:
                         c.bad_length += 1
@@ -494,9 +577,24 @@ class BinaryDecoder(_Decoder):
         c.bytes_discarded += discarded
         del buf[:p]
         if raw:
-            self._t.convert(raw, False, out, batches)
+            self._convert(raw, out, batches, lead)
         out.samples = SampleBatch.concat(batches)
         return out
+
+    def _convert(self, raw: list, out: Decoded, batches: list, lead: SampleBatch | None) -> None:
+        """``_Tracker.convert`` of the loop's rows; after the fast path's run ``lead`` (the last of
+        ``batches``), that run's device's rows join it, ahead of the other devices' (convert groups a
+        stretch's samples by device, in the order each first appears, and the run's device came first)."""
+        if lead is None:
+            self._t.convert(raw, False, out, batches)
+            return
+        new: list[SampleBatch] = []
+        self._t.convert(raw, False, out, new)
+        d = int(lead.dev[0])
+        mine = [b for b in new if int(b.dev[0]) == d]
+        if mine:
+            batches[-1] = SampleBatch.concat([lead] + mine)
+        batches.extend(b for b in new if int(b.dev[0]) != d)
 
     @staticmethod
     def _valid_frame_after(buf, mv, start: int, n: int) -> int:

@@ -181,20 +181,15 @@ def _feed_all(d, stream, cuts):
     return {f: np.concatenate(v) for f, v in out.items()}, restarts, infos, d.counters.as_dict()
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 9), st.integers(0, 2), st.binary(max_size=12), st.integers(0, 30)),
-                min_size=1, max_size=80),
-       st.lists(st.integers(1, 90), max_size=30), st.randoms(use_true_random=False), st.booleans())
-def test_the_compiled_scan_decodes_exactly_as_the_python_scan(items, cuts, rnd, fixed):
-    """Streams of three devices (one never announced) with seq gaps, duplicates, restarts, swapped packs,
-    other sensitivities, garbage, truncation, bit flips and other message types, fed in the same chunks to
-    the compiled scan (isptrack.kernels.isp_scan) and to the Python reference: every sample, restart, INFO
-    and counter the same."""
-    from isptrack import kernels
-    if not kernels.ENABLED:
-        import pytest
-        pytest.skip(f"no compiled kernels: {kernels.REASON}")
+def _damaged_stream(items, rnd, runs=1, announce=False):
+    """Three devices (one never announced) with seq gaps, duplicates, restarts, swapped packs, other
+    sensitivities, garbage, truncation, bit flips and other message types; each sample item repeated
+    ``runs`` times (runs of intact frames, with their gaps and duplicates inside); ``announce``: the two
+    announced devices' INFO first."""
     stream = bytearray()
+    if announce:
+        for dev in (3, 4):
+            stream += P.encode_info(P.Info(dev, "ISP0", 1, 2, 1000, *P.REFERENCE_LSB))
     seq = {3: 0, 4: 100, 9: 7}
     for kind, devi, garbage, x in items:
         dev = (3, 4, 9)[devi]
@@ -207,24 +202,59 @@ def test_the_compiled_scan_decodes_exactly_as_the_python_scan(items, cuts, rnd, 
         if kind == 2:       # another message type
             stream += P.encode_frame(bytes([0x07]) + garbage)
             continue
-        if kind == 3:
-            seq[dev] += x   # a gap (or a restart, once it wraps the comparison)
-        if kind != 4:       # 4: a duplicate of the last
-            seq[dev] += 1
-        if kind == 5:
-            seq[dev] -= 2 * x   # back in time: a restart
-        f = bytearray(P.encode_sample(dev, seq[dev] & 0xFFFF, (seq[dev] * 1000) & 0xFFFFFFFF,
-                                      (x, -x, 1000), (1, -2, 3 * x), (100, 200, -300)))
-        if kind == 6:
-            f = f[:rnd.randint(1, len(f) - 1)]
-        elif kind == 7:
-            i = rnd.randrange(len(f))
-            f[i] ^= 1 << rnd.randrange(8)
-        stream += f
-    sens = {3: P.REFERENCE_LSB} if fixed else None
-    got = _feed_all(P.BinaryDecoder(sens, compiled=True), stream, cuts)
-    ref = _feed_all(P.BinaryDecoder(sens, compiled=False), stream, cuts)
+        for r in range(runs if kind != 1 else 1):
+            if kind == 3:
+                seq[dev] += x   # a gap (or a restart, once it wraps the comparison)
+            if kind != 4:       # 4: a duplicate of the last
+                seq[dev] += 1
+            if kind == 5:
+                seq[dev] -= 2 * x   # back in time: a restart
+            f = bytearray(P.encode_sample(dev, seq[dev] & 0xFFFF, (seq[dev] * 1000) & 0xFFFFFFFF,
+                                          (x, -x, 1000 + r), (1, -2, 3 * x), (100, 200, -300)))
+            if kind == 6:
+                f = f[:rnd.randint(1, len(f) - 1)]
+            elif kind == 7:
+                i = rnd.randrange(len(f))
+                f[i] ^= 1 << rnd.randrange(8)
+            stream += f
+    return stream
+
+
+def _same(got, ref):
     for f in ref[0]:
         assert got[0][f].dtype == ref[0][f].dtype, f
         np.testing.assert_array_equal(got[0][f], ref[0][f], err_msg=f)
     assert got[1:] == ref[1:]
+
+
+_ITEMS = st.lists(st.tuples(st.integers(0, 9), st.integers(0, 2), st.binary(max_size=12), st.integers(0, 30)),
+                  min_size=1, max_size=80)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_ITEMS, st.lists(st.integers(1, 400), max_size=30), st.randoms(use_true_random=False), st.booleans(),
+       st.integers(1, 12), st.booleans())
+def test_the_numpy_scans_fast_path_decodes_exactly_as_its_loop(items, cuts, rnd, fixed, runs, announce):
+    """The numpy scan's run of intact samples taken at once (BinaryDecoder fast) against its frame-by-frame
+    loop, on damaged streams with runs of samples, fed in the same chunks: every sample, restart, INFO and
+    counter the same."""
+    stream = _damaged_stream(items, rnd, runs, announce)
+    sens = {3: P.REFERENCE_LSB} if fixed else None
+    _same(_feed_all(P.BinaryDecoder(sens, compiled=False, fast=True), stream, cuts),
+          _feed_all(P.BinaryDecoder(sens, compiled=False, fast=False), stream, cuts))
+
+
+@settings(max_examples=200, deadline=None)
+@given(_ITEMS, st.lists(st.integers(1, 90), max_size=30), st.randoms(use_true_random=False), st.booleans())
+def test_the_compiled_scan_decodes_exactly_as_the_python_scan(items, cuts, rnd, fixed):
+    """The damaged streams (_damaged_stream) fed in the same chunks to the compiled scan
+    (isptrack.kernels.isp_scan) and to the Python reference: every sample, restart, INFO and counter the
+    same."""
+    from isptrack import kernels
+    if not kernels.ENABLED:
+        import pytest
+        pytest.skip(f"no compiled kernels: {kernels.REASON}")
+    stream = _damaged_stream(items, rnd)
+    sens = {3: P.REFERENCE_LSB} if fixed else None
+    _same(_feed_all(P.BinaryDecoder(sens, compiled=True), stream, cuts),
+          _feed_all(P.BinaryDecoder(sens, compiled=False), stream, cuts))
