@@ -201,15 +201,35 @@ class ClockAligner:
             tdev, closed = self._scan(t_us, r0, r, win_ns)
             k = len(closed)
         if k or not self._fitted:              # a window closed, or no line yet: fit, then map
-            for i in range(k):
-                self._close(closed[i][0], closed[i][1])
-            self._fit()
-            (self._kmap if self.compiled else self._map)(tdev, r0, r, st, slew, host)
+            self._closed_fit_map(k, closed, tdev, r0, r, host)
         elif not self.compiled:
             self._map(tdev, r0, r, st, slew, host)
-        self._arrival[self._arrival_i % len(self._arrival)] = st[ST_LATE] / 1e6
-        self._arrival_i += 1
+        self.note_read()
         return host
+
+    def _closed_fit_map(self, k: int, closed, tdev, r0: float, r: np.ndarray, host: np.ndarray) -> None:
+        for i in range(k):
+            self._close(closed[i][0], closed[i][1])
+        self._fit()
+        (self._kmap if self.compiled else self._map)(tdev, r0, r, self._st, self._slew, host)
+
+    # --- for kernels.read_rows (BinaryDecoder.feed_rows), which does update's part up to the fit
+    def kernel_state(self, n: int) -> tuple:
+        """(state, window ns, slew rate, closed (>= n, 2), tdev (>= n,)): align_feed's arguments for a read
+        of up to n samples (the scratch kept between reads)."""
+        if len(self._tdev) < n:
+            self._tdev, self._closed = np.empty(2 * n), np.empty((2 * n, 2))
+        return self._st, self._win_ns, self._slew, self._closed, self._tdev
+
+    def after_feed(self, k: int, tdev: np.ndarray, r0: float, host: np.ndarray) -> None:
+        """After align_feed closed ``k`` windows of a read (device times tdev (n,) ns, received at r0):
+        their minima kept, the line fitted, the read mapped into host (n,), as :meth:`update` does."""
+        self._closed_fit_map(k, self._closed, tdev, r0, _NO_R, host)
+
+    def note_read(self) -> None:
+        """The arrival delay of the read just mapped, into the quantiles' ring."""
+        self._arrival[self._arrival_i % len(self._arrival)] = self._st[ST_LATE] / 1e6
+        self._arrival_i += 1
 
     @property
     def offset_ns(self) -> float:

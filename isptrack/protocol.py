@@ -20,6 +20,8 @@ from operator import xor
 
 import numpy as np
 
+from isptrack.rows import WIDTH, T
+
 SYNC = b"\xa5\x5a"
 MSG_SAMPLE = 0x01
 MSG_INFO = 0x02
@@ -32,6 +34,7 @@ _SAMPLE = struct.Struct("<BBHI9h")      # type, dev, seq, t_us, acc[3], gyr[3], 
 _SAMPLE_BODY = struct.Struct("<BHI9h")  # after the type byte
 _INFO = struct.Struct("<BB12sBBHfff")
 FRAME_LEN = SAMPLE_LEN + 5               # a whole SAMPLE frame: SYNC, LEN, payload, CRC
+R_DONE, R_CLOSED = 5, 6                  # kernels.read_rows's results, after isp_scan's five
 # a whole SAMPLE frame as numpy reads a run of them (the numpy scan's fast path)
 _SAMPLE_DT = np.dtype([("sync", "<u2"), ("len", "u1"), ("type", "u1"), ("dev", "u1"), ("seq", "<u2"),
                        ("t_us", "<u4"), ("v", "<i2", (9,)), ("crc", "<u2")])
@@ -322,13 +325,15 @@ class BinaryDecoder(_Decoder):
         if self.compiled:
             from isptrack.kernels import protocol as kp
             self._isp_scan = kernels.isp_scan
+            self._read_rows = kernels.read_rows
+            self._scratch = None
             self._known = np.zeros(256, dtype=np.uint8)   # per device id: the kernel's state (_Dev's)
             self._scale = np.zeros((256, 9))
             self._kseq = np.full(256, -1, dtype=np.int64)
             self._ktus = np.full(256, -1, dtype=np.int64)
             self._krs = np.zeros(256, dtype=np.uint8)
             self._cnt = np.zeros(kp.N_COUNTERS, dtype=np.int64)
-            self._res = np.zeros(5, dtype=np.int64)
+            self._res = np.zeros(8, dtype=np.int64)     # isp_scan's 5, read_rows's 2 more
             self._rsdev = np.zeros(64, dtype=np.int64)
             for d, st in self._t.devs.items():
                 self._set_scale(d, st)
@@ -353,26 +358,83 @@ class BinaryDecoder(_Decoder):
             a, g, m = st.lsb
             self._scale[d] = (a, a, a, g, g, g, m, m, m)
 
-    def _kernel_feed(self, buf: bytearray) -> Decoded:
-        n = len(buf)
+    def _kernel_arrays(self, n: int) -> tuple:
+        """The scan's outputs for a buffer of n bytes: ints (3, cap), restart (cap,), vals (cap, 9), fresh
+        each feed (the batch keeps views of them); the counters and results zeroed."""
         cap = n // FRAME_LEN + 1
         if len(self._rsdev) < cap:
             self._rsdev = np.zeros(cap, dtype=np.int64)
-        ints = np.empty((3, cap), dtype=np.int64)      # fresh each feed: the batch keeps views of them
-        restart = np.empty(cap, dtype=np.uint8)
-        vals = np.empty((cap, 9))
+        self._cnt.fill(0)                            # (fill: a third of a slice assignment's cost)
+        self._res.fill(0)
+        return cap, np.empty((3, cap), dtype=np.int64), np.empty(cap, dtype=np.uint8), np.empty((cap, 9))
+
+    def feed_rows(self, data: bytes, dev: int, aligner, r0: float):
+        """:meth:`feed`, and for the usual read (samples of device ``dev`` alone, none beginning an epoch, no
+        INFO) also the clock (``aligner``, a compiled :class:`isptrack.align.ClockAligner`, at receive time r0
+        ns) and the rows, in one compiled call (``kernels.read_rows``). Returns (rows (n, WIDTH), None) for
+        such a read, else (None, the :class:`Decoded` that :meth:`feed` gives, the aligner untouched)."""
+        self.counters.bytes += len(data)
+        buf = self._buf
+        buf += data
+        n = len(buf)
+        cap = n // FRAME_LEN + 1
+        sc = self._scratch                # the scan's outputs, kept while no batch took them
+        if sc is None or sc[0] < cap:
+            sc = self._scratch = (2 * cap, *self._kernel_arrays(2 * FRAME_LEN * cap)[1:], np.empty(2 * cap))
+        else:
+            if len(self._rsdev) < cap:
+                self._rsdev = np.zeros(cap, dtype=np.int64)
+            self._cnt.fill(0)
+            self._res.fill(0)
+        _, ints, restart, vals, host = sc
+        st, win_ns, slew, closed, tdev = aligner.kernel_state(cap)
+        rows = np.empty((cap, WIDTH))     # fresh: the segment's buffer keeps it
+        res = self._res
+        a = np.frombuffer(buf, dtype=np.uint8)
+        try:
+            p = self._read_rows(a, n, 0, self._known, self._scale, self._kseq, self._ktus, self._krs, ints, restart,
+                                vals, self._rsdev, self._cnt, res, dev, r0, st, win_ns, slew, closed, tdev, host, rows)
+        finally:
+            del a
+        done = int(res[R_DONE])
+        if done == 0:
+            self._scratch = None          # the batch keeps views of these arrays
+            return None, self._kernel_feed(buf, (p, n, ints, restart, vals))
+        self._add_counters()
+        del buf[:p]
+        k = int(res[0])
+        if done == 2:                     # windows closed: fit, then map (Python's part)
+            aligner.after_feed(int(res[R_CLOSED]), tdev[:k], r0, host[:k])
+            rows[:k, T] = host[:k]
+        aligner.note_read()
+        return rows[:k], None
+
+    def _add_counters(self) -> None:
+        c = self.counters
+        for name, v in zip(self._COUNTERS, self._cnt.tolist()):
+            if v:
+                setattr(c, name, getattr(c, name) + v)
+
+    def _kernel_feed(self, buf: bytearray, pre: tuple | None = None) -> Decoded:
+        """The compiled scan of ``buf``; ``pre``: its first call made already (by :meth:`feed_rows`): (the
+        offset it returned, n and the arrays it wrote)."""
+        if pre is None:
+            n = len(buf)
+            cap, ints, restart, vals = self._kernel_arrays(n)
+            p, scanned = 0, False
+        else:
+            (p, n, ints, restart, vals), scanned = pre, True
         out = Decoded(_EMPTY)
         cnt, res = self._cnt, self._res
-        cnt.fill(0)                                  # (fill: a third of a slice assignment's cost)
-        res.fill(0)
         cuts = [0]
         a = np.frombuffer(buf, dtype=np.uint8)
-        p = 0
         try:
             while True:
-                res[1] = 0
-                p = self._isp_scan(a, n, p, self._known, self._scale, self._kseq, self._ktus, self._krs, ints,
-                                   restart, vals, self._rsdev, cnt, res)
+                if not scanned:
+                    res[1] = 0
+                    p = self._isp_scan(a, n, p, self._known, self._scale, self._kseq, self._ktus, self._krs, ints,
+                                       restart, vals, self._rsdev, cnt, res)
+                scanned = False
                 if res[1]:
                     out.restarts.extend(self._rsdev[:int(res[1])].tolist())
                 if res[2] < 0:
@@ -381,10 +443,7 @@ class BinaryDecoder(_Decoder):
                 self._kernel_info(buf, int(res[2]), out)
         finally:
             del a
-        c = self.counters
-        for name, v in zip(self._COUNTERS, cnt.tolist()):
-            if v:
-                setattr(c, name, getattr(c, name) + v)
+        self._add_counters()
         del buf[:p]
         k = int(res[0])
         if k == 0:

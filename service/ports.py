@@ -147,6 +147,8 @@ class Port:
         self.sensitivities = sens
         self.decoder = make_decoder(protocol, sens)
         self.devices = {i.device: DeviceStats(i.segment, i.device) for i in isps}
+        # the port's one device (the usual case: its reads go through the compiled fast path), else None
+        self.one = next(iter(self.devices.values())) if len(self.devices) == 1 else None
         self.ser: serial.SerialBase | None = None
         self.fd: int | None = None
         self.backoff = BACKOFF_MIN_S
@@ -465,8 +467,18 @@ class PortManager(Reader):
         p.bytes += len(data)
         if not p.first_rx_after_open_ns:
             p.first_rx_after_open_ns = t_rx
+        dec = p.decoder
+        one = p.one if getattr(dec, "compiled", False) else None
         try:
-            out = p.decoder.feed(data)
+            if one is not None and self._recorder is None and self._raw_tap is None and \
+                    (one.cal_key or self.calstore is None) and one.aligner.compiled:
+                # the usual read in one compiled call (kernels.read_rows); anything else comes back decoded
+                rows, out = dec.feed_rows(data, one.device, one.aligner, float(t_rx))
+                if rows is not None:
+                    self._ingest_rows(one, rows, t_rx)
+                    return
+            else:
+                out = dec.feed(data)
         except Exception:
             log.exception("decoder failed on %s", p.url)
             p.decoder = make_decoder(p.protocol, p.sensitivities)
@@ -522,7 +534,11 @@ class PortManager(Reader):
         Shared by the live I/O thread and replay. ``restart`` (n,) bool marks samples that begin an epoch
         (None: none does). Returns the host times."""
         host = d.aligner.update(t_us, t_rx, restart)
-        rows = make_rows(host, gyr, acc, mag)
+        self._ingest_rows(d, make_rows(host, gyr, acc, mag), t_rx)
+        return host
+
+    def _ingest_rows(self, d: DeviceStats, rows: np.ndarray, t_rx: int) -> None:
+        """:meth:`ingest` from the rows on: a capture's copy, the sensor calibration, the segment's buffer."""
         cap = self._captures.get(d.segment)    # read once: a procedure may stop capturing meanwhile
         if cap is not None:
             cap.append(rows.copy())
@@ -530,11 +546,11 @@ class PortManager(Reader):
         if cal is not None:
             rows = cal.apply_rows(rows)
         self.store.push(d.index, rows)
-        d.samples += len(host)
+        n = len(rows)
+        d.samples += n
         if d._rate_t == 0:
             d._rate_t = t_rx
-        d._rate_n += len(host)
+        d._rate_n += n
         if t_rx - d._rate_t >= 1_000_000_000:
             d.rate_hz = d._rate_n * 1e9 / (t_rx - d._rate_t)
             d._rate_n, d._rate_t = 0, t_rx
-        return host

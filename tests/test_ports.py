@@ -1,5 +1,6 @@
 """The port multiplexer against real pseudo-terminals fed by another process."""
 
+import os
 import subprocess
 import sys
 import threading
@@ -416,3 +417,103 @@ def test_low_latency_is_asked_of_serial_drivers_and_health_says_what_they_answer
         w.wait(10)
     assert got["head"][0] is False and got["hand_r"][0] is None and got["foot_l"][0] is None
     assert all(n > 0 for _, n in got.values())
+
+
+def _reads_of_a_day_at_the_port(rng):
+    """(bytes, receive ns) of 40 s of reads of a 1 kHz pack every 8 ms: its INFO once a second, a frame
+    split across reads, garbage, a seq gap, duplicates, a bit flip, another device's samples, a power cycle
+    (seq and t_us back) and 16 ms bursts for a while."""
+    from isptrack import protocol as P
+    info = P.encode_info(P.Info(0, "ISP0", 1, 0, 1000, *P.REFERENCE_LSB))
+    out, pending = [], bytearray(info)
+    seq, t_us, base = 0, 123_456_789, 0
+    for k in range(5000):
+        n = 8
+        s = np.arange(seq, seq + n)
+        counts = rng.integers(-3000, 3000, (n, 9))
+        f = bytearray(P.encode_samples(0, s & 0xFFFF, (t_us + (s - base) * 1000) & 0xFFFFFFFF, counts))
+        seq += n
+        if k % 125 == 7:
+            f += info
+        if k == 900:
+            seq += 5                                  # a gap
+        if k == 1300:
+            f += f[-31:]                              # a duplicate of the last sample
+        if k == 1700:
+            f[40] ^= 0x08                             # a bit flip: a CRC error
+        if k == 2100:
+            f = bytearray(b"\x00\xa5\x13") + f        # garbage
+        if k == 2500:
+            f += P.encode_sample(7, 1, 1, (0, 0, 1), (0, 0, 0), (1, 1, 1))    # a device nobody configured
+        if k == 3000:                                 # a power cycle: seq and t_us start over
+            seq, t_us, base = 0, 5_000, 0
+            s2 = np.arange(0, 8)
+            f = bytearray(P.encode_samples(0, s2, t_us + s2 * 1000, counts))
+            seq = 8
+        pending += f
+        cut = len(pending) if k % 3 else len(pending) - 17      # a frame split across reads
+        burst = 16 if 3500 <= k < 4000 else 8
+        rx = 1_000_000_000 + k * 8_000_000 + int(rng.integers(200_000, 900_000)) + (k % 2) * burst * 100_000
+        out.append((bytes(pending[:cut]), rx))
+        del pending[:cut]
+    return out
+
+
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_the_compiled_read_makes_exactly_the_rows_of_the_three_steps(calibrated, tmp_path, monkeypatch):
+    """kernels.read_rows (the usual read in one call) against the reading path it stands for (decode,
+    clock, rows: BinaryDecoder.feed, ClockAligner.update, rows.make), through PortManager._read on a real
+    pipe: the same rows bit for bit, the same counters, clock state and arrival delays."""
+    from isptrack import kernels
+    if not kernels.ENABLED:
+        pytest.skip(f"no compiled kernels: {kernels.REASON}")
+    from isptrack import calib
+    from service.ioproc import _CycleStore
+    kernel, taken = kernels.read_rows, []
+
+    def counted(*a):       # which reads the one call took whole (rows made, or fed with windows to close)
+        p = kernel(*a)
+        taken.append(int(a[13][5]))
+        return p
+    monkeypatch.setattr(kernels, "read_rows", counted)
+    stores, managers = [], []
+    for fast in (True, False):
+        pm = PortManager([IspConfig(segment="head", port=f"/dev/null-{fast}", baud=921600)], segments=["head"])
+        if calibrated:       # a sensor calibration applied to the rows (the calstore has it: cal_key set)
+            from service.sensorcal import Store
+            pm.calstore = Store(tmp_path / f"cal{fast}")
+            pm.calstore.save("ISP0", calib.SensorCalibration("ISP0", gyr_bias=np.array([0.01, -0.02, 0.03])))
+        p = pm.ports[0]
+        if not fast:
+            p.one = None                       # the three steps
+        pm.store = _CycleStore(["head"])
+        r, w = os.pipe()
+        os.set_blocking(r, False)
+        p.fd = r
+        managers.append((pm, p, w))
+        stores.append(pm.store)
+    rng = np.random.default_rng(5)
+    for data, rx in _reads_of_a_day_at_the_port(rng):
+        for pm, p, w in managers:
+            os.write(w, data)
+            pm._read(p, rx)
+    rows = [np.concatenate(s.rows[0]) for s in stores]
+    assert len(rows[0]) > 39_000
+    np.testing.assert_array_equal(rows[0], rows[1])
+    (pa, a, _), (pb, b, _) = managers
+    assert a.decoder.counters == b.decoder.counters
+    c = a.decoder.counters
+    assert len(taken) > 4900 and taken.count(1) > 4700 and taken.count(2) > 70 and 5 < taken.count(0) < 200, \
+        (len(taken), taken.count(0), taken.count(1), taken.count(2))
+    assert c.seq_gaps >= 1 and c.duplicates >= 1 and c.crc_errors >= 1 and c.restarts >= 1 and c.infos >= 40
+    da, db = a.devices[0], b.devices[0]
+    assert da.samples == db.samples
+    np.testing.assert_array_equal(da.aligner._st, db.aligner._st)
+    assert da.aligner.drift_ppm == db.aligner.drift_ppm and da.aligner.epochs == db.aligner.epochs == 1
+    np.testing.assert_array_equal(da.aligner._arrival, db.aligner._arrival)
+    assert a.unknown_device == b.unknown_device and c.dropped_no_info == 1      # no INFO of device 7
+    if calibrated:
+        assert da.cal is not None
+    for _, p, w in managers:
+        os.close(w)
+        os.close(p.fd)

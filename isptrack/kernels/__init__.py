@@ -20,11 +20,13 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 - :func:`isp_scan`: the binary wire protocol's frame scan and per-sample checks
   (``BinaryDecoder._scan`` and ``_Tracker.convert``), on the reading thread's path;
 - :func:`align_feed`, :func:`align_map` and :func:`envelope_line`: the clock alignment's per-sample loops
-  (``ClockAligner._scan`` and ``_map``) and its line fit (``lower_envelope_line``), on the same path.
+  (``ClockAligner._scan`` and ``_map``) and its line fit (``lower_envelope_line``), on the same path;
+- :func:`read_rows`: a usual read in one call (the scan, the clock, the rows: ``PortManager._read``'s
+  three steps).
 
 Each is the numpy reference's arithmetic written out per segment, in a module named after the one it
 mirrors (``kernels.rotations``, ``kernels.zhu2004``, ``kernels.body``, ``kernels.tracker``, ``kernels.locomotion``,
-``kernels.functional``, ``kernels.protocol``, ``kernels.align``); the tests hold
+``kernels.functional``, ``kernels.protocol``, ``kernels.align``, ``kernels.reading``); the tests hold
 the two to 1e-12, over every tunable of the filter.
 Three ways to run them, chosen once at import (:data:`BACKEND`):
 
@@ -55,9 +57,9 @@ _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
-           "foot_lock", "loco_update", "axis_add")
-_SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "rotations.py", "tracker.py",
-            "zhu2004.py")
+           "foot_lock", "loco_update", "axis_add", "read_rows")
+_SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
+            "tracker.py", "zhu2004.py")
 
 
 def aot_module_name() -> str:
@@ -166,12 +168,13 @@ from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.functional import axis_add  # noqa: E402
 from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
+from isptrack.kernels.reading import read_rows  # noqa: E402
 from isptrack.kernels.tracker import feet_scan, field_watch, queue_push, queue_take, watch_scan  # noqa: E402
 from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
-     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add) = (
-        getattr(_aot, n) for n in KERNELS)
+     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
+     read_rows) = (getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -62,6 +62,10 @@ def _calls() -> None:
     d = P.BinaryDecoder(compiled=True)
     d.feed(P.encode_info(P.Info(1, "BUILD", 1, 0, 100, *P.REFERENCE_LSB)) + P.encode_sample(1, 0, 0, (0,) * 3, (0,) * 3,
                                                                                           (0,) * 3))
+    al = ClockAligner(compiled=True)       # the reading path's usual read (PortManager._read)
+    for k in range(3):
+        d.feed_rows(P.encode_samples(1, np.arange(1, 5) + 4 * k, (np.arange(1, 5) + 4 * k) * 10_000,
+                                     np.zeros((4, 9), dtype=np.int64)), 1, al, 1e9 + k * 4e7)
 
 
 def _build(out_dir: Path) -> Path:
