@@ -267,6 +267,9 @@ class Tracker:
         if K > 1 and self.batched and hasattr(f, "update_many"):
             # several samples per segment: one Kalman step each (gyro integrated exactly), of at most
             # MAX_STEP samples, so that a backlog (the loop stalled) is not one step of seconds
+            if K <= MAX_STEP and hasattr(f, "update_rows"):     # the usual case: one step from the rows
+                f.update_rows(rows, dt, counts)
+                return
             for a in range(0, K, MAX_STEP):
                 b = min(K, a + MAX_STEP)
                 c = np.clip(counts - a, 0, b - a)

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -323,6 +324,33 @@ out["align"] = np.concatenate([c.update(np.arange(k * 8, k * 8 + 8, dtype=np.int
                                         1e9 + k * 8e6 + rng.exponential(3e5)) for k in range(2000)])
 np.savez(sys.argv[1], backend=np.array(kernels.BACKEND or "numpy"), **out)
 '''
+
+
+@pytest.mark.parametrize("method", ["zhu2004", "zhu2004_fading", "zhu2004_bias", "zhu2004_robust"])
+def test_a_kalman_step_from_the_trackers_rows_is_the_gathered_step_bit_for_bit(method):
+    # Zhu2004.update_rows (kernels.zhu_update: the gathering and the step in one call, from the rows) against
+    # update_many with the sensors' columns split out (zhu_gather, then zhu_step), compiled both: 20 s of
+    # walking, uneven counts (a lane without samples now and then), every state array equal to the bit
+    from isptrack.rows import ACC, GYR, MAG, WIDTH
+    if not kernels.ENABLED:
+        pytest.skip(f"no compiled kernels: {kernels.REASON}")
+    t, gyr, acc, mag, _ = record("walk", SensorParams(), rate=100, dur=20)
+    fa, fb = (fusion.make_filter(method, 3, compiled=True) for _ in range(2))
+    rng = np.random.default_rng(3)
+    k = 0
+    while k < len(t) - 8:
+        n = int(rng.integers(2, 7))
+        rows = np.zeros((3, n, WIDTH))
+        for lane in range(3):
+            rows[lane, :, GYR], rows[lane, :, ACC], rows[lane, :, MAG] = gyr[k:k + n], acc[k:k + n], mag[k:k + n]
+        counts = np.array([n, int(rng.integers(0, n + 1)), n])
+        dt = rng.uniform(0.008, 0.012, (3, n))
+        fa.update_rows(rows, dt, counts)
+        fb.update_many(rows[:, :, GYR], rows[:, :, ACC], rows[:, :, MAG], dt, counts)
+        k += n
+    for a, b, name in zip(fa.state.arrays(), fb.state.arrays(), [f.name for f in fields(fa.state)]):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    assert np.isfinite(fa.x).all() and fa.initialised.all()
 
 
 def test_the_ahead_of_time_kernels_are_the_jit_kernels_bit_for_bit(tmp_path):

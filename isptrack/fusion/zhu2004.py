@@ -26,6 +26,7 @@ import numpy as np
 
 from isptrack import kernels
 from isptrack import rotations as rot
+from isptrack.rows import ACC, GYR, MAG
 
 FLAG_ACC = 1      # accelerometer down-weighted (linear acceleration)
 FLAG_MAG = 2      # magnetometer down-weighted (magnetic disturbance)
@@ -174,8 +175,16 @@ class Zhu2004State:
                    initialised=np.zeros(n, dtype=bool))
 
     def arrays(self) -> tuple:
-        """The fields in order: the compiled step's state arguments."""
-        return tuple(getattr(self, f.name) for f in fields(self))
+        """The fields in order: the compiled step's state arguments (kept until a field is assigned)."""
+        a = self.__dict__.get("_arrays")
+        if a is None:
+            a = self._arrays = tuple(getattr(self, f.name) for f in fields(self))
+        return a
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)
+        if name != "_arrays":
+            object.__setattr__(self, "_arrays", None)
 
 
 def _state(name: str, doc: str):
@@ -386,6 +395,18 @@ class Zhu2004:
         z = zs / nz[:, None]
         gm = (gyr * on[:, :, None]).sum(1) / nz[:, None]
         self._step(C, T, z[:, :3], z[:, 3:], run, nz, gm, M)
+
+    def update_rows(self, rows, dt, counts):
+        """:meth:`update_many` from the tracker's rows (B, K, WIDTH, isptrack.rows; K > 1), dt (B, K), counts
+        (B,): compiled, in one call (``kernels.zhu_update``: no copies of the sensors' columns); the numpy
+        reference otherwise."""
+        counts = np.asarray(counts)
+        if not self.compiled:
+            return self.update_many(rows[:, :, GYR], rows[:, :, ACC], rows[:, :, MAG], dt, counts)
+        _, run = self._start(rows[:, 0, GYR], rows[:, 0, ACC], rows[:, 0, MAG], counts > 0)
+        a = kernels.arg
+        kernels.zhu_update(a(rows), a(dt), a(counts, np.int64), a(run, np.bool_), self.coef.gyr_prev_weight,
+                           self.p.lever_tau_s > 0, self.coef, self._ridge, self._eye3_b, *self.state.arrays())
 
     def _rates(self, gyr, dt, on, last_gyr=None):
         """Rates over each sample interval (B, K, 3), bias removed, and each interval's transition

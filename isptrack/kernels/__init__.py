@@ -10,7 +10,8 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 - :func:`pose`: quaternions, joint rotations, axis-angle pairs, swing/twist, limits and forward
   kinematics of the body (``BodyModel.pose``);
 - :func:`zhu_step` and :func:`zhu_gather`: the Kalman step of every [g; H] filter variant
-  (``Zhu2004._step``) and the gathering of several samples into one step (``Zhu2004.update_many``);
+  (``Zhu2004._step``) and the gathering of several samples into one step (``Zhu2004.update_many``), and
+  :func:`zhu_update`, the two in one call from the tracker's rows (``Zhu2004.update_rows``);
 - :func:`feet_scan`, :func:`watch_scan` and :func:`field_watch`: the tracker's scans of a tick's samples,
   for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``) and for disturbed fields
   (``Tracker._hold_heading``);
@@ -57,7 +58,7 @@ _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
-           "foot_lock", "loco_update", "axis_add", "read_rows")
+           "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update")
 _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
             "tracker.py", "zhu2004.py")
 
@@ -170,11 +171,18 @@ from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
 from isptrack.kernels.reading import read_rows  # noqa: E402
 from isptrack.kernels.tracker import feet_scan, field_watch, queue_push, queue_take, watch_scan  # noqa: E402
-from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step  # noqa: E402
+from isptrack.kernels.zhu2004 import (  # noqa: E402
+    chain_transitions,
+    zhu_batch,
+    zhu_gather,
+    zhu_orientation,
+    zhu_step,
+    zhu_update,
+)
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
      align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
-     read_rows) = (getattr(_aot, n) for n in KERNELS)
+     read_rows, zhu_update) = (getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -10,6 +10,7 @@ import numpy as np
 
 from isptrack.kernels import _jit
 from isptrack.kernels.rotations import _mul3, _quat, _rotvec, _triad
+from isptrack.rows import ACC0, GYR0, MAG0
 
 
 @_jit
@@ -225,6 +226,33 @@ def _scratch(ns):
     MtM = np.empty((3, 3))
     rhs = np.empty(3)
     return F, FP, FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs
+
+
+@_jit
+def zhu_update(rows, dt, counts, run, c, use_M, prm, ridge, eye3b,
+               x, P, acc_lpf, acc_lpf_rate, lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time,
+               field_norm, field_dip, r_acc, r_mag, lam, flags, last_gyr, initialised):
+    """Zhu2004.update_many from the tracker's rows (B, K, WIDTH, isptrack.rows) in one call: the gathering
+    (:func:`zhu_gather`, the gyro bias from x when it has bias states, last_gyr moved on to each segment's
+    newest sample) and the Kalman step (:func:`zhu_step`, eye3b (B, 3, 3) standing for M without the
+    lever), where ``run``; dt (B, K), counts (B,) int64, c the filter's gyr_prev_weight, the rest as
+    zhu_step."""
+    B = rows.shape[0]
+    C, M = np.empty((B, 3, 3)), np.empty((B, 3, 3))
+    T, nz = np.empty(B), np.empty(B)
+    z, gm, last = np.empty((B, 6)), np.empty((B, 3)), np.empty((B, 3))
+    bias = np.zeros((B, 3))
+    if x.shape[1] == 9:
+        bias[:, :] = x[:, 6:9]
+    zhu_gather(rows[:, :, GYR0:GYR0 + 3], rows[:, :, ACC0:ACC0 + 3], rows[:, :, MAG0:MAG0 + 3], dt, counts, bias,
+               last_gyr, c, C, T, z, gm, last, nz, M)
+    last_gyr[:, :] = last
+    za, zm = np.empty((B, 3)), np.empty((B, 3))
+    za[:, :] = z[:, :3]
+    zm[:, :] = z[:, 3:]
+    zhu_step(C, T, za, zm, run, nz, gm, M if use_M else eye3b, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate,
+             lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam,
+             flags, last_gyr, initialised)
 
 
 @_jit
