@@ -143,14 +143,26 @@ class ClockAligner:
     def restart(self):
         """The device restarted: a new epoch. Its drift is carried (``ClockParams.carry``) when the old epoch's
         own fit had converged over at least as long as the one carried before."""
-        pr = self._prior
-        if self._no_carry or not self.p.carry:
-            pr = None
-        elif self._own and self.span_s >= self.p.converged_s and (pr is None or self.span_s >= pr[1]):
-            pr = (float(self._st[ST_D]), self.span_s)
-        self._prior, self._no_carry = pr, False
+        self._prior, self._no_carry = self.carry_out(), False
         self.epochs += 1
         self._reset()
+
+    def carry_out(self) -> tuple[float, float] | None:
+        """What a new epoch of this pack would carry now: (the line's slope, the device time its fit spans,
+        s), or None (``carry`` off, another pack, or no converged fit carried or of its own). :meth:`restart`
+        takes it; so does a restarted reader (``carry_in``)."""
+        pr = self._prior
+        if self._no_carry or not self.p.carry:
+            return None
+        if self._own and self.span_s >= self.p.converged_s and (pr is None or self.span_s >= pr[1]):
+            return (float(self._st[ST_D]), self.span_s)
+        return pr
+
+    def carry_in(self, prior: tuple[float, float] | None) -> None:
+        """Start with a drift carried from elsewhere (:meth:`carry_out` of this pack's aligner in a reader
+        that has stopped: the I/O process restarted), as if after :meth:`restart`; only before any sample."""
+        if prior is not None and self.p.carry and np.isnan(self._st[ST_PREV_TD]) and np.isnan(self._st[ST_LAST_RAW]):
+            self._prior = (float(prior[0]), float(prior[1]))
 
     def swapped(self):
         """Another pack answers for this device (its INFO's serial changed): no drift is carried to it. The

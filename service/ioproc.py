@@ -185,6 +185,9 @@ def child_main() -> int:
     calstore = sensorcal.Store(setup["calstore"]) if setup.get("calstore") else None
     isps = [IspSpec(**i) for i in setup["isps"]]
     pm = PortManager(isps, io_period_s=setup["io_period_s"], calstore=calstore, segments=setup["segments"])
+    # a restarted child: the clock drifts (and serials) the one before had fitted, so that instants are right
+    # from the first second (ClockAligner.carry_in)
+    pm.carry_in({seg: (c[0], tuple(c[1]) if c[1] is not None else None) for seg, c in setup.get("carry", {}).items()})
     store = _CycleStore(pm.store.segments)
     pm.store = store
     raw = _RawBatch()
@@ -377,7 +380,10 @@ class IoProcess(Reader):
                 self._proc = self._launch()
             self._spawned = time.monotonic()
             self.pid = self._proc.pid
-            self._proc.stdin.write((json.dumps(self._setup) + "\n").encode())
+            # what the child before fitted (its last state): its successor carries the packs' drifts
+            carry = {d.segment: (d.serial, d.clock_carry) for d in self._status
+                     if d.clock_carry is not None and d.serial is not None}
+            self._proc.stdin.write((json.dumps(dict(self._setup, carry=carry)) + "\n").encode())
             self._proc.stdin.flush()
         # what the daemon has set since it started (a restarted child knows nothing)
         self._raw_wanted()

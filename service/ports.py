@@ -262,8 +262,18 @@ class PortManager(Reader):
                 c.lost_samples + c.dropped_no_info, c.crc_errors + c.malformed + c.bad_length, c.resyncs,
                 c.restarts, p.reconnects, d.aligner.offset_ns / 1e6, d.aligner.drift_ppm, d.aligner.converged,
                 p.last_error or None, d.cal_key, d.cal, d.aligner.arrival_ms(50.0), d.aligner.arrival_ms(99.9),
-                p.low_latency, d.aligner.carried_ppm is not None))
+                p.low_latency, d.aligner.carried_ppm is not None, d.aligner.carry_out()))
         return out
+
+    def carry_in(self, carry: dict) -> None:
+        """A restarted reader's start: per segment, (serial, ClockAligner.carry_out) of the reader before.
+        The serial is taken as this device's (so that another pack's INFO drops the drift: ``identify``)."""
+        for _, d in self.device_stats():
+            c = carry.get(d.segment)
+            if c is not None and d.serial is None and d.aligner.epochs == 0:
+                serial, prior = c
+                d.serial = serial
+                d.aligner.carry_in(prior)
 
     @property
     def recorder(self):

@@ -46,6 +46,7 @@ class DeviceStatus:
     arrival_ms_p999: float | None = None   # (isptrack.align.ClockAligner.arrival_ms; None before a read)
     low_latency: bool | None = None        # the driver delivers at once (True), refused it (False), n/a (None)
     clock_carried: bool = False            # the clock fit's drift is carried from this pack's previous epoch
+    clock_carry: tuple | None = None       # what a restarted reader carries (ClockAligner.carry_out): slope, span s
 
 
 class Reader(ABC):

@@ -92,3 +92,47 @@ def test_a_swapped_pack_is_noted_in_the_recording_and_not_on_the_raw_tap(tmp_pat
         kinds = collections.Counter((r["k"], r.get("serial")) for r in recording.read(f))
     assert kinds[("swap", "SWAP")] == 1 and kinds[("s", None)] > 15 * 10
     assert len(tap) > 15 * 10 and {r["k"] for r in tap} == {"s"}
+
+
+def _wait(io, cond, timeout=20.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        st = io.status()
+        if st and cond(st[0]):
+            return st[0]
+        time.sleep(0.1)
+    raise AssertionError(f"not within {timeout} s: {io.status()}")
+
+
+@pytest.mark.parametrize("same_pack", [True, False])
+def test_a_restarted_io_process_carries_the_packs_clock_drifts(same_pack):
+    # a child started again (a crash, a kill -9) gets what the one before had fitted: each pack's drift and
+    # serial (ClockAligner.carry_out, in the child's state), so its instants are right from the first second
+    # instead of after 30 s; a pack with another serial on the port carries nothing. The first child's carry
+    # is planted in the daemon's last state (a converged fit takes 30 s), the restart is a real kill -9.
+    import dataclasses
+    import os
+    import signal
+    io = IoProcess([IspConfig(segment="head", port="sim://head?rate=200")], ["head"], 0.004, spare=False)
+    io.start()
+    try:
+        serial = _wait(io, lambda s: s.serial is not None).serial
+    finally:
+        io.stop()
+    io = IoProcess([IspConfig(segment="head", port="sim://head?rate=200")], ["head"], 0.004, spare=False)
+    io._status = [dataclasses.replace(io._status[0], serial=serial if same_pack else "ANOTHER1",
+                                      clock_carry=(-60e-6, 120.0))]
+    io.start()
+    try:
+        if not same_pack:     # another pack: its own fit from zero drift, not converged before 30 s
+            s = _wait(io, lambda s: s.samples > 1000)
+            assert s.serial == serial and not s.clock_carried and not s.clock_converged and s.clock_carry is None, s
+            return
+        s = _wait(io, lambda s: s.samples > 1000 and s.clock_converged)
+        assert s.clock_carried and abs(s.clock_drift_ppm - 60.0) < 1e-9 and s.clock_carry == (-60e-6, 120.0)
+        pid = io.pid
+        os.kill(pid, signal.SIGKILL)                     # a crash: the next child carries the same
+        s = _wait(io, lambda s: io.pid != pid and s.samples > 0 and s.clock_converged)
+        assert io.restarts == 1 and s.clock_carried and abs(s.clock_drift_ppm - 60.0) < 1e-9
+    finally:
+        io.stop()
