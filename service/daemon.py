@@ -53,6 +53,11 @@ def state_dir() -> Path:
     return Path(os.environ.get("STATE_DIRECTORY", ".").split(":")[0])
 
 
+CLOCKS_FILE = "clocks.json"    # the packs' clock drifts, kept for the next start (docs/daemon.md)
+CLOCKS_MAX_AGE_S = 86400.0     # older than this, a crystal's drift (temperature) is not trusted
+CLOCKS_EVERY_S = 30.0
+
+
 class Daemon:
     def __init__(self, cfg: cfgmod.Config, source: str = "", replay: str | None = None, fast: bool = False,
                  frames_out: str | None = None, smooth_s: float | None = None):
@@ -120,6 +125,11 @@ class Daemon:
                 log.error("cannot record: %s", e)
         if cfg.publish.raw and replay is None:
             self.ports.set_raw_tap(deque(maxlen=200_000))
+        self.clocks_path = state_dir() / CLOCKS_FILE
+        self.clocks_loaded = 0                         # packs whose drift the last run left (health)
+        if replay is None:
+            self.ports.carry_in(self._load_clocks())
+        self._clocks_saved = time.monotonic()
         self.loop_stats = LoopStats()
         self.steal = StealMeter()                      # the hypervisor's share of this machine (health)
         self.auto_delay: AutoDelay | None = None       # loop.delay_ms = "auto" (set by run_loop)
@@ -173,6 +183,40 @@ class Daemon:
             return None
         log.info("loaded calibration from %s", self.cal_path)
         return cal
+
+    def _load_clocks(self) -> dict:
+        """The drifts the last run fitted, by segment (serial, (slope, span s)), when they are fresh; a pack
+        whose INFO names another serial drops its entry (PortManager.carry_in)."""
+        try:
+            data = json.loads(self.clocks_path.read_text())
+            if time.time() - float(data["saved_wall"]) > CLOCKS_MAX_AGE_S:
+                log.info("clock drifts in %s are over %.0f h old: not used", self.clocks_path,
+                         CLOCKS_MAX_AGE_S / 3600)
+                return {}
+            out = {str(seg): (str(v["serial"]), (float(v["slope"]), float(v["span_s"])))
+                   for seg, v in data["packs"].items() if seg in self.seg_index}
+        except FileNotFoundError:
+            return {}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+            log.warning("ignoring %s: %s", self.clocks_path, e)
+            return {}
+        self.clocks_loaded = len(out)
+        log.info("clock drifts of %d packs carried from the last run (%s)", len(out), self.clocks_path)
+        return out
+
+    def _clocks_snapshot(self) -> dict:
+        packs = {d.segment: {"serial": d.serial, "slope": d.clock_carry[0], "span_s": d.clock_carry[1]}
+                 for d in self.ports.status() if d.clock_carry is not None and d.serial}
+        return {"saved_wall": time.time(), "packs": packs}
+
+    def _save_clocks(self, snap: dict) -> None:
+        """Write the drifts (a :meth:`_clocks_snapshot`); never raises (a full disk loses only this)."""
+        if not snap["packs"]:
+            return
+        try:
+            atomic_write_text(self.clocks_path, json.dumps(snap, indent=1))
+        except OSError as e:
+            log.warning("cannot keep the clock drifts in %s: %s", self.clocks_path, e)
 
     def _save_calibration(self, cal: MountCalibration) -> str | None:
         if self.replay is not None:
@@ -419,6 +463,10 @@ class Daemon:
                     log.warning("status publish failed: %s", e)
                 systemd.notify(f"STATUS={health['state']}: {sum(x['valid'] for x in health['isp'])}/"
                                f"{len(health['isp'])} ISPs, loop {health['loop']['measured_hz']:.0f} Hz")
+            if rp is None and time.monotonic() - self._clocks_saved > CLOCKS_EVERY_S:
+                self._clocks_saved = time.monotonic()   # written by a thread: the loop never waits for a disk
+                threading.Thread(target=self._save_clocks, args=(self._clocks_snapshot(),), name="isptrack-clocks",
+                                 daemon=True).start()
             end = time.monotonic_ns()
             self.ports.tick_ends()
             ls.late_us.append((start - deadline) / 1e3)
@@ -510,6 +558,8 @@ class Daemon:
                     log.info("signal %d: stopping", self.stop_signal)
                 self.state = "stopping"
                 systemd.notify("STOPPING=1")
+                if self.replay is None:
+                    self._save_clocks(self._clocks_snapshot())
                 self.ports.stop()
                 if self.ports.recorder is not None:
                     self.ports.recorder.close()

@@ -291,6 +291,7 @@ class IoProcess(Reader):
         self.pid = None
         self._proc: subprocess.Popen | None = None
         self.keep_spare = spare           # a child started ahead, waiting for its set-up: restarts skip imports
+        self._carry0: dict = {}           # carry_in's: clock drifts for the first child
         self._spare: subprocess.Popen | None = None
         self._spawned = 0.0
         self._streamed = False            # the running child has sent samples
@@ -327,6 +328,11 @@ class IoProcess(Reader):
     def set_raw_tap(self, tap) -> None:
         self._raw_tap = tap
         self._raw_wanted()
+
+    def carry_in(self, carry: dict) -> None:
+        """Clock drifts to start with (``PortManager.carry_in``'s argument), for the children started from now
+        on; before :meth:`start`, the first one."""
+        self._carry0 = dict(carry)
 
     def set_calibration(self, segment: str, cal, key: str | None = None) -> None:
         self._command({"cmd": "cal", "segment": segment, "cal": cal.to_dict() if cal is not None else None,
@@ -381,8 +387,9 @@ class IoProcess(Reader):
             self._spawned = time.monotonic()
             self.pid = self._proc.pid
             # what the child before fitted (its last state): its successor carries the packs' drifts
-            carry = {d.segment: (d.serial, d.clock_carry) for d in self._status
-                     if d.clock_carry is not None and d.serial is not None}
+            carry = dict(self._carry0)         # what the daemon kept from its last run (until the child says)
+            carry.update({d.segment: (d.serial, d.clock_carry) for d in self._status
+                          if d.clock_carry is not None and d.serial is not None})
             self._proc.stdin.write((json.dumps(dict(self._setup, carry=carry)) + "\n").encode())
             self._proc.stdin.flush()
         # what the daemon has set since it started (a restarted child knows nothing)

@@ -82,6 +82,11 @@ class Reader(ABC):
     def status(self) -> list[DeviceStatus]:
         """Every configured device, in configuration order."""
 
+    @abstractmethod
+    def carry_in(self, carry: dict) -> None:
+        """Clock drifts to start with, by segment: (the pack's serial, ``ClockAligner.carry_out``) of a
+        reader before this one (a restarted I/O process, the daemon's last run); before :meth:`start`."""
+
     @property
     @abstractmethod
     def recorder(self):

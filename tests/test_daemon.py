@@ -523,3 +523,49 @@ def test_steal_meter_reads_the_hypervisors_share(tmp_path):
     stat.write_text("cpu  300 0 100 2400 0 0 0 200 0 0\n")           # 1000 more, none stolen
     assert m.reading() == {"steal_pct": 0.0, "steal_pct_run": 7.5}
     assert StealMeter(str(tmp_path / "none")).reading() == {"steal_pct": None, "steal_pct_run": None}
+
+
+@pytest.mark.parametrize("reader", ["thread", "process"])
+def test_the_packs_clock_drifts_are_kept_for_the_next_start(tmp_path, reader):
+    # STATE_DIRECTORY/clocks.json: the drifts a run fitted (ClockAligner.carry_out, by segment with the pack's
+    # serial) are carried by the next start, in either reader; a stale file, or another pack on the port, is
+    # not; the file is written again at the stop. (A fit converges in 30 s: the first run's is planted.)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    lines = ['subject = "s1"', "[loop]", "rate_hz = 50", f'io_reader = "{reader}"', "[zenoh]", 'mode = "router"',
+             f'listen = ["{ep}"]', "[calibration]", "on_start = false"]
+    for s in ("upper_trunk", "head"):
+        lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=walk&rate=100"']
+    (tmp_path / "config.toml").write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    env.pop("NOTIFY_SOCKET", None)
+
+    def run(clocks: dict | None, until):
+        if clocks is not None:
+            (tmp_path / "clocks.json").write_text(json.dumps(clocks))
+        d = subprocess.Popen([tool("isptrackd"), "--config", str(tmp_path / "config.toml")], env=env,
+                             stderr=subprocess.DEVNULL)
+        box = {}
+        try:
+            return poll_health(ep, d, until, box, every=0.3)
+        finally:
+            if box.get("session") is not None:
+                box["session"].close()
+            d.terminate()
+            assert d.wait(10) == 0
+
+    first = run(None, lambda h: all(x["serial"] for x in h["isp"]))
+    serials = {x["segment"]: x["serial"] for x in first["isp"]}
+    assert not (tmp_path / "clocks.json").exists()          # nothing converged: nothing kept
+    planted = {"saved_wall": time.time() - 60, "packs": {
+        "upper_trunk": {"serial": serials["upper_trunk"], "slope": -42e-6, "span_s": 100.0},
+        "head": {"serial": "ANOTHER1", "slope": 70e-6, "span_s": 100.0}}}          # another pack on head now
+    h = run(planted, lambda h: all(x["clock_converged"] or x["samples"] > 800 for x in h["isp"]))
+    by = {x["segment"]: x for x in h["isp"]}
+    assert by["upper_trunk"]["clock_drift_carried"] and abs(by["upper_trunk"]["clock_drift_ppm"] - 42.0) < 1e-6
+    assert not by["head"]["clock_drift_carried"] and not by["head"]["clock_converged"]
+    kept = json.loads((tmp_path / "clocks.json").read_text())        # written again at the stop
+    assert kept["packs"]["upper_trunk"] == {"serial": serials["upper_trunk"], "slope": -42e-6, "span_s": 100.0}
+    assert "head" not in kept["packs"] and time.time() - kept["saved_wall"] < 30
+    stale = dict(planted, saved_wall=time.time() - 2 * 86400)
+    h = run(stale, lambda h: all(x["samples"] > 300 for x in h["isp"]))
+    assert not any(x["clock_drift_carried"] for x in h["isp"])
