@@ -30,7 +30,7 @@ from isptrack.kernels import _jit
 
 
 @_jit
-def align_map(tdev, r0, r, st, slew, host):
+def _align_map(tdev, r0, r, st, slew, host):
     """Host instants host (n,) ns of the samples at device times tdev (n,) ns received at r (n,) ns (r0 for
     all when r is empty): the fitted line of ``st`` plus its slewing correction, never after a sample's
     receipt nor before the previous instant. Leaves the largest receipt minus instant in st[ST_LATE]."""
@@ -59,7 +59,14 @@ def align_map(tdev, r0, r, st, slew, host):
 
 
 @_jit
-def align_feed(t_us, r0, r, st, win_ns, slew, closed, tdev, host):
+def align_map(tdev, r0, r, st, slew, host):
+    """:func:`_align_map`, the entry the library calls (the kernels here call ``_align_map``, so that their
+    calls add no signature to it: the ahead-of-time build exports one per kernel)."""
+    return _align_map(tdev, r0, r, st, slew, host)
+
+
+@_jit
+def _align_feed(t_us, r0, r, st, win_ns, slew, closed, tdev, host):
     """One read of one epoch: unwrap t_us (n,) into device times tdev (n,) ns, keep each window's smallest
     receipt minus device time (st[ST_WIN_MIN] at st[ST_WIN_T]), and write the (time, minimum) of each window
     the read closes into closed (n, 2). Returns how many it closed; when none and a line is fitted, also
@@ -94,8 +101,15 @@ def align_feed(t_us, r0, r, st, win_ns, slew, closed, tdev, host):
     st[ST_LAST_RAW], st[ST_WRAPS] = float(last_raw), float(wraps)
     st[ST_WIN], st[ST_WIN_MIN], st[ST_WIN_T] = win, win_min, win_t
     if k == 0 and not np.isnan(st[ST_A]):
-        align_map(tdev, r0, r, st, slew, host)
+        _align_map(tdev, r0, r, st, slew, host)
     return k
+
+
+@_jit
+def align_feed(t_us, r0, r, st, win_ns, slew, closed, tdev, host):
+    """:func:`_align_feed`, the entry the library calls (the kernels here call ``_align_feed``, so that their
+    calls add no signature to it: the ahead-of-time build exports one per kernel)."""
+    return _align_feed(t_us, r0, r, st, win_ns, slew, closed, tdev, host)
 
 
 @_jit

@@ -73,7 +73,7 @@ def _i16(buf, o):
 
 
 @_jit
-def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, rsdev, cnt, res):
+def _isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, rsdev, cnt, res):
     """Scan buf[p:n] (uint8) frame by frame as ``BinaryDecoder._scan`` does, stopping after an INFO frame
     (its start in res[2]; the caller handles it and calls again from the returned offset). Each SAMPLE
     goes through ``_Tracker.convert``'s checks against its device's state (known (256,) uint8: its
@@ -171,3 +171,10 @@ def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, r
         else:
             cnt[C_UNKNOWN] += 1
     return p
+
+
+@_jit
+def isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, rsdev, cnt, res):
+    """:func:`_isp_scan`, the entry the library calls (the kernels here call ``_isp_scan``, so that their
+    calls add no signature to it: the ahead-of-time build exports one per kernel)."""
+    return _isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, rsdev, cnt, res)

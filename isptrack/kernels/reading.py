@@ -16,8 +16,8 @@ import numpy as np
 
 from isptrack.align import ST_A
 from isptrack.kernels import _jit
-from isptrack.kernels.align import align_feed
-from isptrack.kernels.protocol import isp_scan
+from isptrack.kernels.align import _align_feed
+from isptrack.kernels.protocol import _isp_scan
 from isptrack.protocol import R_CLOSED, R_DONE  # res after isp_scan's five slots: what read_rows did
 from isptrack.rows import ACC0, GYR0, MAG0, T
 
@@ -32,12 +32,12 @@ def read_rows(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, 
     the three sensors and, once mapped, the host instants. res[R_DONE] says how far it went (1: rows
     made; 2: the clock closed res[R_CLOSED] windows: the caller fits, maps and writes the instants).
     Returns the bytes consumed."""
-    p = isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, rsdev, cnt, res)
+    p = _isp_scan(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, rsdev, cnt, res)
     res[R_DONE] = 0
     k = res[0]
     if res[2] >= 0 or res[1] != 0 or res[3] != 0 or res[4] != 0 or k == 0 or ints[0, 0] != dev:
         return p
-    kc = align_feed(ints[2, :k], r0, np.empty(0), st, win_ns, slew, closed, tdev[:k], host[:k])
+    kc = _align_feed(ints[2, :k], r0, np.empty(0), st, win_ns, slew, closed, tdev[:k], host[:k])
     for i in range(k):
         for c in range(3):
             rows[i, ACC0 + c] = vals[i, c]

@@ -137,7 +137,7 @@ def _joseph(K, P, r2, n, T, out):
 
 
 @_jit
-def zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, nz, M):
+def _zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, nz, M):
     """Zhu2004.update_many's gathering of up to K samples per segment (B, K, 3 arrays; dt (B, K)): the
     product of their transitions C (B, 3, 3), the interval T (B,), the measurements rotated into the last
     sample's frame and averaged z (B, 6), the mean gyro gm (B, 3), the newest gyro ``last`` (B, 3), the
@@ -205,6 +205,13 @@ def zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, 
 
 
 @_jit
+def zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, nz, M):
+    """:func:`_zhu_gather`, the entry the library calls (the kernels here call ``_zhu_gather``, so that their
+    calls add no signature to it: the ahead-of-time build exports one per kernel)."""
+    return _zhu_gather(gyr, acc, mag, dt, counts, bias, last_gyr, c, C, T, z, gm, last, nz, M)
+
+
+@_jit
 def _scratch(ns):
     """The step's working arrays for a state of ns entries (allocated once per call, or once per batch)."""
     F = np.zeros((ns, ns))
@@ -244,15 +251,17 @@ def zhu_update(rows, dt, counts, run, c, use_M, prm, ridge, eye3b,
     bias = np.zeros((B, 3))
     if x.shape[1] == 9:
         bias[:, :] = x[:, 6:9]
-    zhu_gather(rows[:, :, GYR0:GYR0 + 3], rows[:, :, ACC0:ACC0 + 3], rows[:, :, MAG0:MAG0 + 3], dt, counts, bias,
+    _zhu_gather(rows[:, :, GYR0:GYR0 + 3], rows[:, :, ACC0:ACC0 + 3], rows[:, :, MAG0:MAG0 + 3], dt, counts, bias,
                last_gyr, c, C, T, z, gm, last, nz, M)
     last_gyr[:, :] = last
     za, zm = np.empty((B, 3)), np.empty((B, 3))
     za[:, :] = z[:, :3]
     zm[:, :] = z[:, 3:]
-    zhu_step(C, T, za, zm, run, nz, gm, M if use_M else eye3b, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate,
-             lever, lever_A, lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam,
-             flags, last_gyr, initialised)
+    Mk = M if use_M else eye3b
+    F, FP, FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs = _scratch(x.shape[1])
+    _step(C, T, za, zm, run, nz, gm, Mk, use_M, prm, ridge, x, P, acc_lpf, acc_lpf_rate, lever,
+          lever_A, lever_b, rest_gyr, rest_acc, rest_time, field_norm, field_dip, r_acc, r_mag, lam, flags, F, FP,
+          FPF, Pp, Kg, Pn, Tn, L, col, xp, nu, r2, a, u, sk, ph, MtM, rhs)
 
 
 @_jit
@@ -533,7 +542,7 @@ def zhu_batch(gyr, acc, mag, dt, use_M, prm, ridge, eye3, x, P, acc_lpf, acc_lpf
     for k in range(N):
         if x.shape[1] == 9:
             bias[:, :] = x[:, 6:9]
-        zhu_gather(gyr[k].reshape((B, 1, 3)), acc[k].reshape((B, 1, 3)), mag[k].reshape((B, 1, 3)),
+        _zhu_gather(gyr[k].reshape((B, 1, 3)), acc[k].reshape((B, 1, 3)), mag[k].reshape((B, 1, 3)),
                    dt[k].reshape((B, 1)), counts, bias, last_gyr, prm.gyr_prev_weight, C, T, z, gm, last, nz, M)
         last_gyr[:, :] = last
         za[:, :] = z[:, :3]
