@@ -358,15 +358,17 @@ class BinaryDecoder(_Decoder):
             a, g, m = st.lsb
             self._scale[d] = (a, a, a, g, g, g, m, m, m)
 
-    def _kernel_arrays(self, n: int) -> tuple:
-        """The scan's outputs for a buffer of n bytes: ints (3, cap), restart (cap,), vals (cap, 9), fresh
-        each feed (the batch keeps views of them); the counters and results zeroed."""
-        cap = n // FRAME_LEN + 1
+    def _kernel_reset(self, cap: int) -> None:
+        """Before a scan of up to ``cap`` samples: room for its restarts, the counters and results zeroed."""
         if len(self._rsdev) < cap:
             self._rsdev = np.zeros(cap, dtype=np.int64)
         self._cnt.fill(0)                            # (fill: a third of a slice assignment's cost)
         self._res.fill(0)
-        return cap, np.empty((3, cap), dtype=np.int64), np.empty(cap, dtype=np.uint8), np.empty((cap, 9))
+
+    @staticmethod
+    def _kernel_outputs(cap: int) -> tuple:
+        """The scan's outputs for up to ``cap`` samples: ints (3, cap), restart (cap,), vals (cap, 9)."""
+        return np.empty((3, cap), dtype=np.int64), np.empty(cap, dtype=np.uint8), np.empty((cap, 9))
 
     def feed_rows(self, data: bytes, dev: int, aligner, r0: float):
         """:meth:`feed`, and for the usual read (samples of device ``dev`` alone, none beginning an epoch, no
@@ -378,15 +380,11 @@ class BinaryDecoder(_Decoder):
         buf += data
         n = len(buf)
         cap = n // FRAME_LEN + 1
-        sc = self._scratch                # the scan's outputs, kept while no batch took them
-        if sc is None or sc[0] < cap:
-            sc = self._scratch = (2 * cap, *self._kernel_arrays(2 * FRAME_LEN * cap)[1:], np.empty(2 * cap))
-        else:
-            if len(self._rsdev) < cap:
-                self._rsdev = np.zeros(cap, dtype=np.int64)
-            self._cnt.fill(0)
-            self._res.fill(0)
-        _, ints, restart, vals, host = sc
+        self._kernel_reset(cap)
+        sc = self._scratch                # the scan's outputs and the instants, kept while no batch took them
+        if sc is None or len(sc[3]) < cap:
+            sc = self._scratch = (*self._kernel_outputs(2 * cap), np.empty(2 * cap))
+        ints, restart, vals, host = sc
         st, win_ns, slew, closed, tdev = aligner.kernel_state(cap)
         rows = np.empty((cap, WIDTH))     # fresh: the segment's buffer keeps it
         res = self._res
@@ -420,7 +418,9 @@ class BinaryDecoder(_Decoder):
         offset it returned, n and the arrays it wrote)."""
         if pre is None:
             n = len(buf)
-            cap, ints, restart, vals = self._kernel_arrays(n)
+            cap = n // FRAME_LEN + 1
+            self._kernel_reset(cap)
+            ints, restart, vals = self._kernel_outputs(cap)     # fresh: the batch keeps views of them
             p, scanned = 0, False
         else:
             (p, n, ints, restart, vals), scanned = pre, True

@@ -107,8 +107,9 @@ class ZenohApi:
                     self._on_matching((kind, k), True)
         self._pack_frame = msg.packer()                # the loop's own (frames are packed on its thread only)
         self._fp: msg.FramePacker | None = None        # made at the first frame (its optional fields)
-        # the per-key messages are packed and put by a thread of their own, after the frame: the loop's tick
-        # hands it the frame's dict and goes on (29 puts were half of a tick's work at 240 Hz)
+        # the per-key messages are cut out of the packed frame and put by a thread of their own, after the
+        # frame: the loop's tick hands it the frame's bytes and goes on (29 puts were half of a tick's work at
+        # 240 Hz)
         self._perkey = collections.deque(maxlen=8)     # the frames still to split; a full queue drops the oldest
         ph = d.cfg.publish.perkey_hz                   # every k-th tick (29 messages a tick: ~15 % of a core at 240 Hz)
         self.perkey_every = max(1, math.ceil(d.cfg.loop.rate_hz / ph - 1e-9)) if ph > 0 else 1
