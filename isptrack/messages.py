@@ -202,16 +202,17 @@ def _int_len(b0: int) -> int:
 
 
 class FramePacker:
-    """The daemon's frames packed without a dict: the bytes ``pack(frame_dict(...))`` gives, in a fraction
-    of its cost (a tick's frame: 33 us as a dict packed by msgpack, a few us here), and the per-joint and
+    """The daemon's frames packed without a dict: the bytes ``pack(frame_dict(...))`` gives, at half its
+    cost (a tick's frame: 26 us as a dict packed by msgpack, 13 us here), and the per-joint and
     per-segment messages cut out of a packed frame: the bytes ``pack(joint_dict(...))`` and
     ``pack(segment_dict(...))`` give (tests/test_messages.py holds the three equal).
 
     The static fields (subject, names, which optional fields) fix the frame's layout once: msgpack packs
     every float as a float64 (0xcb and 8 bytes), every bool in one byte and the flags (< 128) as positive
-    fixints, so each value has its place in a template, and a tick writes them all with one numpy
-    assignment. Only the three integers at the head (tick, t_ns, t_wall_ns) change width; they are packed
-    on their own. A frame whose flags reach 128 (no flag does) is packed the general way instead."""
+    fixints, so each value has its place in a template, and a tick writes each field with one numpy
+    assignment (a strided big-endian view of the template). Only the three integers at the head (tick,
+    t_ns, t_wall_ns) change width; they are packed on their own. A frame whose flags reach 128 (no flag
+    does) is packed the general way instead."""
 
     def __init__(self, subject: str, segments: list[str], joints: list[str], parent: list[str], child: list[str],
                  contact: bool = False, com: bool = False):
