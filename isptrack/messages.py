@@ -288,7 +288,8 @@ class FramePacker:
         contact_conf (2,) rounded here to 3 decimals as there, com (3,))."""
         if (contact is not None) != self.contact or (com is not None) != self.com or \
                 (len(flags) and max(np.asarray(flags, np.uint8).tobytes()) >= 128):
-            return pack(frame_dict(*self._args[:1], tick, t_ns, t_wall_ns, *self._args[1:], q, p_prox, p_dist,
+            subject, segments, joints, parent, child = self._args
+            return pack(frame_dict(subject, tick, t_ns, t_wall_ns, segments, joints, parent, child, q, p_prox, p_dist,
                                    valid, flags, angle, axis, joint_valid, limit, contact, contact_conf, com))
         v = self._views
         v["q"][...] = q

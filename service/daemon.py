@@ -126,7 +126,6 @@ class Daemon:
         if cfg.publish.raw and replay is None:
             self.ports.set_raw_tap(deque(maxlen=200_000))
         self.clocks_path = state_dir() / CLOCKS_FILE
-        self.clocks_loaded = 0                         # packs whose drift the last run left (health)
         if replay is None:
             self.ports.carry_in(self._load_clocks())
         self._clocks_saved = time.monotonic()
@@ -200,7 +199,6 @@ class Daemon:
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
             log.warning("ignoring %s: %s", self.clocks_path, e)
             return {}
-        self.clocks_loaded = len(out)
         log.info("clock drifts of %d packs carried from the last run (%s)", len(out), self.clocks_path)
         return out
 

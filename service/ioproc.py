@@ -187,7 +187,7 @@ def child_main() -> int:
     pm = PortManager(isps, io_period_s=setup["io_period_s"], calstore=calstore, segments=setup["segments"])
     # a restarted child: the clock drifts (and serials) the one before had fitted, so that instants are right
     # from the first second (ClockAligner.carry_in)
-    pm.carry_in({seg: (c[0], tuple(c[1]) if c[1] is not None else None) for seg, c in setup.get("carry", {}).items()})
+    pm.carry_in(setup.get("carry", {}))
     store = _CycleStore(pm.store.segments)
     pm.store = store
     raw = _RawBatch()
