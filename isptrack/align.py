@@ -73,6 +73,7 @@ class ClockAligner:
         from isptrack import kernels  # here: kernels.align imports this module's ST_* indices
         self.compiled = kernels.use(compiled)
         self._feed, self._kmap, self._kline = kernels.align_feed, kernels.align_map, kernels.envelope_line
+        self._reads = kernels.align_reads
         self._arg = kernels.arg
         self._win_ns, self._slew = params.window_s * 1e9, params.slew_ppm * 1e-6
         self._tdev, self._closed = np.empty(64), np.empty((64, 2))
@@ -195,6 +196,42 @@ class ClockAligner:
                 start = c
             return np.concatenate(out) if out else np.zeros(0)
         return self._update(t_us, r0, r)
+
+    def update_reads(self, t_us: np.ndarray, starts: np.ndarray, r_ns: np.ndarray) -> np.ndarray:
+        """:meth:`update` over m reads at once, none beginning an epoch: read i is t_us[starts[i]:starts[i + 1]]
+        (t_us (N,) int64, starts (m + 1,) int64) received at r_ns[i] (m,) ns. Returns the host times (N,)
+        ns, bit for bit those of m calls of :meth:`update` (a replay's records: ``service.replay``). Compiled,
+        one call (``kernels.align_reads``) runs until a read closes a window, whose fit is this method's;
+        else the calls themselves, its reference."""
+        n_reads = len(starts) - 1
+        host = np.empty(len(t_us))
+        if not self.compiled:
+            for i in range(n_reads):
+                a, b = int(starts[i]), int(starts[i + 1])
+                host[a:b] = self.update(t_us[a:b], int(r_ns[i]))
+            return host
+        t_us = self._arg(t_us, np.int64)
+        starts = self._arg(starts, np.int64)
+        r0s = self._arg(r_ns)
+        if n_reads and len(self._closed) <= int(np.diff(starts).max()):
+            self._closed = np.empty((2 * int(np.diff(starts).max()) + 2, 2))
+        tdev, late, res = np.empty(len(t_us)), np.empty(n_reads), np.zeros(1, dtype=np.int64)
+        st = self._st
+        j = 0
+        while j < n_reads:
+            j = self._reads(t_us, starts, r0s, j, st, self._win_ns, self._slew, self._closed, tdev, host, late, res)
+            if j < n_reads:                       # a window closed, or no line yet: the fit, then the map
+                a, b = int(starts[j]), int(starts[j + 1])
+                self._closed_fit_map(int(res[0]), self._closed, tdev[a:b], float(r0s[j]), _NO_R, host[a:b])
+                late[j] = st[ST_LATE]
+                j += 1
+        late = late[~np.isnan(late)] / 1e6        # the arrival ring, as note_read after each read with samples
+        n, L, i0 = len(late), len(self._arrival), self._arrival_i
+        if n:
+            keep = late[-L:]
+            self._arrival[(i0 + n - len(keep) + np.arange(len(keep))) % L] = keep
+            self._arrival_i = i0 + n
+        return host
 
     def _update(self, t_us, r0: float, r: np.ndarray) -> np.ndarray:
         """One epoch's samples: t_us (n,) raw, received at r (n,) ns, or all at r0 when r is empty."""

@@ -185,6 +185,29 @@ def fit_accelerometer(pose_means: list[np.ndarray], g: float = G, min_poses: int
     return AccFit(o, s, resid, len(P))
 
 
+def _apply(out, rows, gyr_bias, acc_offset, acc_scale, mag_offset, mag_soft) -> None:
+    """The calibration of rows (..., n, WIDTH) into out (the same shape), with parameters (3,) and (3, 3),
+    or stacked (S, 1, 3) and (S, 3, 3) for rows (S, n, WIDTH)."""
+    out[..., GYR] = rows[..., GYR] - gyr_bias
+    out[..., ACC] = (rows[..., ACC] - acc_offset) * acc_scale
+    d = rows[..., MAG] - mag_offset
+    s = mag_soft[..., None, :, :] if mag_soft.ndim == 3 else mag_soft       # soft @ d, row by row
+    out[..., MAG] = d[..., 0:1] * s[..., 0] + d[..., 1:2] * s[..., 1] + d[..., 2:3] * s[..., 2]
+
+
+def calibration_arrays(cals: list) -> tuple[np.ndarray, ...]:
+    """The parameters of SensorCalibrations ``cals`` (S,) stacked for :func:`apply_rows_many`."""
+    return (np.stack([c.gyr_bias for c in cals])[:, None], np.stack([c.acc_offset for c in cals])[:, None],
+            np.stack([c.acc_scale for c in cals])[:, None], np.stack([c.mag_offset for c in cals])[:, None],
+            np.stack([c.mag_soft for c in cals]))
+
+
+def apply_rows_many(rows: np.ndarray, params: tuple[np.ndarray, ...]) -> None:
+    """Calibrate rows (S, n, WIDTH) of S segments in place, segment i by the i-th of :func:`calibration_arrays`:
+    bit for bit what each one's ``apply_rows`` gives."""
+    _apply(rows, rows.copy(), *params)
+
+
 @dataclass
 class SensorCalibration:
     """Everything known about one ISP's sensors, kept per serial number. Identity until fitted."""
@@ -198,11 +221,11 @@ class SensorCalibration:
     quality: dict = field(default_factory=dict)     # per procedure: date and figures
 
     def apply_rows(self, rows: np.ndarray) -> np.ndarray:
-        """Calibrate rows (n, WIDTH) of isptrack.rows (a new array)."""
+        """Calibrate rows (n, WIDTH) of isptrack.rows (a new array). Element by element, in an order fixed
+        whatever n (not a matrix product, whose rounding may depend on the batch): :func:`apply_rows_many`
+        gives the same bits for many segments at once."""
         out = rows.copy()
-        out[:, GYR] -= self.gyr_bias
-        out[:, ACC] = (rows[:, ACC] - self.acc_offset) * self.acc_scale
-        out[:, MAG] = (rows[:, MAG] - self.mag_offset) @ self.mag_soft.T
+        _apply(out, rows, self.gyr_bias, self.acc_offset, self.acc_scale, self.mag_offset, self.mag_soft)
         return out
 
     def set_gyro(self, f: GyroFit, date: str = ""):

@@ -110,7 +110,7 @@ class Daemon:
         self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):
             self.tracker.set_calibration(MountCalibration.from_dict(self.replay.header["mount_calibration"]))
-        self.frames_out = open(frames_out, "wb") if frames_out else None
+        self.frames_out = open(frames_out, "wb", buffering=1 << 20) if frames_out else None   # many small writes
         # a replay's fixed-lag smoother of the root's flights (isptrack.smoothing): frames lag_s late
         if smooth_s is not None and replay is None:
             raise ValueError("the smoother is for recordings: --smooth needs --replay")

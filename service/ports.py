@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import serial
 
-from isptrack import kernels, recording
+from isptrack import calib, kernels, recording
 from isptrack.align import ClockAligner
 from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
@@ -208,6 +208,10 @@ class PortManager(Reader):
         self._raw_tap: deque | None = None  # raw sample records for publishing (the loop pops them)
         self._captures: dict[str, list[np.ndarray]] = {}   # raw rows kept for calibration procedures
         self._devs = {d.segment: d for _, d in self.device_stats()}
+        self._by_index: list[DeviceStats | None] = [None] * len(self.store.segments)   # the store's order
+        for d in self._devs.values():
+            self._by_index[d.index] = d
+        self._cal_cache: tuple | None = None   # ingest_many's: the calibrations, which segments, their arrays
         self.next_tick_ns = 0              # the loop's next deadline (monotonic ns), set by the loop ...
         self.tick_guard_ns = 200_000       # ... which no read starts this close before
         # set between the loop's ticks: the I/O thread decodes nothing while a tick runs, because each call
@@ -546,6 +550,46 @@ class PortManager(Reader):
         host = d.aligner.update(t_us, t_rx, restart)
         self._ingest_rows(d, make_rows(host, gyr, acc, mag), t_rx)
         return host
+
+    def ingest_many(self, rows: np.ndarray, counts: np.ndarray) -> None:
+        """Samples of every segment at once, their host times already mapped (a replay's tick,
+        ``service.replay``): rows (S, K, WIDTH) in the store's segment order, of which the first counts[i]
+        (S,) are segment i's, modified in place. As :meth:`_ingest_rows` for each: a capture's copy, the
+        sensor calibration (bit for bit ``apply_rows``'s), the segment's buffer. Counters are the caller's."""
+        if self._captures:
+            for seg, cap in list(self._captures.items()):
+                i = self.store.index[seg]
+                if counts[i]:
+                    cap.append(rows[i, :counts[i]].copy())
+        cals = [None if d is None else d.cal for d in self._by_index]
+        if self._cal_cache is None or any(a is not b for a, b in zip(cals, self._cal_cache[0])):
+            idx = [i for i, c in enumerate(cals) if c is not None]
+            self._cal_cache = (cals, np.array(idx, dtype=np.int64),
+                               calib.calibration_arrays([cals[i] for i in idx]) if idx else None)
+        _, idx, params = self._cal_cache
+        if params is not None:
+            sub = rows[idx]
+            calib.apply_rows_many(sub, params)
+            rows[idx] = sub
+        self.store.push_many(rows, counts)
+
+    @staticmethod
+    def count_reads(d: DeviceStats, t_rx: np.ndarray, n: np.ndarray) -> None:
+        """The counters :meth:`_ingest_rows` keeps (samples, the measured rate), for reads received at t_rx
+        (m,) ns (in order) of n (m,) samples each: a replay's reads at once."""
+        d.samples += int(n.sum())
+        p, m = 0, len(t_rx)
+        while p < m:
+            if d._rate_t == 0:
+                d._rate_t = int(t_rx[p])
+            j = p + int(np.searchsorted(t_rx[p:], d._rate_t + 1_000_000_000, side="left"))  # first to close
+            if j >= m:
+                d._rate_n += int(n[p:].sum())
+                return
+            d._rate_n += int(n[p:j + 1].sum())
+            d.rate_hz = d._rate_n * 1e9 / (int(t_rx[j]) - d._rate_t)
+            d._rate_n, d._rate_t = 0, int(t_rx[j])
+            p = j + 1
 
     def _ingest_rows(self, d: DeviceStats, rows: np.ndarray, t_rx: int) -> None:
         """:meth:`ingest` from the rows on: a capture's copy, the sensor calibration, the segment's buffer."""

@@ -456,3 +456,79 @@ def test_a_smoothed_replay_revises_the_flights_and_nothing_else(jumps_rec, tmp_p
     assert r.returncode == 65 and "smoothed already" in r.stderr
     r = subprocess.run([tool("isptrackd"), "--smooth", "1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "needs --replay" in r.stderr
+
+
+def _doctored(src: Path, dst: Path) -> None:
+    """A copy of recording ``src`` with what a short live run seldom holds: sensor calibrations for two
+    segments, a read beginning an epoch, a swap, a frame record, a record of a segment not configured
+    (due times still follow it), an empty read and a record received earlier than the one before it."""
+    from isptrack.calib import SensorCalibration
+    with open(src, "rb") as fh:
+        recs = list(recording.read(fh))
+    h = recs[0]
+    rng = np.random.default_rng(3)
+    cals = {}
+    for seg in ("thigh_r", "head"):
+        c = SensorCalibration(f"SN-{seg}")
+        c.gyr_bias, c.acc_offset = rng.normal(0, 0.01, 3), rng.normal(0, 0.05, 3)
+        c.acc_scale, c.mag_offset = 1 + rng.normal(0, 0.01, 3), rng.normal(0, 3, 3)
+        c.mag_soft = np.eye(3) + rng.normal(0, 0.03, (3, 3))
+        cals[seg] = c.to_dict()
+    h["sensor_calibration"] = cals
+    body = [r for r in recs[1:] if r["k"] == "s"]
+    out = [h]
+    for k, r in enumerate(body):
+        if k == len(body) // 3 and r["seg"] == body[k]["seg"]:
+            r = dict(r, rs=[True] + [False] * (len(r["t_us"]) - 1))
+        if k == len(body) // 2:
+            out.append(recording.swap(r["seg"], r["dev"], r["rx"], "SN-other"))
+            out.append({"k": "frame", "rx": r["rx"] + 10**9})
+            out.append(recording.samples("nowhere", 1, r["rx"] + 30_000_000, np.arange(3), None,
+                                         np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))))
+        if k == 2 * len(body) // 3:
+            out.append(dict(r, t_us=[], v=b"", rs=None))
+            r = dict(r, rx=r["rx"] - 9_000_000)
+        out.append(r)
+    import msgpack
+    with open(dst, "wb") as fh:
+        for r in out:
+            fh.write(msgpack.packb(r, use_bin_type=True))
+
+
+def test_the_batched_replay_feeds_the_rows_record_by_record_feeding_does(rec, tmp_path):
+    """ReplayFeeder's read-ahead (the clock mapped over many reads in one call, every segment's rows
+    handed over at once) against the reference, record by record through PortManager.ingest: the same
+    rows, bit for bit, at every tick of a 240 Hz loop, and the same clocks and counters at the end."""
+    from isptrack import config as cfgmod
+    from service.ports import PortManager
+    from service.replay import ReplayFeeder
+    _, f, _ = rec
+    doc = tmp_path / "doctored.isprec"
+    _doctored(f, doc)
+    runs = []
+    for batch in (True, False):
+        with open(doc, "rb") as fh:
+            cfg = cfgmod.from_dict(next(recording.read(fh))["config"], "the recording")
+        ports = PortManager(cfg.isp, segments=list(SEGS))
+        fd = ReplayFeeder(str(doc), ports, fast=True, batch=batch)
+        ticks = []
+        t = fd.t0
+        while not fd.done:
+            t += 1_000_000_000 // 240
+            fd.feed(t)
+            rows, counts = ports.store.drain()
+            ticks.append([rows[i, :counts[i]] for i in range(len(SEGS))])
+        devs = {d.segment: d for _, d in ports.device_stats()}
+        runs.append((ticks, devs, fd.samples))
+    (a, da, na), (b, db, nb) = runs
+    assert len(a) == len(b) > 1000 and na == nb > 2000
+    assert all(np.array_equal(x, y) for ta, tb in zip(a, b) for x, y in zip(ta, tb))
+    assert sum(len(x) for t in a for x in t) == na
+    for seg in SEGS:
+        x, y = da[seg], db[seg]
+        assert (x.samples, x.rate_hz, x.serial, x.aligner.epochs) == (y.samples, y.rate_hz, y.serial, y.aligner.epochs)
+        assert np.array_equal(x.aligner._st, y.aligner._st, equal_nan=True)
+        assert np.array_equal(x.aligner._arrival, y.aligner._arrival, equal_nan=True)
+        assert x.aligner._pts_t == y.aligner._pts_t and x.aligner.drift_ppm == y.aligner.drift_ppm
+    assert da["thigh_r"].cal is not None and any(x.aligner.epochs for x in da.values())
+    assert any(x.serial == "SN-other" for x in da.values())

@@ -21,7 +21,8 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 - :func:`isp_scan`: the binary wire protocol's frame scan and per-sample checks
   (``BinaryDecoder._scan`` and ``_Tracker.convert``), on the reading thread's path;
 - :func:`align_feed`, :func:`align_map` and :func:`envelope_line`: the clock alignment's per-sample loops
-  (``ClockAligner._scan`` and ``_map``) and its line fit (``lower_envelope_line``), on the same path;
+  (``ClockAligner._scan`` and ``_map``) and its line fit (``lower_envelope_line``), on the same path, and
+  :func:`align_reads`, a replay's reads of one device in one call (``ClockAligner.update_reads``);
 - :func:`read_rows`: a usual read in one call (the scan, the clock, the rows: ``PortManager._read``'s
   three steps).
 
@@ -58,7 +59,7 @@ _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
-           "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update")
+           "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads")
 _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
             "tracker.py", "zhu2004.py")
 
@@ -164,7 +165,7 @@ def _jit(f):
 
 # the kernels, by the module they mirror (imported after _jit, which they use); the ahead-of-time module's
 # functions take their place when it is loaded
-from isptrack.kernels.align import align_feed, align_map, envelope_line  # noqa: E402
+from isptrack.kernels.align import align_feed, align_map, align_reads, envelope_line  # noqa: E402
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.functional import axis_add  # noqa: E402
 from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
@@ -183,6 +184,6 @@ from isptrack.kernels.zhu2004 import (  # noqa: E402
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
      align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
-     read_rows, zhu_update) = (getattr(_aot, n) for n in KERNELS)
+     read_rows, zhu_update, align_reads) = (getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -113,6 +113,31 @@ def align_feed(t_us, r0, r, st, win_ns, slew, closed, tdev, host):
 
 
 @_jit
+def align_reads(t_us, starts, r0s, j, st, win_ns, slew, closed, tdev, host, late, res):
+    """Reads j, j + 1, ... of one epoch in one call (a replay's reads, ``ClockAligner.update_reads``): read
+    i is t_us[starts[i]:starts[i + 1]] (int64, starts (m + 1,)) received at r0s[i] ns, fed as
+    :func:`align_feed` with tdev and host (N,) written at its place and late[i] = st[ST_LATE] once it is
+    mapped (NaN for a read without samples: none noted). Stops at the first read that closed windows or
+    found no line yet, with res[0] = the windows it closed: returns its index, for the caller to fit and
+    map it, then to go on from the next; returns m when every read is done."""
+    m = starts.shape[0] - 1
+    while j < m:
+        a, b = starts[j], starts[j + 1]
+        if b == a:
+            late[j] = np.nan
+            j += 1
+            continue
+        k = _align_feed(t_us[a:b], r0s[j], np.empty(0), st, win_ns, slew, closed, tdev[a:b], host[a:b])
+        if k != 0 or np.isnan(st[ST_A]):
+            res[0] = k
+            return j
+        late[j] = st[ST_LATE]
+        j += 1
+    res[0] = 0
+    return m
+
+
+@_jit
 def envelope_line(tt, y, out):
     """``isptrack.align.lower_envelope_line`` on times tt (n,) already taken relative to their mean, and
     y (n,): the lower convex hull's edge above tt = 0, as out[0] = a (its value there) and out[1] = d."""

@@ -58,6 +58,7 @@ def _calls() -> None:
     for k in range(20):         # 12 s of reads (a line fitted), one receive time a read (the usual case) ...
         c.update(np.arange(4, dtype=np.int64) * 1000 + k * 600_000, 1e9 + k * 6e8)
     c.update(np.arange(4, dtype=np.int64) * 1000 + 12_000_000, np.full(4, 13e9))     # ... and one a sample
+    c.update_reads(np.arange(8, dtype=np.int64) * 1000 + 13_000_000, np.array([0, 4, 8]), np.array([14e9, 14.1e9]))
     from isptrack import protocol as P
     d = P.BinaryDecoder(compiled=True)
     d.feed(P.encode_info(P.Info(1, "BUILD", 1, 0, 100, *P.REFERENCE_LSB)) + P.encode_sample(1, 0, 0, (0,) * 3, (0,) * 3,
