@@ -102,7 +102,7 @@ def main() -> None:
         for hz in (240, 100):
             cfg = write_cfg(tmp / f"replay{hz}.toml", tmp / "ports", hz, False)
             outs: dict[str, bytes] = {}
-            for k in range(a.rounds):
+            for _ in range(a.rounds):
                 for name, base in trees:
                     out = tmp / f"{name}{hz}.bin"
                     wall = replay(base, rec, cfg, out, tmp / "replay-state")

@@ -566,6 +566,7 @@ class Daemon:
                     self.frames_out.close()
                 if self.replay is not None:
                     log.info("replayed %d samples", self.replay.samples)
+                    self.replay.close()
                 if self.procedure is not None:
                     self.procedure.stop_event.set()
                     self.procedure.join(2.0)

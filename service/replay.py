@@ -2,34 +2,160 @@
 receive times (``isptrackd --replay FILE [--fast]``, docs/recording.md).
 
 A record (one read of one ISP) is due at the first tick whose deadline is at least its receive time and
-every earlier record's (the file's order: a record never overtakes one before it). The feeder reads the
-file a quarter of a second of records ahead of the loop, maps each segment's reads to host time in one
-call (``ClockAligner.update_reads``) and makes their rows at once; each tick then takes every segment's
-due rows with one search and one gather (``PortManager.ingest_many``). The frames are bit for bit those
-of feeding the records one by one through ``PortManager.ingest`` as the live reader does (``batch=False``,
-the reference: tests/test_record.py holds the two to the same rows tick by tick). What runs ahead is only
-what health shows of the clocks and the sample counts: up to one read-ahead in a replay.
+every earlier record's (the file's order: a record never overtakes one before it). The records are read
+ahead of the loop (:class:`ReadAhead`: a second of them with ``--fast``, a tenth in real time), each
+segment's reads mapped to host time in one call (``ClockAligner.update_reads``) and made into rows at
+once; each tick then takes every segment's due rows with one search and one gather
+(``PortManager.ingest_many``). With ``--fast`` the reading ahead runs in a process of its own (``python
+-m service.replay``, its chunks sent down a pipe, which holds it at most a chunk or two ahead), on the
+machine's other core. The frames are bit for bit those of feeding the records one by one through
+``PortManager.ingest`` as the live reader does (``batch=False``, the reference: tests/test_record.py holds
+the three to the same rows tick by tick). What runs ahead is only what health shows of the clocks and the
+sample counts: up to one read-ahead.
 """
 
 from __future__ import annotations
 
+import fcntl
 import itertools
+import json
+import logging
+import os
+import pickle
+import subprocess
+import sys
 
 import numpy as np
 
 from isptrack import calib, recording
 from isptrack.rows import WIDTH
 from isptrack.rows import make as make_rows
-from service.ports import PortManager
+from service.ports import DeviceStats, PortManager
 
-AHEAD_NS = 250_000_000      # how far past the tick's deadline records are read, mapped and made into rows
+log = logging.getLogger("isptrackd")
+
+AHEAD_NS = 100_000_000     # how far past the tick's deadline records are read, mapped and made into rows ...
+AHEAD_FAST_NS = 1_000_000_000   # ... and with --fast (fewer, larger batches: no tick waits for the clock)
+PIPE_BYTES = 1 << 20        # the read-ahead process's pipe (Linux's default largest for a user)
 _SEG = np.int64(1) << 58    # segment i's rows are keyed i * _SEG + their due time (monotonic ns): one sort
 
 
-class ReplayFeeder:
-    """Feeds a raw recording into the pipeline as if its samples arrived at their recorded receive times."""
+def _swap(d: DeviceStats, serial: str) -> None:
+    """A swap record: another pack answers for the device (``PortManager.identify(d, serial, swapped=True)``)."""
+    log.info("%s: device %d is another pack now (serial %s)", d.segment, d.device, serial)
+    d.serial = serial
+    d.aligner.swapped()
 
-    def __init__(self, path: str, ports: PortManager, fast: bool, batch: bool = True):
+
+class ReadAhead:
+    """A recording's records read in order up to a due time, each segment's mapped and made into rows:
+    :meth:`read` gives, per segment, its rows (n, WIDTH) and their due times (n,) ns. ``devs`` are the
+    segments' DeviceStats (their clocks and counters); records of other segments are skipped, their
+    receive times still count for the due times."""
+
+    def __init__(self, records, devs: dict[str, DeviceStats]):
+        self.records = records
+        self.devs = devs
+        self.pending = None
+        self.due = -1               # the largest receive time read so far (a record is due after it)
+        self.eof = False
+
+    def read(self, limit: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        per_seg: dict[str, list] = {}
+        due = self.due
+        while True:
+            r = self.pending
+            if r is None:
+                try:
+                    r = next(self.records)
+                except StopIteration:
+                    self.eof = True
+                    break
+            k = r.get("k")
+            if k != "s" and k != "swap":
+                self.pending = None
+                continue
+            if max(due, r["rx"]) > limit:
+                self.pending = r
+                break
+            self.pending = None
+            due = max(due, r["rx"])
+            if r["seg"] in self.devs:
+                per_seg.setdefault(r["seg"], []).append((r, due))
+        self.due = due
+        return {seg: self._map(self.devs[seg], recs) for seg, recs in per_seg.items()}
+
+    @staticmethod
+    def _map(d: DeviceStats, recs: list) -> tuple[np.ndarray, np.ndarray]:
+        """One segment's records (record, due time): the rows of their samples, host times mapped, and each
+        row's due time. Runs of plain reads go to the clock in one call; a read beginning an epoch, and a
+        swap, as ``PortManager.ingest`` and ``identify`` take them."""
+        out_rows, out_due = [], []
+        run: list = []
+
+        def flush():
+            if not run:
+                return
+            t_l = [r["t_us"] for r, _ in run]
+            lens = np.array([len(t) for t in t_l], dtype=np.int64)
+            starts = np.zeros(len(run) + 1, dtype=np.int64)
+            np.cumsum(lens, out=starts[1:])
+            t_us = np.fromiter(itertools.chain.from_iterable(t_l), np.int64, count=int(starts[-1]))
+            v = np.frombuffer(b"".join(r["v"] for r, _ in run), dtype="<f8").reshape(-1, 9)
+            rx = np.array([r["rx"] for r, _ in run], dtype=np.int64)
+            host = d.aligner.update_reads(t_us, starts, rx.astype(np.float64))
+            PortManager.count_reads(d, rx, lens)
+            out_rows.append(make_rows(host, v[:, 0:3], v[:, 3:6], v[:, 6:9]))
+            out_due.append(np.repeat(np.array([u for _, u in run], dtype=np.int64), lens))
+            run.clear()
+
+        for r, due in recs:
+            if r["k"] == "swap":
+                flush()
+                _swap(d, r["serial"])
+            elif r.get("rs") is not None:
+                flush()
+                t_us, rs, gyr, acc, mag = recording.values(r)
+                host = d.aligner.update(t_us, r["rx"], rs)
+                PortManager.count_reads(d, np.array([r["rx"]], dtype=np.int64), np.array([len(t_us)]))
+                out_rows.append(make_rows(host, gyr, acc, mag))
+                out_due.append(np.full(len(t_us), due, dtype=np.int64))
+            else:
+                run.append((r, due))
+        flush()
+        rows = np.concatenate(out_rows) if out_rows else np.zeros((0, WIDTH))
+        return rows, (np.concatenate(out_due) if out_due else np.zeros(0, dtype=np.int64))
+
+
+class _ClockView:
+    """What health reads of a segment's clock (a ClockAligner's diagnostics), as the read-ahead process
+    last reported it."""
+
+    def __init__(self, st: dict):
+        self.offset_ns, self.drift_ppm, self.converged = st["offset_ns"], st["drift_ppm"], st["converged"]
+        self.carried_ppm, self.epochs, self._arrival, self._carry = (st["carried_ppm"], st["epochs"],
+                                                                      st["arrival"], st["carry"])
+
+    def arrival_ms(self, q: float) -> float | None:
+        return self._arrival.get(q)
+
+    def carry_out(self):
+        return self._carry
+
+
+def _clock_status(d: DeviceStats) -> dict:
+    a = d.aligner
+    return {"serial": d.serial, "samples": d.samples, "rate_hz": d.rate_hz, "offset_ns": a.offset_ns,
+            "drift_ppm": a.drift_ppm, "converged": a.converged, "carried_ppm": a.carried_ppm, "epochs": a.epochs,
+            "arrival": {50.0: a.arrival_ms(50.0), 99.9: a.arrival_ms(99.9)}, "carry": a.carry_out()}
+
+
+class ReplayFeeder:
+    """Feeds a raw recording into the pipeline as if its samples arrived at their recorded receive times.
+    ``batch=False``: record by record (the reference); ``process`` (default: with ``fast``): the records
+    read ahead by a process of their own."""
+
+    def __init__(self, path: str, ports: PortManager, fast: bool, batch: bool = True, process: bool | None = None):
         self.f = open(path, "rb")
         self.records = recording.read(self.f)
         self.header = next(self.records)
@@ -59,16 +185,37 @@ class ReplayFeeder:
         self._end = np.zeros(S, dtype=np.int64)
         self._seg_key = np.arange(S, dtype=np.int64) * _SEG
         self._ar = np.arange(64)
-        self._due = -1              # the largest receive time read so far (a record is due after it)
         self._ahead = -1            # records are read up to this due time
         self._eof = False
+        self._step = AHEAD_FAST_NS if fast else AHEAD_NS
+        self._proc: subprocess.Popen | None = None
+        self._ra: ReadAhead | None = None
+        if batch and (fast if process is None else process):
+            self._proc = subprocess.Popen([sys.executable, "-m", "service.replay"], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE)
+            self._proc.stdin.write(json.dumps({"path": path, "segments": sorted(self.devs),
+                                               "start_ns": self.t0, "step_ns": self._step}).encode() + b"\n")
+            self._proc.stdin.close()
+        elif batch:
+            self._ra = ReadAhead(self.records, self.devs)
+
+    def close(self) -> None:
+        if self._proc is not None:
+            self._proc.stdout.close()           # the process's next write fails: it exits
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+            self._proc = None
+        self.f.close()
 
     def feed(self, until_ns: int) -> None:
         """Hand over every record due by ``until_ns`` (a tick's deadline, monotonic ns)."""
         if not self.batch:
             return self._feed_each(until_ns)
         while self._ahead < until_ns and not self._eof:
-            self._read_ahead(max(until_ns, self._ahead) + AHEAD_NS)
+            self._append(*self._next(max(until_ns, self._ahead) + self._step))
         u = min(int(until_ns), int(_SEG) - 1)       # "everything": as far as a segment's keys go
         ends = np.searchsorted(self._keys, self._seg_key + u, side="right")
         counts = ends - self._cursor
@@ -83,33 +230,25 @@ class ReplayFeeder:
         if self._eof and (self._cursor == self._end).all():
             self.done = True
 
-    def _read_ahead(self, limit: int) -> None:
-        """Read the records due by ``limit``, map and make each segment's rows, and append them to those
-        not yet handed over."""
-        per_seg: dict[str, list] = {}
-        due = self._due
-        while True:
-            r = self.pending
-            if r is None:
-                try:
-                    r = next(self.records)
-                except StopIteration:
-                    self._eof = True
-                    break
-            k = r.get("k")
-            if k != "s" and k != "swap":
-                self.pending = None
-                continue
-            if max(due, r["rx"]) > limit:
-                self.pending = r
-                break
-            self.pending = None
-            due = max(due, r["rx"])
-            if r["seg"] in self.devs:
-                per_seg.setdefault(r["seg"], []).append((r, due))
-        self._due = due
-        self._ahead = limit
-        if not per_seg:
+    def _next(self, limit: int) -> tuple[int, bool, dict]:
+        """The next records read ahead: (the due time they reach, whether the file ended, per segment its
+        rows and their due times)."""
+        if self._proc is None:
+            new = self._ra.read(limit)
+            return limit, self._ra.eof, new
+        try:
+            reached, eof, new, status = pickle.load(self._proc.stdout)
+        except (EOFError, pickle.UnpicklingError) as e:
+            raise RuntimeError(f"the replay's reading process ended early (exit status {self._proc.poll()})") from e
+        for seg, st in status.items():       # what health shows: the process's clocks and counters
+            d = self.devs[seg]
+            d.serial, d.samples, d.rate_hz, d.aligner = st["serial"], st["samples"], st["rate_hz"], _ClockView(st)
+        return reached, eof, new
+
+    def _append(self, reached: int, eof: bool, new: dict) -> None:
+        """Rows read ahead, after those not yet handed over, segment by segment."""
+        self._ahead, self._eof = reached, eof
+        if not new:
             return
         rows, keys = [], []
         cursor, end = self._cursor, self._end
@@ -119,58 +258,17 @@ class ReplayFeeder:
             a, b = int(cursor[i]), int(end[i])
             rows.append(self._rows[a:b])
             keys.append(self._keys[a:b])
-            recs = per_seg.get(seg)
-            if recs:
-                r_new, due_new = self._map(self.devs[seg], recs)
-                rows.append(r_new)
-                keys.append(due_new + self._seg_key[i])
-                n += len(r_new)
             n += b - a
+            got = new.get(seg)
+            if got is not None:
+                rows.append(got[0])
+                keys.append(got[1] + self._seg_key[i])
+                n += len(got[0])
             new_end[i] = n
         self._rows = np.concatenate(rows)
         self._keys = np.concatenate(keys)
         self._cursor = np.concatenate([[0], new_end[:-1]])
         self._end = new_end
-
-    def _map(self, d, recs: list) -> tuple[np.ndarray, np.ndarray]:
-        """One segment's records (record, due time): the rows of their samples, host times mapped, and each
-        row's due time. Runs of plain reads go to the clock in one call; a read beginning an epoch, and a
-        swap, as ``PortManager.ingest`` and ``identify`` take them."""
-        out_rows, out_due = [], []
-        run: list = []
-
-        def flush():
-            if not run:
-                return
-            t_l = [r["t_us"] for r, _ in run]
-            lens = np.array([len(t) for t in t_l], dtype=np.int64)
-            starts = np.zeros(len(run) + 1, dtype=np.int64)
-            np.cumsum(lens, out=starts[1:])
-            t_us = np.fromiter(itertools.chain.from_iterable(t_l), np.int64, count=int(starts[-1]))
-            v = np.frombuffer(b"".join(r["v"] for r, _ in run), dtype="<f8").reshape(-1, 9)
-            rx = np.array([r["rx"] for r, _ in run], dtype=np.int64)
-            host = d.aligner.update_reads(t_us, starts, rx.astype(np.float64))
-            self.ports.count_reads(d, rx, lens)
-            out_rows.append(make_rows(host, v[:, 0:3], v[:, 3:6], v[:, 6:9]))
-            out_due.append(np.repeat(np.array([u for _, u in run], dtype=np.int64), lens))
-            run.clear()
-
-        for r, due in recs:
-            if r["k"] == "swap":
-                flush()
-                self.ports.identify(d, r["serial"], swapped=True)
-            elif r.get("rs") is not None:
-                flush()
-                t_us, rs, gyr, acc, mag = recording.values(r)
-                host = d.aligner.update(t_us, r["rx"], rs)
-                self.ports.count_reads(d, np.array([r["rx"]], dtype=np.int64), np.array([len(t_us)]))
-                out_rows.append(make_rows(host, gyr, acc, mag))
-                out_due.append(np.full(len(t_us), due, dtype=np.int64))
-            else:
-                run.append((r, due))
-        flush()
-        rows = np.concatenate(out_rows) if out_rows else np.zeros((0, WIDTH))
-        return rows, (np.concatenate(out_due) if out_due else np.zeros(0, dtype=np.int64))
 
     def _feed_each(self, until_ns: int) -> None:
         """The reference: record by record through ``PortManager.ingest``, as the live reader hands reads."""
@@ -196,3 +294,36 @@ class ReplayFeeder:
                 self.ports.ingest(d, t_us, r["rx"], rs, gyr, acc, mag)
                 self.samples += len(t_us)
             self.pending = None
+
+
+def _child() -> int:
+    """The read-ahead process: the set-up (path, segments, start and step of the due times) as one JSON line
+    on stdin; then, down stdout, one pickled (due time reached, end of file, per segment rows and due
+    times, per segment clock status) per step, until the file ends or the daemon stops reading."""
+    setup = json.loads(sys.stdin.readline())
+    out = sys.stdout.buffer
+    try:   # a pipe that holds a chunk or so: written while the daemon works through the one before
+        fcntl.fcntl(out.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except OSError:
+        pass
+    with open(setup["path"], "rb") as f:
+        records = recording.read(f)
+        next(records)
+        devs = {seg: DeviceStats(seg, 0) for seg in setup["segments"]}
+        ra = ReadAhead(records, devs)
+        limit = int(setup["start_ns"])
+        try:
+            while True:
+                limit += int(setup["step_ns"])
+                new = ra.read(limit)
+                status = {seg: _clock_status(devs[seg]) for seg in new}
+                pickle.dump((limit, ra.eof, new, status), out, protocol=pickle.HIGHEST_PROTOCOL)
+                out.flush()
+                if ra.eof:
+                    return 0
+        except BrokenPipeError:         # the daemon stopped before the end: nothing to flush at exit
+            os._exit(0)
+
+
+if __name__ == "__main__":
+    sys.exit(_child())

@@ -506,11 +506,11 @@ def test_the_batched_replay_feeds_the_rows_record_by_record_feeding_does(rec, tm
     doc = tmp_path / "doctored.isprec"
     _doctored(f, doc)
     runs = []
-    for batch in (True, False):
+    for batch, process in ((True, True), (True, False), (False, False)):
         with open(doc, "rb") as fh:
             cfg = cfgmod.from_dict(next(recording.read(fh))["config"], "the recording")
         ports = PortManager(cfg.isp, segments=list(SEGS))
-        fd = ReplayFeeder(str(doc), ports, fast=True, batch=batch)
+        fd = ReplayFeeder(str(doc), ports, fast=True, batch=batch, process=process)
         ticks = []
         t = fd.t0
         while not fd.done:
@@ -518,11 +518,13 @@ def test_the_batched_replay_feeds_the_rows_record_by_record_feeding_does(rec, tm
             fd.feed(t)
             rows, counts = ports.store.drain()
             ticks.append([rows[i, :counts[i]] for i in range(len(SEGS))])
+        fd.close()
         devs = {d.segment: d for _, d in ports.device_stats()}
-        runs.append((ticks, devs, fd.samples))
-    (a, da, na), (b, db, nb) = runs
-    assert len(a) == len(b) > 1000 and na == nb > 2000
-    assert all(np.array_equal(x, y) for ta, tb in zip(a, b) for x, y in zip(ta, tb))
+        runs.append((ticks, devs, fd.samples, ports.status()))
+    (p, dp, np_, sp), (a, da, na, _), (b, db, nb, sb) = runs
+    assert len(a) == len(b) == len(p) > 1000 and na == nb == np_ > 2000
+    for other in (a, p):
+        assert all(np.array_equal(x, y) for ta, tb in zip(other, b) for x, y in zip(ta, tb))
     assert sum(len(x) for t in a for x in t) == na
     for seg in SEGS:
         x, y = da[seg], db[seg]
@@ -530,5 +532,8 @@ def test_the_batched_replay_feeds_the_rows_record_by_record_feeding_does(rec, tm
         assert np.array_equal(x.aligner._st, y.aligner._st, equal_nan=True)
         assert np.array_equal(x.aligner._arrival, y.aligner._arrival, equal_nan=True)
         assert x.aligner._pts_t == y.aligner._pts_t and x.aligner.drift_ppm == y.aligner.drift_ppm
+    # health, where the process read ahead, shows its clocks and counters: at the end, the reference's
+    import dataclasses
+    assert [dataclasses.replace(x, cal=None) for x in sp] == [dataclasses.replace(x, cal=None) for x in sb]
     assert da["thigh_r"].cal is not None and any(x.aligner.epochs for x in da.values())
     assert any(x.serial == "SN-other" for x in da.values())
