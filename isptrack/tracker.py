@@ -175,6 +175,7 @@ class Tracker:
                                dtype=int).reshape(-1, 2)
         self._field = np.full((self.S, 2), np.nan)           # learned field norm (uT) and dip (deg)
         self._mag_dist = np.zeros(self.S)                     # disturbance score, 0..1, low-passed
+        self._turn = np.zeros(self.S)                         # the compiled hold's turns (scratch)
         self.heading_held = np.zeros(self.S)                  # s each segment's heading was held
         self.saturated = np.zeros(self.S, dtype=np.int64)  # saturated samples seen, per segment
         self._sat_n = np.zeros(self.S, dtype=np.int64)     # the compiled watch's scratch: this step's ...
@@ -483,6 +484,16 @@ class Tracker:
     def _turn_headings(self, R_ws: np.ndarray, span: np.ndarray) -> np.ndarray:
         """The heading hold proper (:meth:`_hold_heading`), once some pack's field is disturbed."""
         f = self.filter
+        if self.compiled:                       # the same turns, one call (kernels.heading_turns)
+            turn = self._turn
+            n = kernels.heading_turns(kernels.arg(R_ws), kernels.arg(self.calibration.R_sensor_seg), self._knees,
+                                      self._mag_dist, float(span.max()), turn)
+            if n:
+                held = turn != 0.0
+                f.turn_heading(turn)
+                self.heading_held += held * span
+                self._held_ticks[held] = max(self.hold, 1) + 1
+            return R_ws
         R_seg = self.calibration.apply(R_ws)
         p, c = self._knees[:, 0], self._knees[:, 1]
         xp, xc = R_seg[p, :, 0], R_seg[c, :, 0]                       # the hinge axes, in the world

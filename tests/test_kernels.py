@@ -202,6 +202,9 @@ def test_compiled_tracker_equals_the_reference_tick_by_tick(correct_hz):
         np.testing.assert_array_equal(getattr(trackers[True], name), getattr(trackers[False], name), err_msg=name)
     assert trackers[True].saturated[2] > 0 and trackers[True].recoveries[2] > 0
     assert trackers[True]._mag_dist[thigh] > 0.05 or trackers[True].heading_held[thigh] > 0   # it was disturbed
+    # ... and its heading held, as long in both (kernels.heading_turns and zhu_turn_heading)
+    np.testing.assert_allclose(trackers[True].heading_held, trackers[False].heading_held, atol=1e-12)
+    assert trackers[True].heading_held[thigh] > 0
 
 
 def _variants():

@@ -301,6 +301,9 @@ class Zhu2004:
         <- R_z(angle) R_world_sensor), the state's field vector rotated about its gravity: a heading set
         from outside (the joints, isptrack.tracker)."""
         a = np.asarray(angle, dtype=float)
+        if self.compiled:
+            kernels.zhu_turn_heading(self.x, kernels.arg(a))
+            return
         g = self.x[:, :3]
         u = g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
         self.x[:, 3:6] = (rot.rot_axis_angle(u, -a) @ self.x[:, 3:6, None])[:, :, 0]

@@ -14,7 +14,8 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
   :func:`zhu_update`, the two in one call from the tracker's rows (``Zhu2004.update_rows``);
 - :func:`feet_scan`, :func:`watch_scan` and :func:`field_watch`: the tracker's scans of a tick's samples,
   for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``) and for disturbed fields
-  (``Tracker._hold_heading``);
+  (``Tracker._hold_heading``), and :func:`heading_turns` and :func:`zhu_turn_heading`, the knees' heading
+  hold (``Tracker._turn_headings``, ``Zhu2004.turn_heading``);
 - :func:`axis_add`: a tick's share of the functional calibration's joint statistics (``AxisStats.add``);
 - :func:`loco_update` and :func:`foot_lock`: a tick of contacts, floors and the root's travel
   (``Locomotion._update``) and the foot lock's two-bone IK of both legs (``Locomotion.lock``);
@@ -59,7 +60,8 @@ _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
-           "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads")
+           "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads", "heading_turns",
+           "zhu_turn_heading")
 _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
             "tracker.py", "zhu2004.py")
 
@@ -171,19 +173,27 @@ from isptrack.kernels.functional import axis_add  # noqa: E402
 from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
 from isptrack.kernels.reading import read_rows  # noqa: E402
-from isptrack.kernels.tracker import feet_scan, field_watch, queue_push, queue_take, watch_scan  # noqa: E402
+from isptrack.kernels.tracker import (  # noqa: E402
+    feet_scan,
+    field_watch,
+    heading_turns,
+    queue_push,
+    queue_take,
+    watch_scan,
+)
 from isptrack.kernels.zhu2004 import (  # noqa: E402
     chain_transitions,
     zhu_batch,
     zhu_gather,
     zhu_orientation,
     zhu_step,
+    zhu_turn_heading,
     zhu_update,
 )
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
      align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
-     read_rows, zhu_update, align_reads) = (getattr(_aot, n) for n in KERNELS)
+     read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading) = (getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

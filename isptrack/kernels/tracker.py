@@ -134,3 +134,35 @@ def field_watch(mag, up, have, init, span, field, dist):
         if d > 0.05:
             out = 1
     return out
+
+
+@_jit
+def heading_turns(R_ws, R_ss, knees, dist, span_max, turn):
+    """``Tracker._turn_headings``' turns: for each knee (knees (J, 2) int64: thigh, shank), the angle about
+    the vertical between the two segments' hinge (x) axes in the world (R_ws (S, 3, 3) the filters'
+    orientations, R_ss (S, 3, 3) the mount calibration's R_sensor_seg), by which the more disturbed one
+    (dist (S,) 0..1) is turned towards the other, scaled by how much more disturbed it is, by span_max /
+    0.2 s (at most 1) and by how horizontal both axes are. Writes turn (S,) rad (0 where none); returns
+    how many segments turn."""
+    turn[:] = 0.0
+    gain0 = min(1.0, span_max / 0.2)
+    for j in range(knees.shape[0]):
+        p, c = knees[j, 0], knees[j, 1]
+        xp0 = R_ws[p, 0, 0] * R_ss[p, 0, 0] + R_ws[p, 0, 1] * R_ss[p, 1, 0] + R_ws[p, 0, 2] * R_ss[p, 2, 0]
+        xp1 = R_ws[p, 1, 0] * R_ss[p, 0, 0] + R_ws[p, 1, 1] * R_ss[p, 1, 0] + R_ws[p, 1, 2] * R_ss[p, 2, 0]
+        xc0 = R_ws[c, 0, 0] * R_ss[c, 0, 0] + R_ws[c, 0, 1] * R_ss[c, 1, 0] + R_ws[c, 0, 2] * R_ss[c, 2, 0]
+        xc1 = R_ws[c, 1, 0] * R_ss[c, 0, 0] + R_ws[c, 1, 1] * R_ss[c, 1, 0] + R_ws[c, 1, 2] * R_ss[c, 2, 0]
+        e = np.arctan2(xp0 * xc1 - xp1 * xc0, xp0 * xc0 + xp1 * xc1)
+        w_h = min(np.hypot(xp0, xp1), np.hypot(xc0, xc1))
+        dp, dc = dist[p], dist[c]
+        gain = gain0 * min(max((w_h - 0.5) / 0.3, 0.0), 1.0)
+        if abs(dp - dc) > 0.05:
+            if dp > dc:
+                turn[p] += abs(dp - dc) * gain * e
+            else:
+                turn[c] += abs(dp - dc) * gain * -e
+    n = 0
+    for i in range(turn.shape[0]):
+        if turn[i] != 0.0:
+            n += 1
+    return n

@@ -555,3 +555,24 @@ def zhu_batch(gyr, acc, mag, dt, use_M, prm, ridge, eye3, x, P, acc_lpf, acc_lpf
             _triad(x[i, 0], x[i, 1], x[i, 2], x[i, 3], x[i, 4], x[i, 5], R)
             _quat(R, out_q[k, i])
             out_flags[k, i] = flags[i]
+
+
+@_jit
+def zhu_turn_heading(x, angle):
+    """``Zhu2004.turn_heading``: each segment's field vector x[i, 3:6] (x (B, ns)) turned by -angle[i] (B,)
+    rad about its gravity vector x[i, :3] (Rodrigues' formula, as ``rotations.rot_axis_angle``); segments
+    with a zero angle are left as they are (the identity)."""
+    for i in range(x.shape[0]):
+        a = -angle[i]
+        if a == 0.0:
+            continue
+        g0, g1, g2 = x[i, 0], x[i, 1], x[i, 2]
+        n = max(np.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-12)
+        k0, k1, k2 = g0 / n, g1 / n, g2 / n
+        c, s = np.cos(a), np.sin(a)
+        v0, v1, v2 = x[i, 3], x[i, 4], x[i, 5]
+        kv = k0 * v0 + k1 * v1 + k2 * v2
+        # R v = c v + (1 - c) k (k.v) + s k x v
+        x[i, 3] = c * v0 + (1.0 - c) * k0 * kv + s * (k1 * v2 - k2 * v1)
+        x[i, 4] = c * v1 + (1.0 - c) * k1 * kv + s * (k2 * v0 - k0 * v2)
+        x[i, 5] = c * v2 + (1.0 - c) * k2 * kv + s * (k0 * v1 - k1 * v0)

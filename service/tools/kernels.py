@@ -43,6 +43,10 @@ def _calls() -> None:
         fusion.estimate(gyr, acc, mag, 100.0, method=method)
         f = fusion.make_filter(method, 3, compiled=True)
         f.transition(np.zeros((3, 4, 3)), np.full((3, 4), 0.01), np.array([4, 2, 0]))
+    t = Tracker(list(SEGMENTS), compiled=True)     # the knees' heading hold, a thigh's field disturbed
+    t._mag_dist[list(SEGMENTS).index("thigh_r")] = 1.0
+    t._turn_headings(t.filter.matrix(), np.full(len(SEGMENTS), 0.1))
+    t.filter.turn_heading(np.full(len(SEGMENTS), 0.01))
     from isptrack.body import BodyModel
     from isptrack.locomotion import Locomotion
     b = BodyModel(list(SEGMENTS), compiled=True)
