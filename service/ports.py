@@ -211,7 +211,8 @@ class PortManager(Reader):
         self._by_index: list[DeviceStats | None] = [None] * len(self.store.segments)   # the store's order
         for d in self._devs.values():
             self._by_index[d.index] = d
-        self._cal_cache: tuple | None = None   # ingest_many's: the calibrations, which segments, their arrays
+        self._cal_cache: tuple | None = None   # ingest_many's: for which _cal_gen, which segments, their arrays
+        self._cal_gen = 0                      # counts the calibrations set (set_calibration, _load_cal)
         self.next_tick_ns = 0              # the loop's next deadline (monotonic ns), set by the loop ...
         self.tick_guard_ns = 200_000       # ... which no read starts this close before
         # set between the loop's ticks: the I/O thread decodes nothing while a tick runs, because each call
@@ -298,6 +299,7 @@ class PortManager(Reader):
         if key:
             d.cal_key = key
         d.cal = cal                       # one reference swapped: the I/O thread applies it from its next read
+        self._cal_gen += 1
 
     def start_capture(self, segment: str) -> None:
         self._captures[segment] = []      # dict item assignment: atomic; ingest appends to whatever list it got
@@ -462,6 +464,7 @@ class PortManager(Reader):
             return
         d.cal_key = key
         d.cal = self.calstore.load(key)
+        self._cal_gen += 1
         if d.cal is not None:
             log.info("%s: sensor calibration of %s applied", d.segment, key)
 
@@ -561,10 +564,10 @@ class PortManager(Reader):
                 i = self.store.index[seg]
                 if counts[i]:
                     cap.append(rows[i, :counts[i]].copy())
-        cals = [None if d is None else d.cal for d in self._by_index]
-        if self._cal_cache is None or any(a is not b for a, b in zip(cals, self._cal_cache[0])):
+        if self._cal_cache is None or self._cal_cache[0] != self._cal_gen:
+            cals = [None if d is None else d.cal for d in self._by_index]
             idx = [i for i, c in enumerate(cals) if c is not None]
-            self._cal_cache = (cals, np.array(idx, dtype=np.int64),
+            self._cal_cache = (self._cal_gen, np.array(idx, dtype=np.int64),
                                calib.calibration_arrays([cals[i] for i in idx]) if idx else None)
         _, idx, params = self._cal_cache
         if params is not None:

@@ -27,7 +27,7 @@ import sys
 
 import numpy as np
 
-from isptrack import calib, recording
+from isptrack import calib, kernels, recording
 from isptrack.rows import WIDTH
 from isptrack.rows import make as make_rows
 from service.ports import DeviceStats, PortManager
@@ -185,6 +185,8 @@ class ReplayFeeder:
         self._end = np.zeros(S, dtype=np.int64)
         self._seg_key = np.arange(S, dtype=np.int64) * _SEG
         self._ar = np.arange(64)
+        self._compiled = kernels.ENABLED
+        self._counts = np.zeros(S, dtype=np.int64)
         self._ahead = -1            # records are read up to this due time
         self._eof = False
         self._step = AHEAD_FAST_NS if fast else AHEAD_NS
@@ -217,16 +219,25 @@ class ReplayFeeder:
         while self._ahead < until_ns and not self._eof:
             self._append(*self._next(max(until_ns, self._ahead) + self._step))
         u = min(int(until_ns), int(_SEG) - 1)       # "everything": as far as a segment's keys go
-        ends = np.searchsorted(self._keys, self._seg_key + u, side="right")
-        counts = ends - self._cursor
-        K = int(counts.max()) if len(counts) else 0
-        if K:
-            if K > len(self._ar):
-                self._ar = np.arange(2 * K)
-            idx = np.minimum(self._cursor[:, None] + self._ar[:K], len(self._rows) - 1)
-            self.ports.ingest_many(self._rows[idx], counts)
-            self._cursor = ends
-            self.samples += int(counts.sum())
+        if self._compiled:                          # the same in two calls (kernels.replay_due, replay_gather)
+            counts = self._counts
+            K = kernels.replay_due(self._keys, self._seg_key, u, self._cursor, self._end, counts)
+            if K:
+                rows = np.empty((len(counts), K, WIDTH))
+                kernels.replay_gather(self._rows, self._cursor, counts, rows)
+                self.ports.ingest_many(rows, counts)
+                self.samples += int(counts.sum())
+        else:
+            ends = np.searchsorted(self._keys, self._seg_key + u, side="right")
+            counts = ends - self._cursor
+            K = int(counts.max()) if len(counts) else 0
+            if K:
+                if K > len(self._ar):
+                    self._ar = np.arange(2 * K)
+                idx = np.minimum(self._cursor[:, None] + self._ar[:K], len(self._rows) - 1)
+                self.ports.ingest_many(self._rows[idx], counts)
+                self._cursor = ends
+                self.samples += int(counts.sum())
         if self._eof and (self._cursor == self._end).all():
             self.done = True
 
@@ -267,7 +278,7 @@ class ReplayFeeder:
             new_end[i] = n
         self._rows = np.concatenate(rows)
         self._keys = np.concatenate(keys)
-        self._cursor = np.concatenate([[0], new_end[:-1]])
+        self._cursor = np.concatenate([[0], new_end[:-1]]).astype(np.int64)
         self._end = new_end
 
     def _feed_each(self, until_ns: int) -> None:

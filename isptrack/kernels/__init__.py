@@ -25,7 +25,8 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
   (``ClockAligner._scan`` and ``_map``) and its line fit (``lower_envelope_line``), on the same path, and
   :func:`align_reads`, a replay's reads of one device in one call (``ClockAligner.update_reads``);
 - :func:`read_rows`: a usual read in one call (the scan, the clock, the rows: ``PortManager._read``'s
-  three steps).
+  three steps), and :func:`replay_due` and :func:`replay_gather`, a replay's due rows taken each tick
+  (``ReplayFeeder.feed``).
 
 Each is the numpy reference's arithmetic written out per segment, in a module named after the one it
 mirrors (``kernels.rotations``, ``kernels.zhu2004``, ``kernels.body``, ``kernels.tracker``, ``kernels.locomotion``,
@@ -61,7 +62,7 @@ _OFF = ("0", "no", "false", "off")
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
            "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads", "heading_turns",
-           "zhu_turn_heading")
+           "zhu_turn_heading", "replay_due", "replay_gather")
 _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
             "tracker.py", "zhu2004.py")
 
@@ -172,7 +173,7 @@ from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.functional import axis_add  # noqa: E402
 from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
-from isptrack.kernels.reading import read_rows  # noqa: E402
+from isptrack.kernels.reading import read_rows, replay_due, replay_gather  # noqa: E402
 from isptrack.kernels.tracker import (  # noqa: E402
     feet_scan,
     field_watch,
@@ -194,6 +195,7 @@ from isptrack.kernels.zhu2004 import (  # noqa: E402
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
      align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
-     read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading) = (getattr(_aot, n) for n in KERNELS)
+     read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading, replay_due, replay_gather) = (
+        getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

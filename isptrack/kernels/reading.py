@@ -19,7 +19,7 @@ from isptrack.kernels import _jit
 from isptrack.kernels.align import _align_feed
 from isptrack.kernels.protocol import _isp_scan
 from isptrack.protocol import R_CLOSED, R_DONE  # res after isp_scan's five slots: what read_rows did
-from isptrack.rows import ACC0, GYR0, MAG0, T
+from isptrack.rows import ACC0, GYR0, MAG0, WIDTH, T
 
 
 @_jit
@@ -51,3 +51,36 @@ def read_rows(buf, n, p, known, scale, dseq, dtus, rsnext, ints, restart, vals, 
         res[R_DONE] = 2
         res[R_CLOSED] = kc
     return p
+
+
+@_jit
+def replay_due(keys, seg_key, until, cursor, end, counts):
+    """A replay's due rows (``service.replay.ReplayFeeder.feed``): segment i's rows are keys[cursor[i]:end[i]]
+    (int64, sorted), keyed seg_key[i] + their due time; counts[i] (S,) becomes how many of them are due by
+    ``until`` ns (a binary search: numpy's searchsorted on the right). Returns the largest count."""
+    K = 0
+    for i in range(cursor.shape[0]):
+        lo, hi = cursor[i], end[i]
+        target = seg_key[i] + until
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if keys[mid] <= target:
+                lo = mid + 1
+            else:
+                hi = mid
+        counts[i] = lo - cursor[i]
+        if counts[i] > K:
+            K = counts[i]
+    return K
+
+
+@_jit
+def replay_gather(flat, cursor, counts, out):
+    """Segment i's counts[i] due rows from flat[cursor[i]:] (M, WIDTH) into out[i, :counts[i]] (S, K, WIDTH;
+    the rest of out left as it is), and cursor[i] advanced past them."""
+    for i in range(cursor.shape[0]):
+        c = cursor[i]
+        for k in range(counts[i]):
+            for j in range(WIDTH):
+                out[i, k, j] = flat[c + k, j]
+        cursor[i] = c + counts[i]

@@ -47,6 +47,11 @@ def _calls() -> None:
     t._mag_dist[list(SEGMENTS).index("thigh_r")] = 1.0
     t._turn_headings(t.filter.matrix(), np.full(len(SEGMENTS), 0.1))
     t.filter.turn_heading(np.full(len(SEGMENTS), 0.01))
+    from isptrack import kernels  # a replay's tick (service.replay.ReplayFeeder.feed), with its types
+    keys, cursor, end, counts = (np.arange(4, dtype=np.int64), np.zeros(2, dtype=np.int64),
+                                 np.array([2, 4], dtype=np.int64), np.zeros(2, dtype=np.int64))
+    K = kernels.replay_due(keys, np.array([0, 2], dtype=np.int64), 10, cursor, end, counts)
+    kernels.replay_gather(np.zeros((4, 10)), cursor, counts, np.empty((2, K, 10)))
     from isptrack.body import BodyModel
     from isptrack.locomotion import Locomotion
     b = BodyModel(list(SEGMENTS), compiled=True)
