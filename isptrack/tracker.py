@@ -26,7 +26,7 @@ import numpy as np
 from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
-from isptrack.fusion.zhu2004 import Zhu2004Params
+from isptrack.fusion.zhu2004 import Zhu2004, Zhu2004Params
 from isptrack.locomotion import AccelAid, Locomotion, LocomotionParams
 from isptrack.rows import ACC, GYR, MAG, WIDTH, T
 
@@ -98,6 +98,8 @@ class Tracker:
         self.segments = list(segments)
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz, self.compiled)
+        self._orient_compiled = self.compiled and isinstance(self.filter, Zhu2004) and self.filter.compiled
+        self._eye3 = np.repeat(np.eye(3)[None], self.S, axis=0)
         self.body = body or BodyModel(self.segments, compiled=self.compiled)
         self.calibration = calibration or MountCalibration.identity(self.segments)
         self.calibrated = calibration is not None
@@ -310,16 +312,26 @@ class Tracker:
             self._pre = None
             if rows.shape[1]:
                 self._watch(rows, dt, counts)
-        have = self.last_ns >= 0
-        age = np.where(have, t_ns - self.last_ns, _NEVER)
-        valid = have & (age <= self.timeout_ns) & f.initialised
-        ahead = np.where(valid, age * 1e-9, 0.0)
-        R_ws = f.matrix(ahead, self._pre, self.gyr)
-        R_seg = self.calibration.apply(R_ws)
+        if self._orient_compiled:               # the same in one call (kernels.zhu_tick_orientation)
+            valid, R_ws, R_seg = np.empty(self.S, dtype=np.bool_), np.empty((self.S, 3, 3)), np.empty((self.S, 3, 3))
+            a, pre = kernels.arg, self._pre
+            win = self.window
+            kernels.zhu_tick_orientation(f.x, a(self.gyr), self.last_ns, t_ns, self.timeout_ns,
+                                         a(f.initialised, np.bool_), self._eye3 if pre is None else a(pre),
+                                         pre is not None, a(self.calibration.R_sensor_seg), self.last_R, valid,
+                                         R_ws, R_seg, win.R[win.k % win.n])
+            win.w[win.k % win.n] = self.gyr
+            win.k += 1
+        else:
+            have = self.last_ns >= 0
+            age = np.where(have, t_ns - self.last_ns, _NEVER)
+            valid = have & (age <= self.timeout_ns) & f.initialised
+            ahead = np.where(valid, age * 1e-9, 0.0)
+            R_ws = f.matrix(ahead, self._pre, self.gyr)
+            R_seg = np.where(valid[:, None, None], self.calibration.apply(R_ws), self.last_R)
+            self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
         self._aid_R = R_ws if self.aid is not None else None
-        R_seg = np.where(valid[:, None, None], R_seg, self.last_R)
         self.last_R = R_seg
-        self.window.push(np.where(valid[:, None, None], R_ws, np.nan), self.gyr)
         if self.functional == "online" and self.calibrated and self.tick_no % self._fn_every == 0:
             self.hinges.add_sensor(R_ws, self.calibration.npose_R_sensor_seg, self._fn_dt, valid)
             if self.tick_no % self._fn_fit_every == 0:

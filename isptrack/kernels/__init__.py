@@ -5,7 +5,8 @@ and one tick of the daemon makes some 130 of them, a Kalman step another 100. Th
 of them are compiled here with numba (an optional dependency: ``pip install 'isptrack[jit]'``), one call each:
 
 - :func:`zhu_orientation`: the [g; H] filter's orientation propagated to the tick's instant
-  (``Zhu2004.matrix``: transitions, then TRIAD);
+  (``Zhu2004.matrix``: transitions, then TRIAD), and :func:`zhu_tick_orientation`, the same with the
+  tick's validity, mount calibration and calibration window around it (``Tracker.tick``);
 - :func:`chain_transitions`: the gyro prediction over held samples (``Zhu2004.transition``);
 - :func:`pose`: quaternions, joint rotations, axis-angle pairs, swing/twist, limits and forward
   kinematics of the body (``BodyModel.pose``);
@@ -62,7 +63,8 @@ _OFF = ("0", "no", "false", "off")
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
            "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads", "heading_turns",
-           "zhu_turn_heading", "replay_due", "replay_gather")
+           "zhu_turn_heading", "replay_due", "replay_gather",
+           "zhu_tick_orientation")
 _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
             "tracker.py", "zhu2004.py")
 
@@ -188,6 +190,7 @@ from isptrack.kernels.zhu2004 import (  # noqa: E402
     zhu_gather,
     zhu_orientation,
     zhu_step,
+    zhu_tick_orientation,
     zhu_turn_heading,
     zhu_update,
 )
@@ -195,7 +198,8 @@ from isptrack.kernels.zhu2004 import (  # noqa: E402
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
      align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
-     read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading, replay_due, replay_gather) = (
+     read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading, replay_due, replay_gather,
+     zhu_tick_orientation) = (
         getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

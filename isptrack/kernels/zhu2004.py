@@ -14,6 +14,24 @@ from isptrack.rows import ACC0, GYR0, MAG0
 
 
 @_jit
+def _orient_one(x, i, w0, w1, w2, d, pre, use_pre, P, M, out):
+    """Segment i's R_world_sensor (3, 3) into ``out``: its state x[i] = [g; H; ...] carried by pre[i] (if
+    ``use_pre``) and then by exp(-[w d]x), w the bias-free rate (rad/s), d s; P and M (3, 3) scratch."""
+    _rotvec(-w0 * d, -w1 * d, -w2 * d, P)
+    if use_pre:
+        _mul3(P, pre[i], M)
+    else:
+        M[:, :] = P
+    g0 = M[0, 0] * x[i, 0] + M[0, 1] * x[i, 1] + M[0, 2] * x[i, 2]
+    g1 = M[1, 0] * x[i, 0] + M[1, 1] * x[i, 1] + M[1, 2] * x[i, 2]
+    g2 = M[2, 0] * x[i, 0] + M[2, 1] * x[i, 1] + M[2, 2] * x[i, 2]
+    h0 = M[0, 0] * x[i, 3] + M[0, 1] * x[i, 4] + M[0, 2] * x[i, 5]
+    h1 = M[1, 0] * x[i, 3] + M[1, 1] * x[i, 4] + M[1, 2] * x[i, 5]
+    h2 = M[2, 0] * x[i, 3] + M[2, 1] * x[i, 4] + M[2, 2] * x[i, 5]
+    _triad(g0, g1, g2, h0, h1, h2, out)
+
+
+@_jit
 def zhu_orientation(x, w, ahead, pre, use_pre, out):
     """R_world_sensor (B, 3, 3) into ``out`` from the state x (B, >=6) = [g; H; ...] carried by the
     transition ``pre`` (B, 3, 3, if ``use_pre``) and then by exp(-[w ahead]x), w (B, 3) the bias-free rate
@@ -21,19 +39,41 @@ def zhu_orientation(x, w, ahead, pre, use_pre, out):
     P = np.empty((3, 3))
     M = np.empty((3, 3))
     for i in range(x.shape[0]):
-        d = ahead[i]
-        _rotvec(-w[i, 0] * d, -w[i, 1] * d, -w[i, 2] * d, P)
-        if use_pre:
-            _mul3(P, pre[i], M)
-        else:
-            M[:, :] = P
-        g0 = M[0, 0] * x[i, 0] + M[0, 1] * x[i, 1] + M[0, 2] * x[i, 2]
-        g1 = M[1, 0] * x[i, 0] + M[1, 1] * x[i, 1] + M[1, 2] * x[i, 2]
-        g2 = M[2, 0] * x[i, 0] + M[2, 1] * x[i, 1] + M[2, 2] * x[i, 2]
-        h0 = M[0, 0] * x[i, 3] + M[0, 1] * x[i, 4] + M[0, 2] * x[i, 5]
-        h1 = M[1, 0] * x[i, 3] + M[1, 1] * x[i, 4] + M[1, 2] * x[i, 5]
-        h2 = M[2, 0] * x[i, 3] + M[2, 1] * x[i, 4] + M[2, 2] * x[i, 5]
-        _triad(g0, g1, g2, h0, h1, h2, out[i])
+        _orient_one(x, i, w[i, 0], w[i, 1], w[i, 2], ahead[i], pre, use_pre, P, M, out[i])
+
+
+@_jit
+def zhu_tick_orientation(x, gyr, last_ns, t_ns, timeout_ns, init, pre, use_pre, R_ss, last_R, valid, R_ws, R_seg,
+                         win_R):
+    """The orientations of ``Tracker.tick`` at host instant t_ns in one call: segment i is valid when it
+    has a sample (last_ns[i] >= 0, its newest sample's instant), no older than timeout_ns, and its filter
+    runs (init (B,) bool); R_ws[i] is then its filter's orientation (state x (B, ns), as
+    :func:`zhu_orientation` after ``pre``) propagated to t_ns with its newest gyro gyr[i] (B, 3) less the
+    bias states (if ns is 9), R_seg[i] = R_ws[i] R_ss[i] (the mount calibration's R_sensor_seg) and
+    win_R[i] = R_ws[i]; an invalid segment's R_ws[i] is its orientation now, R_seg[i] = last_R[i] and
+    win_R[i] NaN. Writes valid (B,) bool, R_ws, R_seg and win_R (B, 3, 3)."""
+    P = np.empty((3, 3))
+    M = np.empty((3, 3))
+    ns = x.shape[1]
+    for i in range(x.shape[0]):
+        have = last_ns[i] >= 0
+        age = t_ns - last_ns[i] if have else np.iinfo(np.int64).max
+        v = have and age <= timeout_ns and init[i]
+        valid[i] = v
+        d = age * 1e-9 if v else 0.0
+        w0, w1, w2 = gyr[i, 0], gyr[i, 1], gyr[i, 2]
+        if ns == 9:
+            w0, w1, w2 = w0 - x[i, 6], w1 - x[i, 7], w2 - x[i, 8]
+        _orient_one(x, i, w0, w1, w2, d, pre, use_pre, P, M, R_ws[i])
+        for r in range(3):
+            for c in range(3):
+                if v:
+                    R_seg[i, r, c] = R_ws[i, r, 0] * R_ss[i, 0, c] + R_ws[i, r, 1] * R_ss[i, 1, c] + \
+                        R_ws[i, r, 2] * R_ss[i, 2, c]
+                    win_R[i, r, c] = R_ws[i, r, c]
+                else:
+                    R_seg[i, r, c] = last_R[i, r, c]
+                    win_R[i, r, c] = np.nan
 
 
 @_jit
