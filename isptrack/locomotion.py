@@ -547,6 +547,11 @@ class Locomotion:
 
     def com(self, R_world_seg: np.ndarray, p_prox: np.ndarray) -> np.ndarray:
         """The centre of mass (3,) m of a pose."""
+        if self.compiled:                       # kernels.com: centre_of_mass, its reference
+            out = np.empty(3)
+            a = kernels.arg
+            kernels.com(a(R_world_seg), a(p_prox), self.mass, self.c_seg, out)
+            return out
         return centre_of_mass(R_world_seg, p_prox, self.mass, self.c_seg)
 
 

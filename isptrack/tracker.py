@@ -401,15 +401,13 @@ class Tracker:
         disturbed headings by the knees. Every step scans its samples for saturation and stillness; the
         rest (the filter's orientation, the field, the joints) runs at most every 20 ms, or at once when
         a lost segment may restart."""
-        have = counts > 0
-        if self.compiled:                       # the same scan, one call (kernels.watch_scan)
-            sat_n, q = self._sat_n, self._quasi_u8
-            kernels.watch_scan(kernels.arg(rows), counts, self.gyr_sat, sat_n, q)
-            sat, quasi = sat_n > 0, q.astype(bool)
-            if sat.any():
-                self.saturated += sat_n
-                self._lost |= sat
+        if self.compiled:                       # the same up to the gate, one call (kernels.watch_step)
+            if not kernels.watch_step(kernels.arg(rows), counts, self.gyr_sat, dt.sum(1), self._sat_n,
+                                      self._quasi_u8, self.saturated, self._lost, self._quiet, self._since):
+                return
+            have, quasi = counts > 0, self._quasi_u8.astype(bool)
         else:
+            have = counts > 0
             valid_rows = self._ar[:rows.shape[1]] < counts[:, None]
             gyr_r, acc_r = rows[:, :, GYR], rows[:, :, ACC]
             sat_rows = (np.abs(gyr_r) >= self.gyr_sat[:, None, None]).any(-1) & valid_rows
@@ -421,11 +419,11 @@ class Tracker:
             still = ((np.abs(np.sqrt((acc_r * acc_r).sum(-1)) - 9.80665) < 0.25) &
                      ((gyr_r * gyr_r).sum(-1) < 0.6**2))
             quasi = have & ~sat & (still | ~valid_rows).all(1)
-        span = dt.sum(1)
-        self._quiet = np.where(quasi, self._quiet + span, 0.0)
-        self._since += span
-        if self._since.max() < 0.02 and not (self._lost & quasi & (self._quiet >= 0.1)).any():
-            return
+            span = dt.sum(1)
+            self._quiet = np.where(quasi, self._quiet + span, 0.0)
+            self._since += span
+            if self._since.max() < 0.02 and not (self._lost & quasi & (self._quiet >= 0.1)).any():
+                return
         span, self._since = self._since, np.zeros(self.S)
         R_ws = None
         if len(self._knees) and hasattr(self.filter, "turn_heading"):

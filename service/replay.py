@@ -7,8 +7,8 @@ ahead of the loop (:class:`ReadAhead`: a second of them with ``--fast``, a tenth
 segment's reads mapped to host time in one call (``ClockAligner.update_reads``) and made into rows at
 once; each tick then takes every segment's due rows with one search and one gather
 (``PortManager.ingest_many``). With ``--fast`` the reading ahead runs in a process of its own (``python
--m service.replay``, its chunks sent down a pipe, which holds it at most a chunk or two ahead), on the
-machine's other core. The frames are bit for bit those of feeding the records one by one through
+-m service.replay``, its chunks sent down a pipe and taken off it by a thread, at most two ahead), on
+the machine's other core. The frames are bit for bit those of feeding the records one by one through
 ``PortManager.ingest`` as the live reader does (``batch=False``, the reference: tests/test_record.py holds
 the three to the same rows tick by tick). What runs ahead is only what health shows of the clocks and the
 sample counts: up to one read-ahead.
@@ -22,8 +22,10 @@ import json
 import logging
 import os
 import pickle
+import queue
 import subprocess
 import sys
+import threading
 
 import numpy as np
 
@@ -198,11 +200,36 @@ class ReplayFeeder:
             self._proc.stdin.write(json.dumps({"path": path, "segments": sorted(self.devs),
                                                "start_ns": self.t0, "step_ns": self._step}).encode() + b"\n")
             self._proc.stdin.close()
+            # a thread takes the chunks off the pipe as they come (the read waits without the interpreter
+            # lock), at most two ahead; the loop only picks them up
+            self._chunks: queue.Queue = queue.Queue(maxsize=2)
+            self._closing = threading.Event()
+            self._rx = threading.Thread(target=self._receive, name="isptrack-replay", daemon=True)
+            self._rx.start()
         elif batch:
             self._ra = ReadAhead(self.records, self.devs)
 
+    def _receive(self) -> None:
+        """The receiving thread: each chunk unpickled off the pipe into the queue; at the end (or on an
+        error) the exception that :meth:`_next` raises."""
+        while not self._closing.is_set():
+            try:
+                msg = pickle.load(self._proc.stdout)
+            except (EOFError, pickle.UnpicklingError, OSError, ValueError) as e:
+                msg = RuntimeError(f"the replay's reading process ended early ({type(e).__name__})")
+            while not self._closing.is_set():
+                try:
+                    self._chunks.put(msg, timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+            if isinstance(msg, Exception) or msg[1]:
+                return
+
     def close(self) -> None:
         if self._proc is not None:
+            self._closing.set()
+            self._rx.join(1.0)                  # it sees the flag within 0.2 s, or is waiting on the pipe
             self._proc.stdout.close()           # the process's next write fails: it exits
             try:
                 self._proc.wait(5)
@@ -247,10 +274,10 @@ class ReplayFeeder:
         if self._proc is None:
             new = self._ra.read(limit)
             return limit, self._ra.eof, new
-        try:
-            reached, eof, new, status = pickle.load(self._proc.stdout)
-        except (EOFError, pickle.UnpicklingError) as e:
-            raise RuntimeError(f"the replay's reading process ended early (exit status {self._proc.poll()})") from e
+        msg = self._chunks.get()
+        if isinstance(msg, Exception):
+            raise msg
+        reached, eof, new, status = msg
         for seg, st in status.items():       # what health shows: the process's clocks and counters
             d = self.devs[seg]
             d.serial, d.samples, d.rate_hz, d.aligner = st["serial"], st["samples"], st["rate_hz"], _ClockView(st)

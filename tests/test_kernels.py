@@ -557,3 +557,17 @@ def test_the_compiled_joint_statistics_equal_the_reference():
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-12, err_msg=name)
     assert a.weight == b.weight and a.seconds == b.seconds and (a.wj < b.weight).any()   # some joint missed
     np.testing.assert_allclose([f.axis for f in a.fits()], [f.axis for f in b.fits()], atol=1e-9)
+
+
+def test_the_compiled_centre_of_mass_equals_the_reference():
+    from isptrack import rotations as rot
+    from isptrack.body import SEGMENTS, BodyModel
+    from isptrack.locomotion import Locomotion, centre_of_mass
+    rng = np.random.default_rng(11)
+    b = BodyModel(list(SEGMENTS), compiled=True)
+    lo = Locomotion(b, compiled=True)
+    assert lo.compiled
+    for _ in range(20):
+        R = rot.rotvec_to_matrix(rng.normal(0, 1.5, (len(SEGMENTS), 3)))
+        p = rng.normal(0, 1.0, (len(SEGMENTS), 3))
+        np.testing.assert_allclose(lo.com(R, p), centre_of_mass(R, p, lo.mass, lo.c_seg), atol=1e-12, rtol=0)

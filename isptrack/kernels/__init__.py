@@ -13,13 +13,15 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
 - :func:`zhu_step` and :func:`zhu_gather`: the Kalman step of every [g; H] filter variant
   (``Zhu2004._step``) and the gathering of several samples into one step (``Zhu2004.update_many``), and
   :func:`zhu_update`, the two in one call from the tracker's rows (``Zhu2004.update_rows``);
-- :func:`feet_scan`, :func:`watch_scan` and :func:`field_watch`: the tracker's scans of a tick's samples,
-  for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``) and for disturbed fields
+- :func:`feet_scan`, :func:`watch_step` and :func:`field_watch`: the tracker's scans of a tick's samples,
+  for contacts (``Tracker._foot_energy``), for a lost track (``Tracker._watch``, with its bookkeeping up to
+  its 20 ms gate) and for disturbed fields
   (``Tracker._hold_heading``), and :func:`heading_turns` and :func:`zhu_turn_heading`, the knees' heading
   hold (``Tracker._turn_headings``, ``Zhu2004.turn_heading``);
 - :func:`axis_add`: a tick's share of the functional calibration's joint statistics (``AxisStats.add``);
 - :func:`loco_update` and :func:`foot_lock`: a tick of contacts, floors and the root's travel
-  (``Locomotion._update``) and the foot lock's two-bone IK of both legs (``Locomotion.lock``);
+  (``Locomotion._update``) and the foot lock's two-bone IK of both legs (``Locomotion.lock``), and
+  :func:`com`, the pose's centre of mass (``Locomotion.com``);
 - :func:`isp_scan`: the binary wire protocol's frame scan and per-sample checks
   (``BinaryDecoder._scan`` and ``_Tracker.convert``), on the reading thread's path;
 - :func:`align_feed`, :func:`align_map` and :func:`envelope_line`: the clock alignment's per-sample loops
@@ -61,10 +63,10 @@ import numpy as np
 _OFF = ("0", "no", "false", "off")
 #: the kernels, by name: the functions this package exports (every backend has each)
 KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch", "zhu_gather", "zhu_orientation",
-           "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "watch_scan", "field_watch",
+           "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "field_watch",
            "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads", "heading_turns",
            "zhu_turn_heading", "replay_due", "replay_gather",
-           "zhu_tick_orientation")
+           "zhu_tick_orientation", "com", "watch_step")
 _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
             "tracker.py", "zhu2004.py")
 
@@ -173,7 +175,7 @@ def _jit(f):
 from isptrack.kernels.align import align_feed, align_map, align_reads, envelope_line  # noqa: E402
 from isptrack.kernels.body import pose  # noqa: E402
 from isptrack.kernels.functional import axis_add  # noqa: E402
-from isptrack.kernels.locomotion import foot_lock, loco_update  # noqa: E402
+from isptrack.kernels.locomotion import com, foot_lock, loco_update  # noqa: E402
 from isptrack.kernels.protocol import isp_scan  # noqa: E402
 from isptrack.kernels.reading import read_rows, replay_due, replay_gather  # noqa: E402
 from isptrack.kernels.tracker import (  # noqa: E402
@@ -182,7 +184,7 @@ from isptrack.kernels.tracker import (  # noqa: E402
     heading_turns,
     queue_push,
     queue_take,
-    watch_scan,
+    watch_step,
 )
 from isptrack.kernels.zhu2004 import (  # noqa: E402
     chain_transitions,
@@ -197,9 +199,9 @@ from isptrack.kernels.zhu2004 import (  # noqa: E402
 
 if _aot is not None:
     (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
-     align_feed, align_map, envelope_line, feet_scan, watch_scan, field_watch, foot_lock, loco_update, axis_add,
+     align_feed, align_map, envelope_line, feet_scan, field_watch, foot_lock, loco_update, axis_add,
      read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading, replay_due, replay_gather,
-     zhu_tick_orientation) = (
+     zhu_tick_orientation, com, watch_step) = (
         getattr(_aot, n) for n in KERNELS)
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]

@@ -297,3 +297,15 @@ def loco_update(R, p_prox, fi, pts, g, acc, dt, contacts, prm, root, vel, contac
     for j in range(2):
         contact[j] = new[j]
         conf[j] = new_conf[j]
+
+
+@_jit
+def com(R, p_prox, mass, c_seg, out):
+    """``isptrack.locomotion.centre_of_mass`` of one pose: the centre of mass out (3,) m of segments with
+    orientations R (S, 3, 3), proximal ends p_prox (S, 3), mass fractions mass (S,) and centres c_seg (S, 3)
+    in their frames."""
+    out[:] = 0.0
+    for i in range(R.shape[0]):
+        for r in range(3):
+            c = p_prox[i, r] + R[i, r, 0] * c_seg[i, 0] + R[i, r, 1] * c_seg[i, 1] + R[i, r, 2] * c_seg[i, 2]
+            out[r] += mass[i] * c

@@ -79,7 +79,7 @@ def feet_scan(rows, counts, feet, foot_gyr, foot_acc):
 
 
 @_jit
-def watch_scan(rows, counts, gyr_sat, sat_n, quasi):
+def _watch_scan(rows, counts, gyr_sat, sat_n, quasi):
     """``Tracker._watch``'s per-sample scan of a Kalman step's rows (S, K, WIDTH): per segment i, sat_n[i]
     (S,) the samples of rows[i, :counts[i]] with a gyro axis at or beyond gyr_sat[i] (rad/s), and quasi[i]
     (S,) 1 where there are samples, none saturated, every one near 1 g (within 0.25 m/s^2) and turning
@@ -99,6 +99,26 @@ def watch_scan(rows, counts, gyr_sat, sat_n, quasi):
                 still = False
         sat_n[i] = s
         quasi[i] = 1 if n > 0 and s == 0 and still else 0
+
+
+@_jit
+def watch_step(rows, counts, gyr_sat, span, sat_n, quasi, saturated, lost, quiet, since):
+    """``Tracker._watch`` up to its 20 ms gate in one call: the scan (:func:`_watch_scan`), then per
+    segment the saturated samples counted (saturated (S,) int64) and the segment marked lost (lost (S,)
+    bool), the time quasi-static without a break (quiet (S,) s: plus ``span`` (S,) s where quasi-static,
+    else 0) and since the last full watch (since (S,) s, plus span), in place. Returns 1 when the rest of
+    the watch runs (20 ms since the last, or a lost segment quasi-static for 0.1 s), else 0."""
+    _watch_scan(rows, counts, gyr_sat, sat_n, quasi)
+    go = 0
+    for i in range(rows.shape[0]):
+        if sat_n[i] > 0:
+            saturated[i] += sat_n[i]
+            lost[i] = True
+        quiet[i] = quiet[i] + span[i] if quasi[i] else 0.0
+        since[i] += span[i]
+        if not since[i] < 0.02 or (lost[i] and quasi[i] and quiet[i] >= 0.1):
+            go = 1
+    return go
 
 
 @_jit
