@@ -170,38 +170,22 @@ def _jit(f):
         return numba.njit(cache=False, nogil=True)(f)
 
 
-# the kernels, by the module they mirror (imported after _jit, which they use); the ahead-of-time module's
-# functions take their place when it is loaded
-from isptrack.kernels.align import align_feed, align_map, align_reads, envelope_line  # noqa: E402
-from isptrack.kernels.body import pose  # noqa: E402
-from isptrack.kernels.functional import axis_add  # noqa: E402
-from isptrack.kernels.locomotion import com, foot_lock, loco_update  # noqa: E402
-from isptrack.kernels.protocol import isp_scan  # noqa: E402
-from isptrack.kernels.reading import read_rows, replay_due, replay_gather  # noqa: E402
-from isptrack.kernels.tracker import (  # noqa: E402
-    feet_scan,
-    field_watch,
-    heading_turns,
-    queue_push,
-    queue_take,
-    watch_step,
-)
-from isptrack.kernels.zhu2004 import (  # noqa: E402
-    chain_transitions,
-    zhu_batch,
-    zhu_gather,
-    zhu_orientation,
-    zhu_step,
-    zhu_tick_orientation,
-    zhu_turn_heading,
-    zhu_update,
-)
-
+# the kernels: the ahead-of-time module's functions when it is loaded (the Python sources of the kernels are
+# then not imported at all: some 25 ms less at every process's start), else the functions of the modules
+# they mirror (imported after _jit, which they use)
 if _aot is not None:
-    (pose, queue_push, queue_take, chain_transitions, zhu_batch, zhu_gather, zhu_orientation, zhu_step, isp_scan,
-     align_feed, align_map, envelope_line, feet_scan, field_watch, foot_lock, loco_update, axis_add,
-     read_rows, zhu_update, align_reads, heading_turns, zhu_turn_heading, replay_due, replay_gather,
-     zhu_tick_orientation, com, watch_step) = (
-        getattr(_aot, n) for n in KERNELS)
+    globals().update({_n: getattr(_aot, _n) for _n in KERNELS})
+else:  # (names the ahead-of-time branch sets too: hence F401)
+    from isptrack.kernels.align import align_feed, align_map, align_reads, envelope_line  # noqa: E402, F401, I001
+    from isptrack.kernels.body import pose  # noqa: E402, F401
+    from isptrack.kernels.functional import axis_add  # noqa: E402, F401
+    from isptrack.kernels.locomotion import com, foot_lock, loco_update  # noqa: E402, F401
+    from isptrack.kernels.protocol import isp_scan  # noqa: E402, F401
+    from isptrack.kernels.reading import read_rows, replay_due, replay_gather  # noqa: E402, F401
+    from isptrack.kernels.tracker import feet_scan, field_watch, heading_turns, watch_step  # noqa: E402, F401
+    from isptrack.kernels.tracker import queue_push, queue_take  # noqa: E402, F401
+    from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_step  # noqa: E402, F401
+    from isptrack.kernels.zhu2004 import zhu_orientation, zhu_tick_orientation  # noqa: E402, F401
+    from isptrack.kernels.zhu2004 import zhu_turn_heading, zhu_update  # noqa: E402, F401
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]
