@@ -183,6 +183,8 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
         th1 = thread_cpu_s(pids)
         h = json.loads(list(sess.get("body/b/health", timeout=5))[0].ok.payload.to_bytes())
         rss, pss = sum(rss_mb(p) for p in pids), sum(pss_mb(p) for p in pids)
+        spare = h.get("io", {}).get("spare")      # the waiting spare I/O process: the service's memory too
+        unit = pss + (pss_mb(spare) if spare else 0.0)
         dm = [b - a for a, b in zip(m0, m1)]
         steal = 100 * dm[7] / max(1, sum(dm))
         res = [json.loads(p.communicate(timeout=60)[0].strip().splitlines()[-1]) for p in procs]
@@ -198,7 +200,7 @@ def case(tmp: Path, loop_hz: float, delay_ms, per_key: bool, reader: str = "auto
     got = [r["frames"] / max(r["span"], 1) for r in res]
     fast = res[1:] if slow_ms else res
     threads = {k: 100 * (v - th0.get(k, 0.0)) / (t1 - t0) for k, v in th1.items()}
-    return dict(cpu=100 * (sum(c1) - sum(c0)) / (t1 - t0), rss=rss, pss=pss, steal=steal, threads=threads,
+    return dict(cpu=100 * (sum(c1) - sum(c0)) / (t1 - t0), rss=rss, pss=pss, unit=unit, steal=steal, threads=threads,
                 io=100 * (c1[1] - c0[1]) / (t1 - t0) if len(pids) > 1 else None,
                 jit50=lp["jitter_us_p50"], jit99=lp["jitter_us_p99"],
                 work50=lp["work_us_p50"], work99=lp["work_us_p99"],
@@ -257,7 +259,7 @@ def main():
             time.sleep(0.05)
         try:
             print(f"{'tree':>12} {'case':<17} {'loop':>5} {'delay':>6} {'reader':>7} {'subs':>4} | "
-                  f"{'cpu %':>6} {'io %':>5} {'rss MB':>7} {'pss MB':>7} | {'jit p50':>8} {'jit p99':>8} "
+                  f"{'cpu %':>6} {'io %':>5} {'rss MB':>7} {'pss MB':>7} {'all MB':>7} | {'jit p50':>8} {'jit p99':>8} "
                   f"{'work p50':>8} {'p99':>7} "
                   f"{'overrun':>10} "
                   f"{'skip':>4} | {'frames':>7} {'per s':>6} "
@@ -282,7 +284,7 @@ def main():
                     io_s = f"{r['io']:5.1f}" if r["io"] is not None else "    -"
                     print(f"{tree[0]:>12} {label:<17} {loop_hz:5.0f} {str(shown):>6} "
                           f"{'process' if where else 'thread':>7} {subs:4d} | {r['cpu']:6.1f} {io_s} {r['rss']:7.1f} "
-                          f"{r['pss']:7.1f} | "
+                          f"{r['pss']:7.1f} {r['unit']:7.1f} | "
                           f"{r['jit50']:6.0f}us {r['jit99']:6.0f}us {r['work50']:6.0f}us {r['work99']:5.0f}us "
                           f"{r['over']:5d}/{r['ticks']:<5d}"
                           f"{r['skipped']:4d} | {100 * r['got_min']:6.2f}% {r['fps']:6.1f} {slow_s} | "
@@ -298,7 +300,8 @@ def main():
     print("frames: the share of ticks the worst consumer received (by tick number; skipped ticks have no number),")
     print("per s: the frames it received per second (the loop's rate less its skipped ticks); lat: from the instant a")
     print("frame describes to its receipt, so it includes the loop's delay; pss: the daemon's and its I/O process's")
-    print("proportional set size (shared pages counted once); steal: the share of this machine's CPU time its")
+    print("proportional set size (shared pages counted once); all: the same with the waiting spare I/O process")
+    print("(loop.io_spare): every process of the service; steal: the share of this machine's CPU time its")
     print("hypervisor gave other guests meanwhile (/proc/stat), which no priority inside the machine gets back")
 
 
