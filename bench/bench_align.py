@@ -17,7 +17,9 @@ beat period; the fit finds the drift once its history (``ClockParams.history``, 
 ``--history N`` runs it with N points (120: the 60 s of earlier releases) beside the default.
 
 Then a restart of the same pack (power-cycled after 150 s): the instants' worst error after it, with and
-without the drift of the epoch before carried over (``ClockParams.carry``).
+without the drift of the epoch before carried over (``ClockParams.carry``); and the same when the
+crystal drifts 3 or 10 ppm more after the restart (its temperature changed), which a carried drift cannot
+know.
 
 Last, its cost: microseconds per read of 8 samples (a 1 kHz pack read every 8 ms, as the I/O process
 does), compiled (isptrack.kernels.align) against the Python reference in the same run.
@@ -101,17 +103,20 @@ RESTART_SPANS = ((1, 10), (10, 30), (30, 60), (60, 120))
 
 
 def restart_run(rate_hz: float, drift_ppm: float, burst_ms: float, carry: bool, before_s: float = 150.0,
-                after_s: float = 120.0, seed: int = 0) -> tuple[list[float], float]:
+                after_s: float = 120.0, seed: int = 0, change_ppm: float = 0.0,
+                spans=RESTART_SPANS) -> tuple[list[float], float]:
     """A pack that runs ``before_s``, is power-cycled (its clock starts again from near 0 after a 2 s gap)
-    and runs ``after_s`` more, delivery as :func:`run`'s. Returns the worst error (ms) of the instants in
-    each of RESTART_SPANS (s after the restart) and the fitted drift's error (ppm) 10 s after it."""
+    and runs ``after_s`` more, delivery as :func:`run`'s; after the restart its crystal drifts
+    ``change_ppm`` more (warmer or colder). Returns the worst error (ms) of the instants in each of
+    ``spans`` (s after the restart) and the fitted drift's error (ppm) 10 s after it."""
     from isptrack.align import ClockParams
     rng = np.random.default_rng(seed)
     k = 1 + drift_ppm * 1e-6
+    k2 = 1 + (drift_ppm + change_ppm) * 1e-6
     s1 = np.arange(int(before_s * rate_hz)) / (rate_hz * k)
     t1 = 12345678 + np.floor(s1 * k * 1e6)
-    s2 = before_s + 2.0 + np.arange(int(after_s * rate_hz)) / (rate_hz * k)
-    t2 = 3000 + np.floor((s2 - s2[0]) * k * 1e6)
+    s2 = before_s + 2.0 + np.arange(int(after_s * rate_hz)) / (rate_hz * k2)
+    t2 = 3000 + np.floor((s2 - s2[0]) * k2 * 1e6)
     s = np.r_[s1, s2] + rng.normal(0, 20e-6, len(s1) + len(s2))
     t_us = np.r_[t1, t2].astype(np.int64) % (1 << 32)
     rs = np.zeros(len(s), dtype=bool)
@@ -125,10 +130,20 @@ def restart_run(rate_hz: float, drift_ppm: float, burst_ms: float, carry: bool, 
     for lo, hi in zip(np.r_[0, edges], np.r_[edges, len(s)]):
         est[lo:hi] = a.update(t_us[lo:hi], 1e12 + recv[hi - 1] * 1e9, rs[lo:hi])
         if np.isnan(drift_at_10) and s[hi - 1] >= s2[0] + 10.0:
-            drift_at_10 = a.drift_ppm - drift_ppm
+            drift_at_10 = a.drift_ppm - (drift_ppm + change_ppm)
     err = np.abs(est - (1e12 + s * 1e9)) / 1e6
     after = s - s2[0]
-    return [float(err[(after > lo) & (after <= hi)].max()) for lo, hi in RESTART_SPANS], drift_at_10
+    return [float(err[(after > lo) & (after <= hi)].max()) for lo, hi in spans], drift_at_10
+
+
+CHANGE_SPANS = ((1, 10), (10, 30), (30, 60), (60, 120), (120, 240))
+
+
+def change_run(rate_hz: float, drift_ppm: float, burst_ms: float, carry: bool, change_ppm: float) -> list[float]:
+    """:func:`restart_run` with the drift changed by ``change_ppm`` across the restart, over 240 s after it:
+    the instants' worst error (ms) in each of CHANGE_SPANS."""
+    return restart_run(rate_hz, drift_ppm, burst_ms, carry, after_s=240.0, change_ppm=change_ppm,
+                       spans=CHANGE_SPANS)[0]
 
 
 def main():
@@ -176,6 +191,17 @@ def main():
                     e, d10 = restart_run(rate, drift, burst, carry)
                     print(f"{rate:6.0f} {drift:+7.0f} {burst:6.0f} {'yes' if carry else 'no':>6} | "
                           + " ".join(f"{x:7.3f}" for x in e) + f" | {d10:+8.1f} ppm")
+    print("\nthe same, the crystal drifting 3 or 10 ppm more after the restart (warmer or colder: what a carried"
+          " drift cannot know), 240 s after it")
+    print(f"{'rate':>6} {'drift':>7} {'change':>7} {'burst':>6} {'carry':>6} | "
+          + " ".join(f"{f'{a}-{b}':>7}" for a, b in CHANGE_SPANS))
+    for rate in (100.0, 1000.0):
+        for change in (3.0, -10.0):
+            for burst in (2.0, 16.0):
+                for carry in (False, True):
+                    e = change_run(rate, 30.0, burst, carry, change)
+                    print(f"{rate:6.0f} {30.0:+7.0f} {change:+7.0f} {burst:6.0f} {'yes' if carry else 'no':>6} | "
+                          + " ".join(f"{x:7.3f}" for x in e))
     print(f"\ncost per read of 8 samples (kernels: {kernels.describe(kernels.status())})")
     print(f"{'path':>10} | {'us/read':>8} | reads/s")
     for compiled in ([True] if kernels.ENABLED else []) + [False]:
