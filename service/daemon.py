@@ -407,6 +407,7 @@ class Daemon:
         else:
             t0, wall_off = rp.t0 + period, rp.wall_off
         real0 = time.monotonic_ns()
+        next_status = 0.0
         k = 0
         while not self.stop_requested and not self.stop_event.is_set():
             deadline = t0 + k * period
@@ -447,7 +448,10 @@ class Daemon:
                     self.api.publish_raw()
                 except Exception as e:
                     log.warning("raw publish failed: %s", e)
-            if k % status_every == 0:
+            # a fast replay reports at the status rate of the wall clock, not of the recording (a report
+            # costs about 0.8 ms: a second of recording is a fortieth of a second there)
+            if k % status_every == 0 and (rp is None or not rp.fast or time.monotonic() >= next_status):
+                next_status = time.monotonic() + 1.0 / cfg.publish.status_hz
                 health = self.health(res)
                 if auto is not None:       # from the arrivals this report shows (read once: they move)
                     auto.set_target([x["arrival_ms_p999"] for x in health["isp"]], extra_ms)
