@@ -213,8 +213,9 @@ class ClockAligner:
         t_us = self._arg(t_us, np.int64)
         starts = self._arg(starts, np.int64)
         r0s = self._arg(r_ns)
-        if n_reads and len(self._closed) <= int(np.diff(starts).max()):
-            self._closed = np.empty((2 * int(np.diff(starts).max()) + 2, 2))
+        longest = int(np.diff(starts).max()) if n_reads else 0     # a read closes at most one window a sample
+        if len(self._closed) <= longest:
+            self._closed = np.empty((2 * longest + 2, 2))
         tdev, late, res = np.empty(len(t_us)), np.empty(n_reads), np.zeros(1, dtype=np.int64)
         st = self._st
         j = 0

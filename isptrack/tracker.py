@@ -99,7 +99,6 @@ class Tracker:
         self.S = len(self.segments)
         self.filter = fusion.make_filter(method, self.S, params, rate_hz, self.compiled)
         self._orient_compiled = self.compiled and isinstance(self.filter, Zhu2004) and self.filter.compiled
-        self._eye3 = np.repeat(np.eye(3)[None], self.S, axis=0)
         self.body = body or BodyModel(self.segments, compiled=self.compiled)
         self.calibration = calibration or MountCalibration.identity(self.segments)
         self.calibrated = calibration is not None
@@ -317,7 +316,7 @@ class Tracker:
             a, pre = kernels.arg, self._pre
             win = self.window
             kernels.zhu_tick_orientation(f.x, a(self.gyr), self.last_ns, t_ns, self.timeout_ns,
-                                         a(f.initialised, np.bool_), self._eye3 if pre is None else a(pre),
+                                         a(f.initialised, np.bool_), f._eye3_b if pre is None else a(pre),
                                          pre is not None, a(self.calibration.R_sensor_seg), self.last_R, valid,
                                          R_ws, R_seg, win.R[win.k % win.n])
             win.w[win.k % win.n] = self.gyr
@@ -496,26 +495,21 @@ class Tracker:
         f = self.filter
         if self.compiled:                       # the same turns, one call (kernels.heading_turns)
             turn = self._turn
-            n = kernels.heading_turns(kernels.arg(R_ws), kernels.arg(self.calibration.R_sensor_seg), self._knees,
-                                      self._mag_dist, float(span.max()), turn)
-            if n:
-                held = turn != 0.0
-                f.turn_heading(turn)
-                self.heading_held += held * span
-                self._held_ticks[held] = max(self.hold, 1) + 1
-            return R_ws
-        R_seg = self.calibration.apply(R_ws)
-        p, c = self._knees[:, 0], self._knees[:, 1]
-        xp, xc = R_seg[p, :, 0], R_seg[c, :, 0]                       # the hinge axes, in the world
-        e = np.arctan2(xp[:, 0] * xc[:, 1] - xp[:, 1] * xc[:, 0], xp[:, 0] * xc[:, 0] + xp[:, 1] * xc[:, 1])
-        w_h = np.minimum(np.hypot(xp[:, 0], xp[:, 1]), np.hypot(xc[:, 0], xc[:, 1]))  # near horizontal
-        dp, dc = self._mag_dist[p], self._mag_dist[c]
-        gain = np.minimum(1.0, span.max() / 0.2) * np.clip((w_h - 0.5) / 0.3, 0.0, 1.0)
-        turn = np.zeros(self.S)
-        who = np.where(dp > dc, p, c)
-        amount = np.abs(dp - dc) * gain * np.where(dp > dc, e, -e)
-        moving = np.abs(dp - dc) > 0.05
-        np.add.at(turn, who[moving], amount[moving])
+            kernels.heading_turns(kernels.arg(R_ws), kernels.arg(self.calibration.R_sensor_seg), self._knees,
+                                  self._mag_dist, float(span.max()), turn)
+        else:
+            R_seg = self.calibration.apply(R_ws)
+            p, c = self._knees[:, 0], self._knees[:, 1]
+            xp, xc = R_seg[p, :, 0], R_seg[c, :, 0]                       # the hinge axes, in the world
+            e = np.arctan2(xp[:, 0] * xc[:, 1] - xp[:, 1] * xc[:, 0], xp[:, 0] * xc[:, 0] + xp[:, 1] * xc[:, 1])
+            w_h = np.minimum(np.hypot(xp[:, 0], xp[:, 1]), np.hypot(xc[:, 0], xc[:, 1]))  # near horizontal
+            dp, dc = self._mag_dist[p], self._mag_dist[c]
+            gain = np.minimum(1.0, span.max() / 0.2) * np.clip((w_h - 0.5) / 0.3, 0.0, 1.0)
+            turn = np.zeros(self.S)
+            who = np.where(dp > dc, p, c)
+            amount = np.abs(dp - dc) * gain * np.where(dp > dc, e, -e)
+            moving = np.abs(dp - dc) > 0.05
+            np.add.at(turn, who[moving], amount[moving])
         held = turn != 0.0
         if held.any():
             f.turn_heading(turn)
