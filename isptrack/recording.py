@@ -52,6 +52,22 @@ def values(rec: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, n
     return t_us, rs, v[:, 0:3], v[:, 3:6], v[:, 6:9]
 
 
+def check(rec: dict) -> str | None:
+    """Why a sample or swap record (``k`` "s" or "swap") cannot be used, in a damaged file; None if it can."""
+    if type(rec.get("rx")) is not int or type(rec.get("seg")) is not str:
+        return "no receive time or segment"
+    if rec["k"] == "swap":
+        return None if type(rec.get("serial")) is str else "a swap without a serial"
+    t, v, rs = rec.get("t_us"), rec.get("v"), rec.get("rs")
+    if type(t) is not list or not all(type(x) is int for x in t) or (t and (min(t) < 0 or max(t) >= 1 << 32)):
+        return "device times not a list of 32-bit integers"
+    if type(v) is not bytes or len(v) != 72 * len(t):
+        return "values not 9 float64 a sample"
+    if rs is not None and (type(rs) is not list or len(rs) != len(t)):
+        return "restart flags not one a sample"
+    return None
+
+
 def read(f: BinaryIO) -> Iterator[dict]:
     """Every complete record of a recording (or of a frames file), in order."""
     up = msgpack.Unpacker(f, raw=False)

@@ -570,6 +570,9 @@ class Daemon:
                     self.frames_out.close()
                 if self.replay is not None:
                     log.info("replayed %d samples", self.replay.samples)
+                    if self.replay.bad_records:
+                        log.warning("%d records of the recording could not be used (a damaged file): skipped",
+                                    self.replay.bad_records)
                     self.replay.close()
                 if self.procedure is not None:
                     self.procedure.stop_event.set()

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import serial
 
-from isptrack import calib, kernels, recording
+from isptrack import kernels, recording
 from isptrack.align import ClockAligner
 from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
@@ -565,14 +565,16 @@ class PortManager(Reader):
                 if counts[i]:
                     cap.append(rows[i, :counts[i]].copy())
         if self._cal_cache is None or self._cal_cache[0] != self._cal_gen:
+            from isptrack import calib  # here: the I/O process, which never replays, does not import it
             cals = [None if d is None else d.cal for d in self._by_index]
             idx = [i for i, c in enumerate(cals) if c is not None]
             self._cal_cache = (self._cal_gen, np.array(idx, dtype=np.int64),
                                calib.calibration_arrays([cals[i] for i in idx]) if idx else None)
         _, idx, params = self._cal_cache
         if params is not None:
+            from isptrack.calib import apply_rows_many
             sub = rows[idx]
-            calib.apply_rows_many(sub, params)
+            apply_rows_many(sub, params)
             rows[idx] = sub
         self.store.push_many(rows, counts)
 

@@ -61,6 +61,7 @@ class ReadAhead:
         self.pending = None
         self.due = -1               # the largest receive time read so far (a record is due after it)
         self.eof = False
+        self.bad = 0                # records that cannot be used (a damaged file): skipped
 
     def read(self, limit: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         per_seg: dict[str, list] = {}
@@ -73,9 +74,13 @@ class ReadAhead:
                 except StopIteration:
                     self.eof = True
                     break
-            k = r.get("k")
+            k = r.get("k") if type(r) is dict else None
             if k != "s" and k != "swap":
                 self.pending = None
+                continue
+            if recording.check(r) is not None:
+                self.pending = None
+                self.bad += 1
                 continue
             if max(due, r["rx"]) > limit:
                 self.pending = r
@@ -177,6 +182,7 @@ class ReplayFeeder:
         self.pending = None
         self.done = False
         self.samples = 0
+        self.bad_records = 0        # records that could not be used (a damaged file): skipped, counted
         # the batch path's rows read ahead: flat (M, WIDTH), segment by segment, keyed (M,) as _SEG says;
         # segment i's are [cursor[i], end[i]), those before cursor[i] handed over
         S = len(ports.store.segments)
@@ -273,11 +279,12 @@ class ReplayFeeder:
         rows and their due times)."""
         if self._proc is None:
             new = self._ra.read(limit)
+            self.bad_records = self._ra.bad
             return limit, self._ra.eof, new
         msg = self._chunks.get()
         if isinstance(msg, Exception):
             raise msg
-        reached, eof, new, status = msg
+        reached, eof, new, status, self.bad_records = msg
         for seg, st in status.items():       # what health shows: the process's clocks and counters
             d = self.devs[seg]
             d.serial, d.samples, d.rate_hz, d.aligner = st["serial"], st["samples"], st["rate_hz"], _ClockView(st)
@@ -318,9 +325,13 @@ class ReplayFeeder:
                     self.done = True
                     return
             r = self.pending
-            k = r.get("k")
+            k = r.get("k") if type(r) is dict else None
             if k != "s" and k != "swap":
                 self.pending = None
+                continue
+            if recording.check(r) is not None:
+                self.pending = None
+                self.bad_records += 1
                 continue
             if r["rx"] > until_ns:
                 return
@@ -337,7 +348,8 @@ class ReplayFeeder:
 def _child() -> int:
     """The read-ahead process: the set-up (path, segments, start and step of the due times) as one JSON line
     on stdin; then, down stdout, one pickled (due time reached, end of file, per segment rows and due
-    times, per segment clock status) per step, until the file ends or the daemon stops reading."""
+    times, per segment clock status, records skipped so far) per step, until the file ends or the daemon
+    stops reading."""
     setup = json.loads(sys.stdin.readline())
     out = sys.stdout.buffer
     try:   # a pipe that holds a chunk or so: written while the daemon works through the one before
@@ -355,7 +367,7 @@ def _child() -> int:
                 limit += int(setup["step_ns"])
                 new = ra.read(limit)
                 status = {seg: _clock_status(devs[seg]) for seg in new}
-                pickle.dump((limit, ra.eof, new, status), out, protocol=pickle.HIGHEST_PROTOCOL)
+                pickle.dump((limit, ra.eof, new, status, ra.bad), out, protocol=pickle.HIGHEST_PROTOCOL)
                 out.flush()
                 if ra.eof:
                     return 0

@@ -461,7 +461,8 @@ def test_a_smoothed_replay_revises_the_flights_and_nothing_else(jumps_rec, tmp_p
 def _doctored(src: Path, dst: Path) -> None:
     """A copy of recording ``src`` with what a short live run seldom holds: sensor calibrations for two
     segments, a read beginning an epoch, a swap, a frame record, a record of a segment not configured
-    (due times still follow it), an empty read and a record received earlier than the one before it."""
+    (due times still follow it), an empty read, a record received earlier than the one before it, and five
+    damaged records and a stray value."""
     from isptrack.calib import SensorCalibration
     with open(src, "rb") as fh:
         recs = list(recording.read(fh))
@@ -488,6 +489,9 @@ def _doctored(src: Path, dst: Path) -> None:
         if k == 2 * len(body) // 3:
             out.append(dict(r, t_us=[], v=b"", rs=None))
             r = dict(r, rx=r["rx"] - 9_000_000)
+        if k == 3 * len(body) // 4:       # damaged records: counted and skipped, the rest as ever
+            out += [dict(r, v=r["v"][:-5]), dict(r, t_us="garbage"), dict(r, rx=None),
+                    dict(r, rs=[True] * (len(r["t_us"]) + 1)), {"k": "swap", "seg": r["seg"], "rx": r["rx"]}, [1, 2, 3]]
         out.append(r)
     import msgpack
     with open(dst, "wb") as fh:
@@ -519,6 +523,7 @@ def test_the_batched_replay_feeds_the_rows_record_by_record_feeding_does(rec, tm
             rows, counts = ports.store.drain()
             ticks.append([rows[i, :counts[i]] for i in range(len(SEGS))])
         fd.close()
+        assert fd.bad_records == 5
         devs = {d.segment: d for _, d in ports.device_stats()}
         runs.append((ticks, devs, fd.samples, ports.status()))
     (p, dp, np_, sp), (a, da, na, _), (b, db, nb, sb) = runs
