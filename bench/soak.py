@@ -120,6 +120,8 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--every", type=float, default=2.0, help="mean seconds between faults")
+    ap.add_argument("--no-spare", action="store_true",
+                    help="without the spare I/O process (loop.io_spare = false): how long a kill -9 takes then")
     ap.add_argument("--faults", default=",".join(FAULTS),
                     help=f"the kinds to inject, comma-separated (default: all of {','.join(FAULTS)})")
     a = ap.parse_args()
@@ -145,7 +147,8 @@ def main() -> int:
     threading.Thread(target=writer, daemon=True).start()
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    lines = ['subject = "soak"', "[loop]", "rate_hz = 100", 'io_reader = "process"', "[zenoh]",
+    lines = ['subject = "soak"', "[loop]", "rate_hz = 100", 'io_reader = "process"',
+             f"io_spare = {str(not a.no_spare).lower()}", "[zenoh]",
              'mode = "router"', f'listen = ["{ep}"]', "[publish]", "status_hz = 10",   # health: 10 snapshots/s
              "[calibration]", "on_start = false",
              "[record]", f'dir = "{rec_dir}"', "max_mb = 1", "min_free_mb = 0.2"]
