@@ -135,6 +135,14 @@ class DeviceStats:
     _rate_t: int = 0
 
 
+def swap_device(d: DeviceStats, serial: str) -> None:
+    """Another pack, ``serial``, answers for device ``d`` (its INFO's serial changed, or a replay's swap
+    record): its clock drift is not carried over (``ClockAligner.swapped``)."""
+    log.info("%s: device %d is another pack now (serial %s)", d.segment, d.device, serial)
+    d.serial = serial
+    d.aligner.swapped()
+
+
 class Port:
     """One serial line (one or several ISPs on it) and its decoder."""
 
@@ -540,10 +548,9 @@ class PortManager(Reader):
         over (``ClockAligner.swapped``). Shared by the live I/O thread and replay."""
         if swapped is None:
             swapped = d.serial is not None and serial != d.serial
-        d.serial = serial
         if swapped:
-            log.info("%s: device %d is another pack now (serial %s)", d.segment, d.device, serial)
-            d.aligner.swapped()
+            swap_device(d, serial)
+        d.serial = serial
         return swapped
 
     def ingest(self, d: DeviceStats, t_us, t_rx: int, restart, gyr, acc, mag) -> np.ndarray:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import fcntl
 import itertools
 import json
-import logging
 import os
 import pickle
 import queue
@@ -32,21 +31,12 @@ import numpy as np
 from isptrack import calib, kernels, recording
 from isptrack.rows import WIDTH
 from isptrack.rows import make as make_rows
-from service.ports import DeviceStats, PortManager
-
-log = logging.getLogger("isptrackd")
+from service.ports import DeviceStats, PortManager, swap_device
 
 AHEAD_NS = 100_000_000     # how far past the tick's deadline records are read, mapped and made into rows ...
 AHEAD_FAST_NS = 1_000_000_000   # ... and with --fast (fewer, larger batches: no tick waits for the clock)
 PIPE_BYTES = 1 << 20        # the read-ahead process's pipe (Linux's default largest for a user)
 _SEG = np.int64(1) << 58    # segment i's rows are keyed i * _SEG + their due time (monotonic ns): one sort
-
-
-def _swap(d: DeviceStats, serial: str) -> None:
-    """A swap record: another pack answers for the device (``PortManager.identify(d, serial, swapped=True)``)."""
-    log.info("%s: device %d is another pack now (serial %s)", d.segment, d.device, serial)
-    d.serial = serial
-    d.aligner.swapped()
 
 
 class ReadAhead:
@@ -119,7 +109,7 @@ class ReadAhead:
         for r, due in recs:
             if r["k"] == "swap":
                 flush()
-                _swap(d, r["serial"])
+                swap_device(d, r["serial"])
             elif r.get("rs") is not None:
                 flush()
                 t_us, rs, gyr, acc, mag = recording.values(r)
