@@ -191,8 +191,10 @@ class ReplayFeeder:
         self._proc: subprocess.Popen | None = None
         self._ra: ReadAhead | None = None
         if batch and (fast if process is None else process):
+            # never numba (as the I/O process): the ahead-of-time kernels, else numpy, whose clock alignment
+            # is the compiled one's bit for bit (tests/test_kernels.py)
             self._proc = subprocess.Popen([sys.executable, "-m", "service.replay"], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE)
+                                          stdout=subprocess.PIPE, env=dict(os.environ, ISPTRACK_NUMBA="0"))
             self._proc.stdin.write(json.dumps({"path": path, "segments": sorted(self.devs),
                                                "start_ns": self.t0, "step_ns": self._step}).encode() + b"\n")
             self._proc.stdin.close()
