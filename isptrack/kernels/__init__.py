@@ -72,14 +72,18 @@ _SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.p
 
 
 def aot_module_name() -> str:
-    """The ahead-of-time module these sources make, with this numpy: ``_aot_<12 hex digits>``."""
-    import hashlib
-    h = hashlib.sha256(np.__version__.encode())
+    """The ahead-of-time module these sources make, with this numpy: ``_aot_<16 hex digits>``, a CRC-32 and
+    an Adler-32 of numpy's version and the sources. (zlib's, not hashlib's: hashlib loads OpenSSL's
+    libcrypto, 3.3 MB of resident memory in every process that imports the kernels, the I/O process and
+    its spare too; a tag against stale builds needs no cryptographic hash.)"""
+    import zlib
+    data = [np.__version__.encode()]
     here = os.path.dirname(os.path.abspath(__file__))
     for name in _SOURCES:
         with open(os.path.join(here, name), "rb") as f:
-            h.update(f.read())
-    return "_aot_" + h.hexdigest()[:12]
+            data.append(f.read())
+    blob = b"\0".join(data)
+    return f"_aot_{zlib.crc32(blob):08x}{zlib.adler32(blob):08x}"
 
 
 def _load_aot():
