@@ -14,19 +14,18 @@ import selectors
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 import serial
 
 from isptrack import kernels, recording
-from isptrack.align import ClockAligner
 from isptrack.protocol import make_decoder
 from isptrack.rows import WIDTH
 from isptrack.rows import empty as empty_rows
 from isptrack.rows import make as make_rows
 from service import realtime
+from service.devices import DeviceStats, swap_device
 from service.reader import DeviceStatus, Reader
 
 if TYPE_CHECKING:     # the I/O process reads the ports without pydantic's models (isptrack.config)
@@ -118,29 +117,6 @@ class SampleStore:
     def __len__(self) -> int:
         """Rows buffered over all segments."""
         return int(self._n.sum())
-
-
-@dataclass
-class DeviceStats:
-    segment: str
-    device: int
-    aligner: ClockAligner = field(default_factory=ClockAligner)
-    samples: int = 0
-    serial: str | None = None
-    rate_hz: float = 0.0          # measured
-    cal: object = None            # isptrack.calib.SensorCalibration applied to this device's samples
-    cal_key: str = ""
-    index: int = -1               # the segment's row in PortManager.store
-    _rate_n: int = 0
-    _rate_t: int = 0
-
-
-def swap_device(d: DeviceStats, serial: str) -> None:
-    """Another pack, ``serial``, answers for device ``d`` (its INFO's serial changed, or a replay's swap
-    record): its clock drift is not carried over (``ClockAligner.swapped``)."""
-    log.info("%s: device %d is another pack now (serial %s)", d.segment, d.device, serial)
-    d.serial = serial
-    d.aligner.swapped()
 
 
 class Port:
@@ -584,24 +560,6 @@ class PortManager(Reader):
             apply_rows_many(sub, params)
             rows[idx] = sub
         self.store.push_many(rows, counts)
-
-    @staticmethod
-    def count_reads(d: DeviceStats, t_rx: np.ndarray, n: np.ndarray) -> None:
-        """The counters :meth:`_ingest_rows` keeps (samples, the measured rate), for reads received at t_rx
-        (m,) ns (in order) of n (m,) samples each: a replay's reads at once."""
-        d.samples += int(n.sum())
-        p, m = 0, len(t_rx)
-        while p < m:
-            if d._rate_t == 0:
-                d._rate_t = int(t_rx[p])
-            j = p + int(np.searchsorted(t_rx[p:], d._rate_t + 1_000_000_000, side="left"))  # first to close
-            if j >= m:
-                d._rate_n += int(n[p:].sum())
-                return
-            d._rate_n += int(n[p:j + 1].sum())
-            d.rate_hz = d._rate_n * 1e9 / (int(t_rx[j]) - d._rate_t)
-            d._rate_n, d._rate_t = 0, int(t_rx[j])
-            p = j + 1
 
     def _ingest_rows(self, d: DeviceStats, rows: np.ndarray, t_rx: int) -> None:
         """:meth:`ingest` from the rows on: a capture's copy, the sensor calibration, the segment's buffer."""
