@@ -41,7 +41,7 @@ from service.health import health as health_report
 from service.ioproc import IoProcess
 from service.ports import PortManager
 from service.recorder import Recorder
-from service.replay import ReplayFeeder
+from service.replay import ReplayError, ReplayFeeder
 from service.zapi import ZenohApi
 from service.zsession import make_config
 
@@ -641,6 +641,9 @@ def main(argv: list[str] | None = None) -> int:
     except zenoh.ZError as e:
         log.error("zenoh: %s", e)
         return 69  # EX_UNAVAILABLE
+    except ReplayError as e:
+        log.error("replay of %s: %s", args.replay, e)
+        return 74  # EX_IOERR
 
 
 if __name__ == "__main__":

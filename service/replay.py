@@ -52,6 +52,10 @@ class _ClockView:
         return self._carry
 
 
+class ReplayError(RuntimeError):
+    """The replay cannot go on (its reading process died): the daemon stops with this message."""
+
+
 class ReplayFeeder:
     """Feeds a raw recording into the pipeline as if its samples arrived at their recorded receive times.
     ``batch=False``: record by record (the reference); ``process`` (default: with ``fast``): the records
@@ -119,7 +123,9 @@ class ReplayFeeder:
             try:
                 msg = pickle.load(self._proc.stdout)
             except (EOFError, pickle.UnpicklingError, OSError, ValueError) as e:
-                msg = RuntimeError(f"the replay's reading process ended early ({type(e).__name__})")
+                code = self._proc.poll()
+                msg = ReplayError(f"the replay's reading process ended before the recording did "
+                                  f"({type(e).__name__}; exit status {code if code is not None else 'none yet'})")
             while not self._closing.is_set():
                 try:
                     self._chunks.put(msg, timeout=0.2)

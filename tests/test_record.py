@@ -542,3 +542,17 @@ def test_the_batched_replay_feeds_the_rows_record_by_record_feeding_does(rec, tm
     assert [dataclasses.replace(x, cal=None) for x in sp] == [dataclasses.replace(x, cal=None) for x in sb]
     assert da["thigh_r"].cal is not None and any(x.aligner.epochs for x in da.values())
     assert any(x.serial == "SN-other" for x in da.values())
+
+
+def test_a_replay_whose_reading_process_dies_stops_with_a_clear_error(rec):
+    from isptrack import config as cfgmod
+    from service.ports import PortManager
+    from service.replay import ReplayError, ReplayFeeder
+    _, f, _ = rec
+    with open(f, "rb") as fh:
+        cfg = cfgmod.from_dict(next(recording.read(fh))["config"], "the recording")
+    fd = ReplayFeeder(str(f), PortManager(cfg.isp, segments=list(SEGS)), fast=True)
+    fd._proc.kill()                   # before it has imported anything: it never sends a chunk
+    with pytest.raises(ReplayError, match="ended before the recording did"):
+        fd.feed(fd.t0 + 10**9)
+    fd.close()
