@@ -68,6 +68,15 @@ def check(rec: dict) -> str | None:
     return None
 
 
+def sample_kind(rec) -> str | None:
+    """What a replay makes of a record read from a file: "s" (samples) or "swap" if it can use it, "bad" if
+    it is one of those but damaged (:func:`check`), None for any other (a header, a frame, a stray value)."""
+    k = rec.get("k") if type(rec) is dict else None
+    if k != "s" and k != "swap":
+        return None
+    return k if check(rec) is None else "bad"
+
+
 def read(f: BinaryIO) -> Iterator[dict]:
     """Every complete record of a recording (or of a frames file), in order."""
     up = msgpack.Unpacker(f, raw=False)

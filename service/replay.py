@@ -228,13 +228,10 @@ class ReplayFeeder:
                     self.done = True
                     return
             r = self.pending
-            k = r.get("k") if type(r) is dict else None
-            if k != "s" and k != "swap":
+            k = recording.sample_kind(r)
+            if k is None or k == "bad":
                 self.pending = None
-                continue
-            if recording.check(r) is not None:
-                self.pending = None
-                self.bad_records += 1
+                self.bad_records += k == "bad"
                 continue
             if r["rx"] > until_ns:
                 return

@@ -48,13 +48,10 @@ class ReadAhead:
                 except StopIteration:
                     self.eof = True
                     break
-            k = r.get("k") if type(r) is dict else None
-            if k != "s" and k != "swap":
+            k = recording.sample_kind(r)
+            if k is None or k == "bad":
                 self.pending = None
-                continue
-            if recording.check(r) is not None:
-                self.pending = None
-                self.bad += 1
+                self.bad += k == "bad"
                 continue
             if max(due, r["rx"]) > limit:
                 self.pending = r
