@@ -556,3 +556,18 @@ def test_a_replay_whose_reading_process_dies_stops_with_a_clear_error(rec):
     with pytest.raises(ReplayError, match="ended before the recording did"):
         fd.feed(fd.t0 + 10**9)
     fd.close()
+
+
+def test_a_replay_in_real_time_gives_the_frames_of_a_fast_one(rec, tmp_path):
+    # the two read ahead differently (a tenth of a second in the loop's process; a second, in a process of
+    # their own): the frames must not tell
+    _, f, _ = rec
+    outs = []
+    for fast in (True, False):
+        out = tmp_path / f"frames-{fast}.bin"
+        cmd = [tool("isptrackd"), "--replay", str(f), "--frames-out", str(out)] + (["--fast"] if fast else [])
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120,
+                           env=dict(os.environ, STATE_DIRECTORY=str(tmp_path)))
+        assert r.returncode == 0, r.stderr
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] and len(outs[0]) > 0
