@@ -204,8 +204,8 @@ def calibration_arrays(cals: list) -> tuple[np.ndarray, ...]:
 
 def apply_rows_many(rows: np.ndarray, params: tuple[np.ndarray, ...]) -> None:
     """Calibrate rows (S, n, WIDTH) of S segments in place, segment i by the i-th of :func:`calibration_arrays`:
-    bit for bit what each one's ``apply_rows`` gives."""
-    _apply(rows, rows.copy(), *params)
+    bit for bit what each one's ``apply_rows`` gives (in place: each field is read before it is written)."""
+    _apply(rows, rows, *params)
 
 
 @dataclass
