@@ -93,6 +93,8 @@ class ZenohConfig(_Model):
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     connect: list[str] = []
     multicast_scouting: bool = False
+    shared_memory: bool = Field(False, description="zenoh's shared-memory transport for consumers on this machine "
+                                                  "(a 16 MiB pool for messages of 3 KiB or more: the health report)")
     config_file: str | None = Field(None, description="zenoh json5 file; the keys above override it")
 
 

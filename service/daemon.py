@@ -230,7 +230,7 @@ class Daemon:
     # --- zenoh
     def _zenoh_config(self) -> zenoh.Config:
         z = self.cfg.zenoh
-        return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting)
+        return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting, z.shared_memory)
 
     def start_procedure(self, proc: str, isp: str) -> dict:
         """Start a sensor calibration procedure (raises ValueError with the reason). Zenoh's threads call

@@ -27,7 +27,11 @@ def add_zenoh_args(ap: argparse.ArgumentParser, default_mode: str = "client",
 
 
 def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
-                config_file: str | None = None, multicast_scouting: bool = False) -> zenoh.Config:
+                config_file: str | None = None, multicast_scouting: bool = False,
+                shared_memory: bool | None = None) -> zenoh.Config:
+    """A session's configuration: ``config_file`` (json5) if given, with the other arguments over it.
+    ``shared_memory`` None leaves zenoh's own setting (or the file's); the daemon passes its
+    ``zenoh.shared_memory``."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if listen:
@@ -35,6 +39,8 @@ def make_config(mode: str, listen: list[str] | None = None, connect: list[str] |
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if shared_memory is not None:
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
     if mode == "router":
         conf.insert_json5("scouting/delay", json.dumps(0))
     return conf
