@@ -101,8 +101,8 @@ class ZenohApi:
         self._listeners = []
         for kind, pubs in (("joint", self.pub_joint), ("segment", self.pub_segment)):
             for k, pub in enumerate(pubs.values()):
-                self._listeners.append(pub.declare_matching_listener(
-                    lambda st, key=(kind, k): self._on_matching(key, st.matching)))
+                self._listeners.append(pub.declare_matching_listener(zenoh.handlers.Callback(
+                    lambda st, key=(kind, k): self._on_matching(key, st.matching), indirect=False)))
                 if pub.matching_status.matching:
                     self._on_matching((kind, k), True)
         self._pack_frame = msg.packer()                # the loop's own (frames are packed on its thread only)
