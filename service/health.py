@@ -10,6 +10,7 @@ import numpy as np
 
 import isptrack
 from isptrack import kernels
+from isptrack.align import percentiles
 from isptrack.fusion import FLAG_ACC, FLAG_MAG
 from isptrack.tracker import FLAG_RECOVERING
 from service.ioproc import IoProcess
@@ -30,13 +31,14 @@ class LoopStats:
         self.t_last = 0
 
     def summary(self, rate_hz: float) -> dict:
-        """On the loop's thread once a report: both windows' quantiles in one call (about 0.2 ms)."""
+        """On the loop's thread once a report: both windows' quantiles, each from one partition (np.percentile's
+        to the bit, without the numpy.ma it imports: 2 MB and 13 ms at the first report)."""
         n = min(len(self.late_us), len(self.work_us))
         a = np.zeros((2, max(n, 1)))
         if n:
             a[0] = list(self.late_us)[-n:]
             a[1] = list(self.work_us)[-n:]
-        (j50, w50), (j99, w99) = np.percentile(a, [50, 99], axis=1).tolist()
+        (j50, j99), (w50, w99) = percentiles(a[0], (50, 99)), percentiles(a[1], (50, 99))
         span = (self.t_last - self.t_first) * 1e-9
         return {"rate_hz": rate_hz, "measured_hz": (self.ticks - 1) / span if span > 0 else 0.0,
                 "ticks": self.ticks, "overruns": self.overruns, "skipped": self.skipped,
