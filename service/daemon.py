@@ -60,7 +60,7 @@ CLOCKS_EVERY_S = 30.0
 
 class Daemon:
     def __init__(self, cfg: cfgmod.Config, source: str = "", replay: str | None = None, fast: bool = False,
-                 frames_out: str | None = None, smooth_s: float | None = None):
+                 frames_out: str | None = None, smooth_s: float | None = None, reader=None):
         self.cfg = cfg
         self.source = source
         self.subject = cfg.subject
@@ -107,7 +107,7 @@ class Daemon:
                                      segments=segs)
         self.ports.rt_priority = cfg.loop.realtime_priority if replay is None else 0
         self.procedure: sensorcal.Procedure | None = None
-        self.replay = ReplayFeeder(replay, self.ports, fast) if replay else None
+        self.replay = ReplayFeeder(replay, self.ports, fast, reader=reader) if replay else None
         if self.replay is not None and self.replay.header.get("mount_calibration"):
             self.tracker.set_calibration(MountCalibration.from_dict(self.replay.header["mount_calibration"]))
         self.frames_out = open(frames_out, "wb", buffering=1 << 20) if frames_out else None   # many small writes
@@ -582,7 +582,9 @@ class Daemon:
         return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, reader=None) -> int:
+    """``isptrackd`` (its entry point is service.isptrackd, which may hand over a fast replay's ``reader``
+    process, started before these imports)."""
     ap = argparse.ArgumentParser(prog="isptrackd", description="isptrack motion-capture daemon")
     ap.add_argument("--config", default=None,
                     help="configuration file (default: the embedded one, simulated ISPs)")
@@ -624,7 +626,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             cfg = cfgmod.load(path)
         daemon = Daemon(cfg, path, replay=args.replay, fast=args.fast, frames_out=args.frames_out,
-                        smooth_s=args.smooth)
+                        smooth_s=args.smooth, reader=reader)
     except cfgmod.ConfigError as e:
         log.error("%s", e)
         return cfgmod.EX_CONFIG

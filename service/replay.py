@@ -7,7 +7,7 @@ ahead of the loop (:class:`ReadAhead`: a second of them with ``--fast``, a tenth
 segment's reads mapped to host time in one call (``ClockAligner.update_reads``) and made into rows at
 once; each tick then takes every segment's due rows with one search and one gather
 (``PortManager.ingest_many``). With ``--fast`` the reading ahead runs in a process of its own (``python
--m service.replay_reader``, its chunks sent down a pipe and taken off it by a thread, at most two ahead), on
+-m service.replay_reader``, its chunks sent down a socket and taken off it by a thread, at most two ahead), on
 the machine's other core. The frames are bit for bit those of feeding the records one by one through
 ``PortManager.ingest`` as the live reader does (``batch=False``, the reference: tests/test_record.py holds
 the three to the same rows tick by tick). What runs ahead is only what health shows of the clocks and the
@@ -17,18 +17,19 @@ sample counts: up to one read-ahead.
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import queue
+import socket
 import subprocess
-import sys
 import threading
 
 import numpy as np
 
 from isptrack import calib, kernels, recording
 from isptrack.rows import WIDTH
+from service.isptrackd import start_reader
 from service.ports import PortManager
+from service.replay_reader import LEN as _LEN
 from service.replay_reader import ReadAhead
 
 AHEAD_NS = 100_000_000     # how far past the tick's deadline records are read, mapped and made into rows ...
@@ -56,12 +57,26 @@ class ReplayError(RuntimeError):
     """The replay cannot go on (its reading process died): the daemon stops with this message."""
 
 
+def _recv_exactly(sock: socket.socket, n: int) -> bytearray:
+    """n bytes off the stream socket, in one ``recv_into(MSG_WAITALL)`` (more only where a signal cut it
+    short); EOFError where the other end closed first."""
+    buf = bytearray(n)
+    view, got = memoryview(buf), 0
+    while got < n:
+        k = sock.recv_into(view[got:], n - got, socket.MSG_WAITALL)
+        if k == 0:
+            raise EOFError(f"{got} of {n} bytes")
+        got += k
+    return buf
+
+
 class ReplayFeeder:
     """Feeds a raw recording into the pipeline as if its samples arrived at their recorded receive times.
     ``batch=False``: record by record (the reference); ``process`` (default: with ``fast``): the records
     read ahead by a process of their own."""
 
-    def __init__(self, path: str, ports: PortManager, fast: bool, batch: bool = True, process: bool | None = None):
+    def __init__(self, path: str, ports: PortManager, fast: bool, batch: bool = True, process: bool | None = None,
+                 reader: subprocess.Popen | None = None):
         self.f = open(path, "rb")
         self.records = recording.read(self.f)
         self.header = next(self.records)
@@ -98,16 +113,15 @@ class ReplayFeeder:
         self._eof = False
         self._step = AHEAD_FAST_NS if fast else AHEAD_NS
         self._proc: subprocess.Popen | None = None
+        self._sock: socket.socket | None = None
         self._ra: ReadAhead | None = None
         if batch and (fast if process is None else process):
-            # never numba (as the I/O process): the ahead-of-time kernels, else numpy, whose clock alignment
-            # is the compiled one's bit for bit (tests/test_kernels.py)
-            self._proc = subprocess.Popen([sys.executable, "-m", "service.replay_reader"], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE, env=dict(os.environ, ISPTRACK_NUMBA="0"))
+            # ``reader``: the process already started (service.isptrackd: beside the daemon's imports)
+            self._proc, self._sock = reader if reader is not None else start_reader()
             self._proc.stdin.write(json.dumps({"path": path, "segments": sorted(self.devs),
                                                "start_ns": self.t0, "step_ns": self._step}).encode() + b"\n")
             self._proc.stdin.close()
-            # a thread takes the chunks off the pipe as they come (the read waits without the interpreter
+            # a thread takes the chunks off the socket as they come (the read waits without the interpreter
             # lock), at most two ahead; the loop only picks them up
             self._chunks: queue.Queue = queue.Queue(maxsize=2)
             self._closing = threading.Event()
@@ -117,11 +131,11 @@ class ReplayFeeder:
             self._ra = ReadAhead(self.records, self.devs)
 
     def _receive(self) -> None:
-        """The receiving thread: each chunk unpickled off the pipe into the queue; at the end (or on an
+        """The receiving thread: each chunk unpickled off the socket into the queue; at the end (or on an
         error) the exception that :meth:`_next` raises."""
         while not self._closing.is_set():
             try:
-                msg = pickle.load(self._proc.stdout)
+                msg = pickle.loads(_recv_exactly(self._sock, _LEN.unpack(_recv_exactly(self._sock, _LEN.size))[0]))
             except (EOFError, pickle.UnpicklingError, OSError, ValueError) as e:
                 code = self._proc.poll()
                 msg = ReplayError(f"the replay's reading process ended before the recording did "
@@ -138,8 +152,8 @@ class ReplayFeeder:
     def close(self) -> None:
         if self._proc is not None:
             self._closing.set()
-            self._rx.join(1.0)                  # it sees the flag within 0.2 s, or is waiting on the pipe
-            self._proc.stdout.close()           # the process's next write fails: it exits
+            self._rx.join(1.0)                  # it sees the flag within 0.2 s, or is waiting on the socket
+            self._sock.close()                  # the process's next write fails: it exits
             try:
                 self._proc.wait(5)
             except subprocess.TimeoutExpired:

@@ -5,11 +5,11 @@ path (not the ports, the calibrations or zenoh): it is ready while the daemon st
 
 from __future__ import annotations
 
-import fcntl
 import itertools
 import json
 import os
 import pickle
+import struct
 import sys
 
 import numpy as np
@@ -19,7 +19,7 @@ from isptrack.rows import WIDTH
 from isptrack.rows import make as make_rows
 from service.devices import DeviceStats, count_reads, swap_device
 
-PIPE_BYTES = 1 << 20        # the read-ahead process's pipe (Linux's default largest for a user)
+LEN = struct.Struct("<Q")   # each chunk down the socket: its length, then its pickle
 FIRST_NS = 100_000_000      # the process's first chunk: a tenth of a second of records, for the first tick
 
 
@@ -114,15 +114,11 @@ def _clock_status(d: DeviceStats) -> dict:
 
 def _child() -> int:
     """The read-ahead process: the set-up (path, segments, start and step of the due times) as one JSON line
-    on stdin; then, down stdout, one pickled (due time reached, end of file, per segment rows and due
-    times, per segment clock status, records skipped so far) per step, until the file ends or the daemon
-    stops reading."""
+    on stdin; then, down stdout (a socket), per step the length of a pickle and the pickle: (due time
+    reached, end of file, per segment rows and due times, per segment clock status, records skipped so
+    far), until the file ends or the daemon stops reading."""
     setup = json.loads(sys.stdin.readline())
-    out = sys.stdout.buffer
-    try:   # a pipe that holds a chunk or so: written while the daemon works through the one before
-        fcntl.fcntl(out.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
-    except OSError:
-        pass
+    out = sys.stdout.buffer       # a stream socket (service.isptrackd.start_reader)
     with open(setup["path"], "rb") as f:
         records = recording.read(f)
         next(records)
@@ -135,7 +131,9 @@ def _child() -> int:
             while True:
                 new = ra.read(limit)
                 status = {seg: _clock_status(devs[seg]) for seg in new}
-                pickle.dump((limit, ra.eof, new, status, ra.bad), out, protocol=pickle.HIGHEST_PROTOCOL)
+                data = pickle.dumps((limit, ra.eof, new, status, ra.bad), protocol=pickle.HIGHEST_PROTOCOL)
+                out.write(LEN.pack(len(data)))
+                out.write(data)
                 out.flush()
                 if ra.eof:
                     return 0

@@ -1,0 +1,64 @@
+"""The ``isptrackd`` command. It imports nothing heavy before it looks at its arguments: a fast replay's
+read-ahead process (service.replay_reader) is started first, so that its interpreter and imports run beside
+the daemon's own (some 0.2 s of a replay's start) instead of after them. Everything else is
+:func:`service.daemon.main`."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from typing import NamedTuple
+
+SOCKET_BYTES = 1 << 20      # the chunks' socket's buffers (where the system allows as much)
+
+
+class Reader(NamedTuple):
+    """A started read-ahead process and the daemon's end of the socket its chunks come down."""
+    proc: subprocess.Popen
+    sock: socket.socket
+
+
+def start_reader() -> Reader:
+    """The read-ahead process of a fast replay, waiting for its set-up on stdin (service.replay_reader); its
+    stdout is one end of a stream socket pair (not a pipe: a whole chunk is then taken with one
+    ``recv(MSG_WAITALL)``, which takes the interpreter lock once, where a pipe's reads took it at each part of a
+    chunk the process wrote, some 10 us at each frame the loop published). Never numba (as the I/O process): the ahead-of-
+    time kernels, else numpy, whose clock alignment is the compiled one's bit for bit (tests/test_kernels.py)."""
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    for s, opt in ((ours, socket.SO_RCVBUF), (theirs, socket.SO_SNDBUF)):
+        try:
+            s.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BYTES)
+        except OSError:
+            pass
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "service.replay_reader"], stdin=subprocess.PIPE,
+                                stdout=theirs, env=dict(os.environ, ISPTRACK_NUMBA="0"))
+    except BaseException:
+        ours.close()
+        raise
+    finally:
+        theirs.close()
+    return Reader(proc, ours)
+
+
+def _fast_replay(argv: list[str]) -> bool:
+    return "--fast" in argv and any(a == "--replay" or a.startswith("--replay=") for a in argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    reader = start_reader() if _fast_replay(argv) else None
+    try:
+        from service.daemon import main as daemon_main
+        return daemon_main(argv, reader=reader)
+    finally:
+        if reader is not None and reader.proc.poll() is None:     # not taken (a bad argument or configuration)
+            reader.proc.kill()
+            reader.proc.wait()
+            reader.sock.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
