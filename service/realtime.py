@@ -8,26 +8,25 @@ from them runs at normal priority again."""
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import threading
 
 _PR_SET_NAME = 15
-try:
-    _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-except OSError:          # not glibc/musl: threads keep the process's name
-    _libc = None
+try:   # the C library the interpreter runs on, as loaded (ctypes.util.find_library runs ldconfig: 8 ms)
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):          # no prctl (not Linux): threads keep the process's name
+    _prctl = None
 
 
 def name_thread(name: str | None = None) -> None:
     """Give the calling thread its Python name in the kernel too (``prctl(PR_SET_NAME)``, at most 15
     bytes), so that ``top -H``, ``ps -L`` and /proc/PID/task/*/comm tell the daemon's threads apart (the
     loop, the reader, the per-key publisher); where it cannot, nothing changes."""
-    if _libc is None:
+    if _prctl is None:
         return
     raw = (name or threading.current_thread().name).encode("ascii", "replace")[:15]
     try:
-        _libc.prctl(_PR_SET_NAME, ctypes.c_char_p(raw), 0, 0, 0)
+        _prctl(_PR_SET_NAME, ctypes.c_char_p(raw), 0, 0, 0)
     except (AttributeError, OSError):
         pass
 

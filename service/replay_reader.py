@@ -127,7 +127,8 @@ def _child() -> int:
         limit = int(setup["start_ns"])
         try:
             step = int(setup["step_ns"])
-            limit += min(step, FIRST_NS)
+            size = min(step, FIRST_NS)  # then twice the one before, up to step: read ahead of a loop that
+            limit += size               # goes through records 2-3 times slower (it never waits past the first)
             while True:
                 new = ra.read(limit)
                 status = {seg: _clock_status(devs[seg]) for seg in new}
@@ -137,7 +138,8 @@ def _child() -> int:
                 out.flush()
                 if ra.eof:
                     return 0
-                limit += step
+                size = min(step, 2 * size)
+                limit += size
         except BrokenPipeError:         # the daemon stopped before the end: nothing to flush at exit
             os._exit(0)
 
