@@ -218,6 +218,7 @@ CASES = [  # loop Hz, delay ms, per-key messages, reader, subscribers, key, slow
     (240, "auto", True, "auto", 1, "body/**", 0, "body/**"),
     (240, 10, True, "auto", 1, "body/**", 0, "body/** 10 ms"),
     (240, "auto", True, "process", 1, "body/**", 0, "process reader"),
+    (240, "auto", True, "thread", 1, "body/**", 0, "thread reader"),
     (240, "auto", False, "auto", 1, "body/**", 0, "frames only"),
     (240, "auto", True, "auto", 10, "body/**", 0, "10 consumers"),
     (240, "auto", True, "auto", 2, "body/**", 20, "one slow (20 ms)"),
