@@ -88,16 +88,18 @@ class ClockAligner:
     _ARRIVAL_Q = (50.0, 99.9)      # the quantiles health and the automatic delay ask for: computed together
     _ARRIVAL_EVERY = 32            # ... and again only after this many reads (health asks ten times a second)
 
-    def arrival_ms(self, q: float) -> float | None:
+    def arrival_ms(self, q: float, fresh: bool = False) -> float | None:
         """The ``q`` quantile (0-100) of the reads' arrival delays, ms; None before any read. The
         quantiles of ``_ARRIVAL_Q`` are kept from their last computation until ``_ARRIVAL_EVERY`` more
-        reads came (a function of the reads only: replays see the same values)."""
+        reads came (so they depend on the reads and on when they were asked), or computed now where
+        ``fresh`` (a replay's last report: those of every read)."""
         i = self._arrival_i
         if i == 0:
             return None
         a = self._arrival if i >= len(self._arrival) else self._arrival[:i]      # a view: no copy
         c = self._arrival_cache
-        if c is None or i - c[0] >= self._ARRIVAL_EVERY or (i < self._ARRIVAL_EVERY and i != c[0]):
+        if (c is None or fresh and i != c[0] or i - c[0] >= self._ARRIVAL_EVERY
+                or (i < self._ARRIVAL_EVERY and i != c[0])):
             c = self._arrival_cache = (i, dict(zip(self._ARRIVAL_Q, percentiles(a, self._ARRIVAL_Q))))
         v = c[1].get(q)
         return percentiles(a, (q,))[0] if v is None else v

@@ -105,11 +105,13 @@ class ReadAhead:
         return rows, (np.concatenate(out_due) if out_due else np.zeros(0, dtype=np.int64))
 
 
-def _clock_status(d: DeviceStats) -> dict:
+def _clock_status(d: DeviceStats, last: bool = False) -> dict:
+    """What health shows of a segment's clock and counters, as they are after the chunk; ``last``: the
+    recording's end, its arrival quantiles over every read (as a record-by-record replay's at its end)."""
     a = d.aligner
     return {"serial": d.serial, "samples": d.samples, "rate_hz": d.rate_hz, "offset_ns": a.offset_ns,
             "drift_ppm": a.drift_ppm, "converged": a.converged, "carried_ppm": a.carried_ppm, "epochs": a.epochs,
-            "arrival": {50.0: a.arrival_ms(50.0), 99.9: a.arrival_ms(99.9)}, "carry": a.carry_out()}
+            "arrival": {50.0: a.arrival_ms(50.0, last), 99.9: a.arrival_ms(99.9, last)}, "carry": a.carry_out()}
 
 
 def _child() -> int:
@@ -131,7 +133,7 @@ def _child() -> int:
             limit += size               # goes through records 2-3 times slower (it never waits past the first)
             while True:
                 new = ra.read(limit)
-                status = {seg: _clock_status(devs[seg]) for seg in new}
+                status = {seg: _clock_status(devs[seg], ra.eof) for seg in (devs if ra.eof else new)}
                 data = pickle.dumps((limit, ra.eof, new, status, ra.bad), protocol=pickle.HIGHEST_PROTOCOL)
                 out.write(LEN.pack(len(data)))
                 out.write(data)
