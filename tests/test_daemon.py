@@ -214,6 +214,10 @@ def test_health_and_status(run):
     # the operator's view says which ports deliver in bursts (every pseudo-terminal here)
     r = subprocess.run([tool("isptrack"), "health", "-e", run.endpoint], capture_output=True, text=True, timeout=60)
     assert "no low-latency mode on 15 port(s)" in r.stdout, r.stdout + r.stderr
+    # consumers on this machine (zenoh's shared memory on, their default) got health replies of some 11 KB,
+    # which zenoh would put in a 16 MiB shared pool: the daemon keeps that transport off (zenoh.shared_memory)
+    maps = open(f"/proc/{run.daemon.pid}/maps").read()
+    assert ".zenoh" not in maps, [x for x in maps.splitlines() if ".zenoh" in x]
     # the loop stays on its grid: every slot since the first tick was either ticked or counted skipped
     # (how many ticks overran depends on the machine's load: a shared CI runner once saw 11 %, and timing
     # goals belong to bench/bench_daemon.py)

@@ -103,6 +103,19 @@ def test_replay_is_deterministic_bit_for_bit(rec, tmp_path):
     assert b"".join(messages.pack(x) for x in frames) == outs[0]
 
 
+def test_a_fast_replay_with_a_bad_configuration_exits_78_at_once(rec, tmp_path):
+    """isptrackd starts a fast replay's reading process before it reads its configuration
+    (service.isptrackd): a configuration it refuses still names the key and exits 78, the process with it
+    (which shares its stderr: the run would wait for it)."""
+    _, f, _ = rec
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[loop]\nrate_hz = -5\n")
+    r = subprocess.run([tool("isptrackd"), "--replay", str(f), "--fast", "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 78 and "loop.rate_hz" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+
+
 def test_sigkill_loses_at_most_the_last_second(tmp_path):
     port = free_port()
     cfg = write_cfg(tmp_path, port)
