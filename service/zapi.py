@@ -96,7 +96,10 @@ class ZenohApi:
                              for g in st["segments"]} if d.cfg.publish.segments else {})
         self._joint_list, self._segment_list = list(self.pub_joint.values()), list(self.pub_segment.values())
         # who listens to which per-key message: zenoh calls back when it changes (asking every publisher's
-        # matching_status every tick took 3.6 us each, and each call let the reader thread take the GIL)
+        # matching_status every tick took 3.6 us each, and each call let the reader thread take the GIL). The
+        # callback runs on zenoh's thread (indirect=False, marked unstable in zenoh-python: the version is
+        # pinned): by default each would have a Python thread of its own, 28 threads that wait for a
+        # subscriber to come or go
         self._matching = {}
         self._listeners = []
         for kind, pubs in (("joint", self.pub_joint), ("segment", self.pub_segment)):
