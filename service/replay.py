@@ -27,7 +27,7 @@ import numpy as np
 
 from isptrack import calib, kernels, recording
 from isptrack.rows import WIDTH
-from service.isptrackd import start_reader
+from service.isptrackd import Reader, start_reader
 from service.ports import PortManager
 from service.replay_reader import LEN as _LEN
 from service.replay_reader import ReadAhead
@@ -76,7 +76,7 @@ class ReplayFeeder:
     read ahead by a process of their own."""
 
     def __init__(self, path: str, ports: PortManager, fast: bool, batch: bool = True, process: bool | None = None,
-                 reader: subprocess.Popen | None = None):
+                 reader: Reader | None = None):
         self.f = open(path, "rb")
         self.records = recording.read(self.f)
         self.header = next(self.records)
