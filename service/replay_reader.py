@@ -142,7 +142,7 @@ def _child() -> int:
                     return 0
                 size = min(step, 2 * size)
                 limit += size
-        except BrokenPipeError:         # the daemon stopped before the end: nothing to flush at exit
+        except (BrokenPipeError, ConnectionResetError):   # the daemon stopped before the end: nothing to flush
             os._exit(0)
 
 
