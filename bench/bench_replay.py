@@ -6,7 +6,9 @@ pseudo-terminals, the daemon at 240 Hz with `[record] enabled = true`, `--record
 `--rounds` times, and prints the wall time of each (the process's, start included), its start alone (a
 replay of the recording's first half second), and the real-time factor with and without the start.
 ``--base DIR`` replays the same file with the release checked out at DIR too, alternately (the same-run
-baseline), and says whether its frames are byte-identical to this tree's.
+baseline), and says whether its frames are byte-identical to this tree's. Each tree's sources are
+byte-compiled first, as an installed service's are (pip compiles what it installs): where
+PYTHONDONTWRITEBYTECODE is set, a start would otherwise compile them again, some 0.1 s of it.
 """
 
 from __future__ import annotations
@@ -66,6 +68,12 @@ def span_s(path: Path) -> tuple[float, int]:
     return (hi - lo) / 1e9, n
 
 
+def compile_tree(root: Path) -> None:
+    """The tree's bytecode, as pip writes it when it installs the package."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", "-j", "0", str(root / "isptrack"), str(root / "service")],
+                   check=True, stdout=subprocess.DEVNULL)
+
+
 def replay(base: Path | None, rec: Path, cfg: Path, out: Path, state: Path) -> float:
     env = dict(os.environ, STATE_DIRECTORY=str(state))
     if base is None:
@@ -99,6 +107,8 @@ def main() -> None:
         print(f"{'tree':>6} {'loop':>5} | {'wall s':>7} {'start s':>7} | {'x real time':>11} {'x without start':>15}"
               f" | frames")
         trees = [("this", None)] + ([("base", a.base)] if a.base else [])
+        for _, root in trees:
+            compile_tree(root or Path(__file__).resolve().parent.parent)
         for hz in (240, 100):
             cfg = write_cfg(tmp / f"replay{hz}.toml", tmp / "ports", hz, False)
             outs: dict[str, bytes] = {}
