@@ -201,6 +201,9 @@ def _int_len(b0: int) -> int:
     return {0xcc: 2, 0xcd: 3, 0xce: 5, 0xcf: 9, 0xd0: 2, 0xd1: 3, 0xd2: 5, 0xd3: 9}[b0]
 
 
+_NO_BOOL, _NO_FLOAT = np.zeros(0, dtype=np.bool_), np.zeros(0)     # frame_fill's absent optional fields
+
+
 class FramePacker:
     """The daemon's frames packed without a dict: the bytes ``pack(frame_dict(...))`` gives, at half its
     cost (a tick's frame: 26 us as a dict packed by msgpack, 13 us here), and the per-joint and
@@ -210,12 +213,13 @@ class FramePacker:
     The static fields (subject, names, which optional fields) fix the frame's layout once: msgpack packs
     every float as a float64 (0xcb and 8 bytes), every bool in one byte and the flags (< 128) as positive
     fixints, so each value has its place in a template, and a tick writes each field with one numpy
-    assignment (a strided big-endian view of the template). Only the three integers at the head (tick,
-    t_ns, t_wall_ns) change width; they are packed on their own. A frame whose flags reach 128 (no flag
-    does) is packed the general way instead."""
+    assignment (a strided big-endian view of the template), or all of them in one compiled call
+    (``kernels.frame_fill``, where ``compiled``: by default whether the kernels run; 7 us a frame against
+    1.5 us). Only the three integers at the head (tick, t_ns, t_wall_ns) change width; they are packed on
+    their own. A frame whose flags reach 128 (no flag does) is packed the general way instead."""
 
     def __init__(self, subject: str, segments: list[str], joints: list[str], parent: list[str], child: list[str],
-                 contact: bool = False, com: bool = False):
+                 contact: bool = False, com: bool = False, compiled: bool | None = None):
         pk = msgpack.Packer(use_bin_type=True).pack
         self._pk = msgpack.Packer(use_bin_type=True).pack      # pack()'s own: one thread packs with a packer
         self._args = (subject, list(segments), list(joints), list(parent), list(child))
@@ -278,6 +282,21 @@ class FramePacker:
         # every field a strided (unaligned, big-endian) view of the template: a tick assigns each at once
         self._views = {name: np.ndarray(shape, dtype, buffer=self._buf, offset=off, strides=strides)
                        for name, off, shape, strides, dtype in fields}
+        # the same for the kernel: the template's bytes, and where each field's first value starts (-1: absent)
+        from isptrack import kernels  # here: consumers import this module for its models alone
+        self.compiled = kernels.use(compiled)
+        self._fill_kernel = kernels.frame_fill if self.compiled else None
+        self._u8 = np.frombuffer(self._buf, dtype=np.uint8)
+        at = {name: off for name, off, *_ in fields}
+        self._off = np.array([at.get(n, -1) for n in ("q", "p_prox", "p_dist", "valid", "flags", "angle", "axis",
+                                                       "joint_valid", "limit", "contact", "contact_conf", "com")],
+                             dtype=np.int64)
+        # what the kernel takes, field by field (it reads past nothing, but is handed raw memory: anything
+        # else, of another dtype, shape or layout, goes the numpy way)
+        f8, b1, u1 = np.dtype(np.float64), np.dtype(np.bool_), np.dtype(np.uint8)
+        self._want = ((f8, (S, 4)), (f8, (S, 3)), (f8, (S, 3)), (b1, (S,)), (u1, (S,)), (f8, (J,)), (f8, (J, 3)),
+                      (b1, (J,)), (b1, (J,)), (b1, (2,) if self.contact else (0,)),
+                      (f8, (2,) if self.contact else (0,)), (f8, (3,) if self.com else (0,)))
         self._rows = rows
         self._cut_setup(S, J, parent, child, pk)
 
@@ -286,11 +305,39 @@ class FramePacker:
         """The frame's bytes: arrays as :func:`frame_dict` takes them (q (S, 4), p_prox and p_dist (S, 3),
         valid and flags (S,), angle (J,), axis (J, 3), joint_valid and limit (J,), contact (2,),
         contact_conf (2,) rounded here to 3 decimals as there, com (3,))."""
-        if (contact is not None) != self.contact or (com is not None) != self.com or \
-                (len(flags) and max(np.asarray(flags, np.uint8).tobytes()) >= 128):
-            subject, segments, joints, parent, child = self._args
-            return pack(frame_dict(subject, tick, t_ns, t_wall_ns, segments, joints, parent, child, q, p_prox, p_dist,
-                                   valid, flags, angle, axis, joint_valid, limit, contact, contact_conf, com))
+        if (contact is not None) == self.contact and (com is not None) == self.com:
+            a = (q, p_prox, p_dist, valid, flags, angle, axis, joint_valid, limit,
+                 _NO_BOOL if contact is None else contact, _NO_FLOAT if contact_conf is None else contact_conf,
+                 _NO_FLOAT if com is None else com)
+            if self._fill_kernel is not None and self._fits(a):
+                ok = self._fill_kernel(self._u8, self._off, *a)
+            else:
+                ok = self._fill(q, p_prox, p_dist, valid, flags, angle, axis, joint_valid, limit, contact,
+                                contact_conf, com)
+            if ok:
+                pk = self._pk
+                return b"".join((self._head, pk(int(tick)), self._k_tns, pk(int(t_ns)), self._k_wall,
+                                 pk(int(t_wall_ns)), self._buf))
+        subject, segments, joints, parent, child = self._args
+        return pack(frame_dict(subject, tick, t_ns, t_wall_ns, segments, joints, parent, child, q, p_prox, p_dist,
+                               valid, flags, angle, axis, joint_valid, limit, contact, contact_conf, com))
+
+    def _fits(self, arrays: tuple) -> bool:
+        """Whether every array is what the kernel was built for: its dtype and shape, C-contiguous."""
+        try:
+            for x, (dt, shape) in zip(arrays, self._want):
+                if x.dtype is not dt or x.shape != shape or not x.flags.c_contiguous:
+                    return False
+        except AttributeError:      # not an array
+            return False
+        return True
+
+    def _fill(self, q, p_prox, p_dist, valid, flags, angle, axis, joint_valid, limit, contact, contact_conf,
+              com) -> bool:
+        """The reference of ``kernels.frame_fill``: each field into the template with one assignment. False,
+        having written nothing, when a flag is 128 or more."""
+        if len(flags) and max(np.asarray(flags, np.uint8).tobytes()) >= 128:
+            return False
         v = self._views
         v["q"][...] = q
         v["p_prox"][...] = p_prox
@@ -307,9 +354,7 @@ class FramePacker:
             v["contact_conf"][...] = contact_conf.round(3)
         if self.com:
             v["com"][...] = com
-        pk = self._pk
-        return b"".join((self._head, pk(int(tick)), self._k_tns, pk(int(t_ns)), self._k_wall, pk(int(t_wall_ns)),
-                         self._buf))
+        return True
 
     def _cut_setup(self, S: int, J: int, parent, child, pk) -> None:
         """The per-key messages' plan: after its head (the same for every joint, or every segment, up to

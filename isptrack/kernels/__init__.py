@@ -29,12 +29,13 @@ of them are compiled here with numba (an optional dependency: ``pip install 'isp
   :func:`align_reads`, a replay's reads of one device in one call (``ClockAligner.update_reads``);
 - :func:`read_rows`: a usual read in one call (the scan, the clock, the rows: ``PortManager._read``'s
   three steps), and :func:`replay_due` and :func:`replay_gather`, a replay's due rows taken each tick
-  (``ReplayFeeder.feed``).
+  (``ReplayFeeder.feed``);
+- :func:`frame_fill`: a tick's frame written into its msgpack template (``FramePacker.pack``).
 
 Each is the numpy reference's arithmetic written out per segment, in a module named after the one it
 mirrors (``kernels.rotations``, ``kernels.zhu2004``, ``kernels.body``, ``kernels.tracker``, ``kernels.locomotion``,
-``kernels.functional``, ``kernels.protocol``, ``kernels.align``, ``kernels.reading``); the tests hold
-the two to 1e-12, over every tunable of the filter.
+``kernels.functional``, ``kernels.protocol``, ``kernels.align``, ``kernels.reading``, ``kernels.messages``); the
+tests hold the two to 1e-12, over every tunable of the filter.
 Three ways to run them, chosen once at import (:data:`BACKEND`):
 
 - ``"aot"``: compiled ahead of time into an extension module next to these files (``isptrack kernels
@@ -66,9 +67,9 @@ KERNELS = ("pose", "queue_push", "queue_take", "chain_transitions", "zhu_batch",
            "zhu_step", "isp_scan", "align_feed", "align_map", "envelope_line", "feet_scan", "field_watch",
            "foot_lock", "loco_update", "axis_add", "read_rows", "zhu_update", "align_reads", "heading_turns",
            "zhu_turn_heading", "replay_due", "replay_gather",
-           "zhu_tick_orientation", "com", "watch_step")
-_SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "protocol.py", "reading.py", "rotations.py",
-            "tracker.py", "zhu2004.py")
+           "zhu_tick_orientation", "com", "watch_step", "frame_fill")
+_SOURCES = ("align.py", "body.py", "functional.py", "locomotion.py", "messages.py", "protocol.py", "reading.py",
+            "rotations.py", "tracker.py", "zhu2004.py")
 
 
 def aot_module_name() -> str:
@@ -184,6 +185,7 @@ else:  # (names the ahead-of-time branch sets too: hence F401)
     from isptrack.kernels.body import pose  # noqa: E402, F401
     from isptrack.kernels.functional import axis_add  # noqa: E402, F401
     from isptrack.kernels.locomotion import com, foot_lock, loco_update  # noqa: E402, F401
+    from isptrack.kernels.messages import frame_fill  # noqa: E402, F401
     from isptrack.kernels.protocol import isp_scan  # noqa: E402, F401
     from isptrack.kernels.reading import read_rows, replay_due, replay_gather  # noqa: E402, F401
     from isptrack.kernels.tracker import feet_scan, field_watch, heading_turns, watch_step  # noqa: E402, F401

@@ -59,6 +59,15 @@ def _calls() -> None:
     lo.state.contact[:] = True
     pose = b.pose(np.tile(np.eye(3), (len(SEGMENTS), 1, 1)))
     lo.lock(pose.R_world_seg, pose.p_prox)
+    from isptrack import messages  # a tick's frame (FramePacker.pack), as service.zapi packs it
+    segs = list(SEGMENTS)
+    fp = messages.FramePacker("b", segs, segs[1:], segs[:-1], segs[1:], contact=True, com=True, compiled=True)
+    fp.pack(0, 0, 0, pose.quat, pose.p_prox, pose.p_dist, np.ones(len(segs), dtype=bool),
+            np.zeros(len(segs), dtype=np.uint8), pose.joint_angle, pose.joint_axis, np.ones(len(segs) - 1, dtype=bool),
+            pose.joint_limit, np.ones(2, dtype=bool), np.zeros(2), np.zeros(3))
+    fp.pack(0, 0, 0, pose.quat, pose.p_prox, pose.p_dist, np.ones(len(segs), dtype=bool),   # no contacts
+            np.zeros(len(segs), dtype=np.uint8), pose.joint_angle, pose.joint_axis, np.ones(len(segs) - 1, dtype=bool),
+            pose.joint_limit)
     from isptrack.functional import AxisStats
     eye = np.tile(np.eye(3), (len(SEGMENTS), 1, 1))
     AxisStats(list(SEGMENTS), compiled=True).add_sensor(eye, eye, 0.02, np.ones(len(SEGMENTS), dtype=bool))
