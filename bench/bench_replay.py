@@ -79,7 +79,8 @@ def replay(base: Path | None, rec: Path, cfg: Path, out: Path, state: Path) -> f
     if base is None:
         cmd = [str(BIN / "isptrackd")]
     else:
-        cmd = [sys.executable, "-c", "from service.daemon import main; main()"]
+        cmd = ([sys.executable, "-m", "service.isptrackd"] if (base / "service" / "isptrackd.py").exists() else
+               [sys.executable, "-c", "from service.daemon import main; main()"])     # (releases before it)
         env["PYTHONPATH"] = str(base)
     t = time.monotonic()
     subprocess.run(cmd + ["--replay", str(rec), "--fast", "--config", str(cfg), "--frames-out", str(out),

@@ -22,8 +22,13 @@ def key(subject: str, *parts: str) -> str:
     return "/".join(("body", subject) + parts)
 
 
+# defer_build: each model's validator is made at its first use, by a consumer; the daemon, which imports
+# this module for frame_dict and FramePacker and never validates, does not make them (6 ms of its start)
+_CONFIG = ConfigDict(extra="allow", defer_build=True)
+
+
 class _Msg(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    model_config = _CONFIG
     v: Literal[1]
 
 
@@ -104,7 +109,7 @@ class SegmentMsg(_Msg):
 
 
 class IspStatus(BaseModel):
-    model_config = ConfigDict(extra="allow")
+    model_config = _CONFIG
     segment: str
     rate_hz: float
     lost: int
@@ -129,7 +134,7 @@ class Status(_Msg):
 class Health(BaseModel):
     """``body/<subject>/health`` reply (JSON)."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = _CONFIG
     v: Literal[1]
     subject: str
     state: Literal["starting", "running", "degraded", "stopping"]
@@ -146,6 +151,7 @@ class RawBatch(BaseModel):
     segment decoded since the last batch, each exactly a raw recording's sample record
     (isptrack/recording.py: ``seg, dev, rx, t_us, rs, v``)."""
 
+    model_config = ConfigDict(defer_build=True)
     v: Literal[1]
     seg: str
     records: list[dict]

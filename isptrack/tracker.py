@@ -233,16 +233,16 @@ class Tracker:
         the first's; -1: none) and counts (S,). Sets ``last_ns`` and ``gyr`` from the newest taken."""
         n = self._p1 - start
         Kmax = int(n.max()) if self.S else 0
-        rows, dt = np.zeros((self.S, Kmax, WIDTH)), np.full((self.S, Kmax), 1e-6)   # padding: 1e-6 s, as clipped
-        if Kmax == 0:
-            return rows, dt, self._zeros
-        if self.compiled:
-            counts = np.empty(self.S, dtype=np.int64)
+        if self.compiled and Kmax:              # the kernel writes the padding too
+            rows, dt, counts = np.empty((self.S, Kmax, WIDTH)), np.empty((self.S, Kmax)), np.empty(self.S, np.int64)
             K = kernels.queue_take(self._pend, kernels.arg(start, np.int64), self._p1, float(t_ns),
                                    kernels.arg(prev_ns, np.int64), rows, dt, counts, self.last_ns, self.gyr)
             if K == Kmax:
                 return rows, dt, counts
             return np.ascontiguousarray(rows[:, :K]), dt[:, :K], counts     # contiguous: what the kernels take
+        rows, dt = np.zeros((self.S, Kmax, WIDTH)), np.full((self.S, Kmax), 1e-6)   # padding: 1e-6 s, as clipped
+        if Kmax == 0:
+            return rows, dt, self._zeros
         ar = self._ar[:Kmax]
         idx = np.minimum(start[:, None] + ar, self._pend.shape[1] - 1)
         win = self._pend[self._seg[:, None], idx]                       # (S, K, WIDTH), a copy

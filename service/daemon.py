@@ -416,7 +416,7 @@ class Daemon:
                     wait = (real0 + (deadline - t0) - time.monotonic_ns()) / 1e9
                     if wait > 0 and self.stop_event.wait(wait):
                         break
-                rp.feed(deadline)
+                rp.feed(deadline, self.tracker.push_many)     # the batch path: into the tracker, as drained
                 if rp.done and len(store) == 0 and self.tracker.pending() == 0:
                     break
             else:
@@ -424,7 +424,8 @@ class Daemon:
                 if wait > 0 and self.stop_event.wait(wait):
                     break
             start = time.monotonic_ns()
-            self.ports.tick_begins()
+            if rp is None:                              # (a replay has no reading thread to hold back)
+                self.ports.tick_begins()
             store.drain_into(self.tracker.push_many)
             if auto is not None:
                 delay = self.delay_ns = auto.step()
@@ -470,7 +471,8 @@ class Daemon:
                 threading.Thread(target=self._save_clocks, args=(self._clocks_snapshot(),), name="isptrack-clocks",
                                  daemon=True).start()
             end = time.monotonic_ns()
-            self.ports.tick_ends()
+            if rp is None:
+                self.ports.tick_ends()
             ls.late_us.append((start - deadline) / 1e3)
             ls.work_us.append((end - start) / 1e3)
             ls.ticks += 1
@@ -490,9 +492,10 @@ class Daemon:
             self.ports.next_tick_ns = t0 + k * period     # the I/O thread starts no read just before it
 
     def _handle_calibration(self, res, auto: bool) -> None:
-        while True:
+        q = self.calib_requests
+        while q.queue:                   # a peek without the lock (get_nowait's Empty costs 1 us a tick)
             try:
-                req = self.calib_requests.get_nowait()
+                req = q.get_nowait()
             except queue.Empty:
                 break
             if not req.claim():          # its query timed out and was answered: it must not run late
@@ -544,8 +547,10 @@ class Daemon:
                     self.ports.start()
                 systemd.notify("READY=1")
                 # everything made so far (modules, kernels, sessions) leaves the collector's generations:
-                # its full collections then walk only what the loop makes, and pause the loop less
-                gc.collect()
+                # its full collections then walk only what the loop makes, and pause the loop less (a fast
+                # replay, which no pause delays, freezes without the collection first: 7 ms of its start)
+                if self.replay is None or not self.replay.fast:
+                    gc.collect()
                 gc.freeze()
                 # counted once: gc.get_freeze_count() walks the frozen objects (4 ms for ~300,000), too long
                 # for the loop's thread to do at every health report

@@ -537,11 +537,13 @@ class PortManager(Reader):
         self._ingest_rows(d, make_rows(host, gyr, acc, mag), t_rx)
         return host
 
-    def ingest_many(self, rows: np.ndarray, counts: np.ndarray) -> None:
+    def ingest_many(self, rows: np.ndarray, counts: np.ndarray, into=None) -> None:
         """Samples of every segment at once, their host times already mapped (a replay's tick,
         ``service.replay``): rows (S, K, WIDTH) in the store's segment order, of which the first counts[i]
         (S,) are segment i's, modified in place. As :meth:`_ingest_rows` for each: a capture's copy, the
-        sensor calibration (bit for bit ``apply_rows``'s), the segment's buffer. Counters are the caller's."""
+        sensor calibration (bit for bit ``apply_rows``'s), the segment's buffer, or ``into(rows, counts)``
+        instead (``Tracker.push_many``: a replay's loop, which feeds the tracker on its own thread, skips the
+        buffer's copy). Counters are the caller's."""
         if self._captures:
             for seg, cap in list(self._captures.items()):
                 i = self.store.index[seg]
@@ -559,7 +561,7 @@ class PortManager(Reader):
             sub = rows[idx]
             apply_rows_many(sub, params)
             rows[idx] = sub
-        self.store.push_many(rows, counts)
+        (self.store.push_many if into is None else into)(rows, counts)
 
     def _ingest_rows(self, d: DeviceStats, rows: np.ndarray, t_rx: int) -> None:
         """:meth:`ingest` from the rows on: a capture's copy, the sensor calibration, the segment's buffer."""

@@ -162,8 +162,9 @@ class ReplayFeeder:
             self._proc = None
         self.f.close()
 
-    def feed(self, until_ns: int) -> None:
-        """Hand over every record due by ``until_ns`` (a tick's deadline, monotonic ns)."""
+    def feed(self, until_ns: int, into=None) -> None:
+        """Hand over every record due by ``until_ns`` (a tick's deadline, monotonic ns): to the port manager's
+        buffer, or the batch path's straight to ``into(rows, counts)`` (the loop's ``Tracker.push_many``)."""
         if not self.batch:
             return self._feed_each(until_ns)
         while self._ahead < until_ns and not self._eof:
@@ -175,7 +176,7 @@ class ReplayFeeder:
             if K:
                 rows = np.empty((len(counts), K, WIDTH))
                 kernels.replay_gather(self._rows, self._cursor, counts, rows)
-                self.ports.ingest_many(rows, counts)
+                self.ports.ingest_many(rows, counts, into)
                 self.samples += int(counts.sum())
         else:
             ends = np.searchsorted(self._keys, self._seg_key + u, side="right")
@@ -185,7 +186,7 @@ class ReplayFeeder:
                 if K > len(self._ar):
                     self._ar = np.arange(2 * K)
                 idx = np.minimum(self._cursor[:, None] + self._ar[:K], len(self._rows) - 1)
-                self.ports.ingest_many(self._rows[idx], counts)
+                self.ports.ingest_many(self._rows[idx], counts, into)
                 self._cursor = ends
                 self.samples += int(counts.sum())
         if self._eof and (self._cursor == self._end).all():

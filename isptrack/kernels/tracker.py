@@ -25,8 +25,8 @@ def queue_push(pend, p1, rows, counts):
 def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr):
     """From each segment's queue pend[i, start[i]:limit[i]], the rows up to the first later than t_ns,
     into rows (S, K, WIDTH), their intervals since the previous sample into dt (S, K) (prev_ns (S,) for the
-    first; 1e-6 s without one; clipped to [1e-6, 1] s; both arrays left as they are past each count) and
-    counts (S,); the newest taken row's time and gyro into last_ns (S,) and gyr (S, 3). Returns the
+    first; 1e-6 s without one; clipped to [1e-6, 1] s; past each count, rows 0 and dt 1e-6: the padding)
+    and counts (S,); the newest taken row's time and gyro into last_ns (S,) and gyr (S, 3). Returns the
     largest count."""
     K = 0
     for i in range(pend.shape[0]):
@@ -43,6 +43,10 @@ def queue_take(pend, start, limit, t_ns, prev_ns, rows, dt, counts, last_ns, gyr
             prev = t
             n += 1
         counts[i] = n
+        for k in range(n, rows.shape[1]):
+            for c in range(WIDTH):
+                rows[i, k, c] = 0.0
+            dt[i, k] = 1e-6
         if n:
             last_ns[i] = np.int64(rows[i, n - 1, T])
             for c in range(3):
