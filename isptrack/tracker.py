@@ -167,6 +167,7 @@ class Tracker:
         self._timed_bits = np.array([FLAG_RECOVERING, FLAG_HEADING_HELD], dtype=np.uint8)[:, None]
         self._timed = np.zeros((2, self.S), dtype=np.int64)
         self._recover_ticks, self._held_ticks = self._timed      # views: each watch writes its own row
+        self._timed_on = False            # whether any may be set: a Python bool, where _timed.any() costs 1 us
         self.recoveries = np.zeros(self.S, dtype=np.int64)
         # relative heading held by the knees: a pack whose field departs from the one it learned (a magnet
         # near the thigh) takes its heading from its hinge neighbour (their x axes coincide)
@@ -337,10 +338,11 @@ class Tracker:
                 self.refine()
         pose = self.body.pose(R_seg)
         flags = f.flags | self._mount_flags
-        if self._timed.any():
+        if self._timed_on:
             on = np.where(self._timed > 0, self._timed_bits, 0).astype(np.uint8)
             flags = flags | on[0] | on[1]
             np.maximum(self._timed - 1, 0, out=self._timed)
+            self._timed_on = bool(self._timed.any())
         res = TickResult(self.tick_no, t_ns, pose, valid, flags, consumed, self.last_ns.copy())
         if self.locomotion is not None:
             try:
@@ -442,6 +444,7 @@ class Tracker:
         restart = (quasi & (self._quiet >= 0.1) & (self._lost | (self._disagree > self.recover_s))
                    & f.initialised)
         self._recover_ticks[self._lost & ~restart] = np.maximum(self._recover_ticks[self._lost & ~restart], 1)
+        self._timed_on = True
         if restart.any() and hasattr(f, "reset"):
             f.reset(restart, acc, mag)
             self.recoveries += restart
@@ -515,6 +518,7 @@ class Tracker:
             f.turn_heading(turn)
             self.heading_held += held * span
             self._held_ticks[held] = max(self.hold, 1) + 1
+            self._timed_on = True
         return R_ws
 
     def warm_up(self) -> None:

@@ -406,7 +406,10 @@ class Zhu2004:
         counts = np.asarray(counts)
         if not self.compiled:
             return self.update_many(rows[:, :, GYR], rows[:, :, ACC], rows[:, :, MAG], dt, counts)
-        _, run = self._start(rows[:, 0, GYR], rows[:, 0, ACC], rows[:, 0, MAG], counts > 0)
+        if self._all_init:                  # the steady state (_start's first branch), without its three views
+            run = counts > 0
+        else:
+            _, run = self._start(rows[:, 0, GYR], rows[:, 0, ACC], rows[:, 0, MAG], counts > 0)
         a = kernels.arg
         kernels.zhu_update(a(rows), a(dt), a(counts, np.int64), a(run, np.bool_), self.coef.gyr_prev_weight,
                            self.p.lever_tau_s > 0, self.coef, self._ridge, self._eye3_b, *self.state.arrays())
