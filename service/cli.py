@@ -50,6 +50,8 @@ TOOLS: dict[str, tuple[str, str]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    from service.isptrackd import single_threaded_blas
+    single_threaded_blas()               # (the simulator, the viewer and the rest: small matrices too)
     from service.systemd import setup_logging
 
     argv = sys.argv[1:] if argv is None else list(argv)

@@ -14,6 +14,17 @@ from typing import NamedTuple
 SOCKET_BYTES = 1 << 20      # the chunks' socket's buffers (where the system allows as much)
 
 
+def single_threaded_blas() -> None:
+    """One thread for numpy's OpenBLAS in this process and the processes it starts (the I/O process, a
+    replay's reading process), unless the environment says otherwise; before numpy is imported.
+
+    Every matrix here is 3 x 3 to 9 x 9: BLAS's threads never have work. But OpenBLAS starts one per core at
+    numpy's import, and each spins (sched_yield) for some 0.1 s of a core before it sleeps: on two cores
+    the daemon's and its reading process's spinners took the core the other process needed. A fast replay
+    started in 0.17 s instead of 0.22 s, with 0.20 s of CPU instead of 0.31 (docs/daemon.md)."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 class Reader(NamedTuple):
     """A started read-ahead process and the daemon's end of the socket its chunks come down."""
     proc: subprocess.Popen
@@ -50,6 +61,7 @@ def _fast_replay(argv: list[str]) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    single_threaded_blas()
     reader = start_reader() if _fast_replay(argv) else None
     try:
         from service.daemon import main as daemon_main
