@@ -55,6 +55,17 @@ def start_reader() -> Reader:
     return Reader(proc, ours)
 
 
+def no_openssl_hashing() -> None:
+    """Keep OpenSSL's libcrypto out of the daemon: its 3.3 MB are resident in every process that loads it,
+    and nothing here hashes with it. pydantic imports ``secrets``, whose ``hmac`` imports ``hashlib``, which
+    loads ``_hashlib`` (OpenSSL's bindings) when it can; without it, ``hashlib`` and ``hmac`` use Python's own
+    implementations (md5, sha1, sha2, sha3, blake2), as on a build without OpenSSL. zenoh's TLS is its own
+    (rustls, in its extension), and no certificate goes through Python's ``ssl``. Before any import of
+    ``hashlib``; not where it is imported already."""
+    if "hashlib" not in sys.modules and "_hashlib" not in sys.modules:
+        sys.modules["_hashlib"] = None       # an import of it then fails: hashlib's and hmac's fallback
+
+
 def _fast_replay(argv: list[str]) -> bool:
     return "--fast" in argv and any(a == "--replay" or a.startswith("--replay=") for a in argv)
 
@@ -62,6 +73,7 @@ def _fast_replay(argv: list[str]) -> bool:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     single_threaded_blas()
+    no_openssl_hashing()
     reader = start_reader() if _fast_replay(argv) else None
     try:
         from service.daemon import main as daemon_main

@@ -218,6 +218,8 @@ def test_health_and_status(run):
     # which zenoh would put in a 16 MiB shared pool: the daemon keeps that transport off (zenoh.shared_memory)
     maps = open(f"/proc/{run.daemon.pid}/maps").read()
     assert ".zenoh" not in maps, [x for x in maps.splitlines() if ".zenoh" in x]
+    # nor OpenSSL's libcrypto, 3.3 MB that pydantic's import of hashlib would load (no_openssl_hashing)
+    assert "libcrypto" not in maps, [x for x in maps.splitlines() if "libcrypto" in x]
     # the loop stays on its grid: every slot since the first tick was either ticked or counted skipped
     # (how many ticks overran depends on the machine's load: a shared CI runner once saw 11 %, and timing
     # goals belong to bench/bench_daemon.py)

@@ -177,21 +177,32 @@ def _jit(f):
 
 # the kernels: the ahead-of-time module's functions when it is loaded (the Python sources of the kernels are
 # then not imported at all: some 25 ms less at every process's start), else the functions of the modules
-# they mirror (imported after _jit, which they use)
+# they mirror: imported now for the JIT (after _jit, which they use), and at first use for numpy's (whose
+# objects never call them: the numpy-only daemon and its I/O process do without their code and time)
+_HOME = {"align_feed": "align", "align_map": "align", "align_reads": "align", "envelope_line": "align", "pose": "body",
+         "axis_add": "functional", "com": "locomotion", "foot_lock": "locomotion", "loco_update": "locomotion",
+         "frame_fill": "messages", "isp_scan": "protocol", "read_rows": "reading", "replay_due": "reading",
+         "replay_gather": "reading", "feet_scan": "tracker", "field_watch": "tracker", "heading_turns": "tracker",
+         "watch_step": "tracker", "queue_push": "tracker", "queue_take": "tracker", "chain_transitions": "zhu2004",
+         "zhu_batch": "zhu2004", "zhu_gather": "zhu2004", "zhu_step": "zhu2004", "zhu_orientation": "zhu2004",
+         "zhu_tick_orientation": "zhu2004", "zhu_turn_heading": "zhu2004", "zhu_update": "zhu2004"}
+
+
+def _kernel(name: str):
+    import importlib
+    return getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
+
+
 if _aot is not None:
     globals().update({_n: getattr(_aot, _n) for _n in KERNELS})
-else:  # (names the ahead-of-time branch sets too: hence F401)
-    from isptrack.kernels.align import align_feed, align_map, align_reads, envelope_line  # noqa: E402, F401, I001
-    from isptrack.kernels.body import pose  # noqa: E402, F401
-    from isptrack.kernels.functional import axis_add  # noqa: E402, F401
-    from isptrack.kernels.locomotion import com, foot_lock, loco_update  # noqa: E402, F401
-    from isptrack.kernels.messages import frame_fill  # noqa: E402, F401
-    from isptrack.kernels.protocol import isp_scan  # noqa: E402, F401
-    from isptrack.kernels.reading import read_rows, replay_due, replay_gather  # noqa: E402, F401
-    from isptrack.kernels.tracker import feet_scan, field_watch, heading_turns, watch_step  # noqa: E402, F401
-    from isptrack.kernels.tracker import queue_push, queue_take  # noqa: E402, F401
-    from isptrack.kernels.zhu2004 import chain_transitions, zhu_batch, zhu_gather, zhu_step  # noqa: E402, F401
-    from isptrack.kernels.zhu2004 import zhu_orientation, zhu_tick_orientation  # noqa: E402, F401
-    from isptrack.kernels.zhu2004 import zhu_turn_heading, zhu_update  # noqa: E402, F401
+elif numba is not None:
+    globals().update({_n: _kernel(_n) for _n in KERNELS})
+else:
+    def __getattr__(name: str):
+        """A kernel's Python function, imported at its first use (the numpy backend: tests and references)."""
+        if name in _HOME:
+            f = globals()[name] = _kernel(name)
+            return f
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = ["ENABLED", "BACKEND", "REASON", "KERNELS", "status", "describe", "use", "arg", "aot_module_name", *KERNELS]
