@@ -4,24 +4,22 @@ receive times (``isptrackd --replay FILE [--fast]``, docs/recording.md).
 A record (one read of one ISP) is due at the first tick whose deadline is at least its receive time and
 every earlier record's (the file's order: a record never overtakes one before it). The records are read
 ahead of the loop (:class:`ReadAhead`: a second of them with ``--fast``, a tenth in real time), each
-segment's reads mapped to host time in one call (``ClockAligner.update_reads``) and made into rows at
-once; each tick then takes every segment's due rows with one search and one gather
-(``PortManager.ingest_many``). With ``--fast`` the reading ahead runs in a process of its own (``python
--m service.replay_reader``, its chunks sent down a socket and taken off it by a thread, at most two ahead), on
-the machine's other core. The frames are bit for bit those of feeding the records one by one through
-``PortManager.ingest`` as the live reader does (``batch=False``, the reference: tests/test_record.py holds
-the three to the same rows tick by tick). What runs ahead is only what health shows of the clocks and the
-sample counts: up to one read-ahead.
+segment's reads mapped to host time in one call (``ClockAligner.update_reads``) and made into rows at once;
+each tick then takes every segment's due rows with one search and one gather (``PortManager.ingest_many``).
+With ``--fast`` the reading ahead runs in a process of its own (``python -m service.replay_reader``, its
+chunks sent down a socket, which holds the next while the loop works through the last, and taken off it by
+the loop), on the machine's other core. The frames are bit for bit those of feeding the records one by one
+through ``PortManager.ingest`` as the live reader does (``batch=False``, the reference: tests/test_record.py
+holds the three to the same rows tick by tick). What runs ahead is only what health shows of the clocks and
+the sample counts: up to one read-ahead.
 """
 
 from __future__ import annotations
 
 import json
 import pickle
-import queue
 import socket
 import subprocess
-import threading
 
 import numpy as np
 
@@ -121,38 +119,23 @@ class ReplayFeeder:
             self._proc.stdin.write(json.dumps({"path": path, "segments": sorted(self.devs),
                                                "start_ns": self.t0, "step_ns": self._step}).encode() + b"\n")
             self._proc.stdin.close()
-            # a thread takes the chunks off the socket as they come (the read waits without the interpreter
-            # lock), at most two ahead; the loop only picks them up
-            self._chunks: queue.Queue = queue.Queue(maxsize=2)
-            self._closing = threading.Event()
-            self._rx = threading.Thread(target=self._receive, name="isptrack-replay", daemon=True)
-            self._rx.start()
+            # the loop takes each chunk off the socket when it needs it: the process wrote it into the
+            # socket's buffers meanwhile (docs/daemon.md: a receiving thread, which took them as they came,
+            # made the loop's zenoh puts wait on the interpreter lock for some 10 % of the replay)
         elif batch:
             self._ra = ReadAhead(self.records, self.devs)
 
-    def _receive(self) -> None:
-        """The receiving thread: each chunk unpickled off the socket into the queue; at the end (or on an
-        error) the exception that :meth:`_next` raises."""
-        while not self._closing.is_set():
-            try:
-                msg = pickle.loads(_recv_exactly(self._sock, _LEN.unpack(_recv_exactly(self._sock, _LEN.size))[0]))
-            except (EOFError, pickle.UnpicklingError, OSError, ValueError) as e:
-                code = self._proc.poll()
-                msg = ReplayError(f"the replay's reading process ended before the recording did "
-                                  f"({type(e).__name__}; exit status {code if code is not None else 'none yet'})")
-            while not self._closing.is_set():
-                try:
-                    self._chunks.put(msg, timeout=0.2)
-                    break
-                except queue.Full:
-                    continue
-            if isinstance(msg, Exception) or msg[1]:
-                return
+    def _receive(self):
+        """The next chunk off the socket, unpickled; :class:`ReplayError` where the process ended first."""
+        try:
+            return pickle.loads(_recv_exactly(self._sock, _LEN.unpack(_recv_exactly(self._sock, _LEN.size))[0]))
+        except (EOFError, pickle.UnpicklingError, OSError, ValueError) as e:
+            code = self._proc.poll()
+            raise ReplayError(f"the replay's reading process ended before the recording did "
+                              f"({type(e).__name__}; exit status {code if code is not None else 'none yet'})") from e
 
     def close(self) -> None:
         if self._proc is not None:
-            self._closing.set()
-            self._rx.join(1.0)                  # it sees the flag within 0.2 s, or is waiting on the socket
             self._sock.close()                  # the process's next write fails: it exits
             try:
                 self._proc.wait(5)
@@ -199,10 +182,7 @@ class ReplayFeeder:
             new = self._ra.read(limit)
             self.bad_records = self._ra.bad
             return limit, self._ra.eof, new
-        msg = self._chunks.get()
-        if isinstance(msg, Exception):
-            raise msg
-        reached, eof, new, status, self.bad_records = msg
+        reached, eof, new, status, self.bad_records = self._receive()
         for seg, st in status.items():       # what health shows: the process's clocks and counters
             d = self.devs[seg]
             d.serial, d.samples, d.rate_hz, d.aligner = st["serial"], st["samples"], st["rate_hz"], _ClockView(st)
