@@ -7,6 +7,7 @@ with the pydantic models here: ``Frame.model_validate(msgpack.unpackb(payload))`
 
 from __future__ import annotations
 
+import sys
 from typing import Literal
 
 import msgpack
@@ -23,7 +24,7 @@ def key(subject: str, *parts: str) -> str:
 
 
 # defer_build: each model's validator is made at its first use, by a consumer; the daemon, which imports
-# this module for frame_dict and FramePacker and never validates, does not make them (6 ms of its start)
+# this module for frame_dict and FramePacker and never validates, does not make them (3 ms of its start)
 _CONFIG = ConfigDict(extra="allow", defer_build=True)
 
 
@@ -220,9 +221,10 @@ class FramePacker:
     every float as a float64 (0xcb and 8 bytes), every bool in one byte and the flags (< 128) as positive
     fixints, so each value has its place in a template, and a tick writes each field with one numpy
     assignment (a strided big-endian view of the template), or all of them in one compiled call
-    (``kernels.frame_fill``, where ``compiled``: by default whether the kernels run; 7 us a frame against
-    1.5 us). Only the three integers at the head (tick, t_ns, t_wall_ns) change width; they are packed on
-    their own. A frame whose flags reach 128 (no flag does) is packed the general way instead."""
+    (``kernels.frame_fill``, where ``compiled``: by default whether the kernels run; 3.5 us a frame against
+    5.4 us, its checks included). Only the three integers at the head (tick, t_ns, t_wall_ns) change
+    width; they are packed on their own. A frame whose flags reach 128 (no flag does) is packed the general
+    way instead."""
 
     def __init__(self, subject: str, segments: list[str], joints: list[str], parent: list[str], child: list[str],
                  contact: bool = False, com: bool = False, compiled: bool | None = None):
@@ -290,7 +292,7 @@ class FramePacker:
                        for name, off, shape, strides, dtype in fields}
         # the same for the kernel: the template's bytes, and where each field's first value starts (-1: absent)
         from isptrack import kernels  # here: consumers import this module for its models alone
-        self.compiled = kernels.use(compiled)
+        self.compiled = kernels.use(compiled) and sys.byteorder == "little"    # (the kernel reverses bytes)
         self._fill_kernel = kernels.frame_fill if self.compiled else None
         self._u8 = np.frombuffer(self._buf, dtype=np.uint8)
         at = {name: off for name, off, *_ in fields}
