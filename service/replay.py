@@ -121,7 +121,7 @@ class ReplayFeeder:
             self._proc.stdin.close()
             # the loop takes each chunk off the socket when it needs it: the process wrote it into the
             # socket's buffers meanwhile (docs/daemon.md: a receiving thread, which took them as they came,
-            # made the loop's zenoh puts wait on the interpreter lock for some 10 % of the replay)
+            # made the loop's zenoh puts wait on the interpreter lock: 3-8 % of the replay)
         elif batch:
             self._ra = ReadAhead(self.records, self.devs)
 

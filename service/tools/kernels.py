@@ -65,9 +65,6 @@ def _calls() -> None:
     fp.pack(0, 0, 0, pose.quat, pose.p_prox, pose.p_dist, np.ones(len(segs), dtype=bool),
             np.zeros(len(segs), dtype=np.uint8), pose.joint_angle, pose.joint_axis, np.ones(len(segs) - 1, dtype=bool),
             pose.joint_limit, np.ones(2, dtype=bool), np.zeros(2), np.zeros(3))
-    fp.pack(0, 0, 0, pose.quat, pose.p_prox, pose.p_dist, np.ones(len(segs), dtype=bool),   # no contacts
-            np.zeros(len(segs), dtype=np.uint8), pose.joint_angle, pose.joint_axis, np.ones(len(segs) - 1, dtype=bool),
-            pose.joint_limit)
     from isptrack.functional import AxisStats
     eye = np.tile(np.eye(3), (len(SEGMENTS), 1, 1))
     AxisStats(list(SEGMENTS), compiled=True).add_sensor(eye, eye, 0.02, np.ones(len(SEGMENTS), dtype=bool))
