@@ -426,7 +426,8 @@ class Daemon:
             start = time.monotonic_ns()
             if rp is None:                              # (a replay has no reading thread to hold back)
                 self.ports.tick_begins()
-            store.drain_into(self.tracker.push_many)
+            if rp is None or not rp.batch:              # (a batch replay fed the tracker itself, above)
+                store.drain_into(self.tracker.push_many)
             if auto is not None:
                 delay = self.delay_ns = auto.step()
             t_inst = deadline - delay

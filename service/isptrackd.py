@@ -33,9 +33,9 @@ class Reader(NamedTuple):
 
 def start_reader() -> Reader:
     """The read-ahead process of a fast replay, waiting for its set-up on stdin (service.replay_reader). Its
-    stdout is one end of a stream socket pair, not a pipe: a whole chunk is then taken with one
-    ``recv(MSG_WAITALL)``, which takes the interpreter lock once, where a pipe's reads took it at each part of
-    a chunk the process had written (the loop lost some 10 us at each frame it published). Never numba (as the
+    stdout is one end of a stream socket pair, not a pipe: its buffers hold the next chunk while the loop
+    works through the last, and the loop takes it whole with one ``recv(MSG_WAITALL)`` (a pipe's reads took
+    the interpreter lock at each part of a chunk the process had written). Never numba (as the
     I/O process): the ahead-of-time kernels, else numpy, whose clock alignment is the compiled one's bit for
     bit (tests/test_kernels.py)."""
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
