@@ -138,6 +138,8 @@ class BodyConfig(_Model):
     accel_aid: bool = Field(True, description="with anchor contacts: the body's horizontal acceleration, from the "
                                                "root's path, taken out of every accelerometer before the fusion "
                                                "(better tilt in walks and stairs; docs/body.md)")
+    heading_hold: bool = Field(True, description="a pack whose magnetometer is disturbed takes its heading from its "
+                                                 "knee neighbour (docs/body.md)")
 
     @field_validator("dimensions")
     @classmethod

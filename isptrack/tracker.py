@@ -183,6 +183,31 @@ class Tracker:
         self._sat_n = np.zeros(self.S, dtype=np.int64)     # the compiled watch's scratch: this step's ...
         self._quasi_u8 = np.zeros(self.S, dtype=np.uint8)  # ... saturated samples, and quasi-static or not
 
+    @classmethod
+    def from_config(cls, cfg, calibration: MountCalibration | None = None, gyr_range_rps=32.767,
+                    compiled: bool | None = None) -> "Tracker":
+        """The tracker ``isptrackd`` runs for configuration ``cfg`` (an :class:`isptrack.config.Config`):
+        its segments, body model, fusion, calibration and body-level features as configured. The daemon,
+        the offline tools and the benches all build it here, so that they measure the same pipeline."""
+        segs = cfg.segments()
+        anchor = cfg.body.anchor
+        body = BodyModel(segs, cfg.body.geometry(), root=cfg.body.root, clamp=cfg.body.clamp_limits,
+                         anchor="stance_foot" if anchor == "stance_foot" else "fixed", compiled=compiled)
+        # contacts and the centre of mass always; the root moves with the contacts unless it is held
+        contacts = anchor == "contacts" and body.pin is None
+        f = cfg.fusion
+        kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
+                                ("acc_noise_mps2_rthz", f.acc_noise_mps2_rthz),
+                                ("mag_noise_ut_rthz", f.mag_noise_ut_rthz)) if v is not None}
+        return cls(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
+                   params=fusion.make_params(f.method, **kw), body=body, calibration=calibration,
+                   still_s=cfg.calibration.still_s, loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz,
+                   functional=cfg.calibration.functional, gyr_range_rps=gyr_range_rps,
+                   locomotion="contacts" if contacts else "fixed",
+                   locomotion_params=None if cfg.body.foot_lock else LocomotionParams(lock_max_m=0.0),
+                   accel_aid=cfg.body.accel_aid and contacts, hold_heading=cfg.body.heading_hold,
+                   compiled=compiled)
+
     def push(self, i: int, rows: np.ndarray) -> None:
         """Queue samples of segment ``i``: rows (n, WIDTH) of isptrack.rows ([t_host_ns, gyr, acc, mag])."""
         n = len(rows)

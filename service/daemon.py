@@ -72,30 +72,17 @@ class Daemon:
         segs = cfg.segments()
         self.segments = segs
         self.seg_index = {s: i for i, s in enumerate(segs)}
-        geom = cfg.body.geometry()
         anchor = cfg.body.anchor
-        body = BodyModel(segs, geom, root=cfg.body.root, clamp=cfg.body.clamp_limits,
-                         anchor="stance_foot" if anchor == "stance_foot" else "fixed")
+        pinned = cfg.body.root in ("foot_l", "foot_r") and cfg.body.root in segs
         # contacts and the centre of mass always; the root moves with the contacts unless it is held
-        self.root_mode = anchor if anchor != "contacts" or body.pin is None else "fixed"
-        f = cfg.fusion
-        kw = {k: v for k, v in (("gyr_noise_rps_rthz", f.gyr_noise_rps_rthz),
-                                ("acc_noise_mps2_rthz", f.acc_noise_mps2_rthz),
-                                ("mag_noise_ut_rthz", f.mag_noise_ut_rthz)) if v is not None}
-        params = fusion.make_params(f.method, **kw)
+        self.root_mode = anchor if anchor != "contacts" or not pinned else "fixed"
         self.cal_path = Path(cfg.calibration.file)
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
         self.replay_path = replay
         self.realtime, self.realtime_reason = False, "not started"     # the loop's scheduling (health)
         cal = self._load_calibration() if replay is None else None
-        self.tracker = Tracker(segs, f.method, rate_hz=100.0, timeout_s=cfg.loop.timeout_ms / 1e3,
-                               params=params, body=body, calibration=cal, still_s=cfg.calibration.still_s,
-                               loop_hz=cfg.loop.rate_hz, correct_hz=f.correct_hz,
-                               functional=cfg.calibration.functional, gyr_range_rps=self._gyr_ranges(),
-                               locomotion="contacts" if self.root_mode == "contacts" else "fixed",
-                               locomotion_params=None if cfg.body.foot_lock else LocomotionParams(lock_max_m=0.0),
-                               accel_aid=cfg.body.accel_aid and self.root_mode == "contacts")
+        self.tracker = Tracker.from_config(cfg, calibration=cal, gyr_range_rps=self._gyr_ranges())
         self.functional_proc: dict | None = None     # procedure=functional while it runs
         self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")

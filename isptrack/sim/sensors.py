@@ -117,6 +117,24 @@ def random_mounts(seed: int, max_deg: float = 40.0, root: str = "tilt") -> np.nd
     return rot.rot_axis_angle(ax, ang)
 
 
+MOUNTS = ("any", "askew", "aligned")
+
+
+def mounts(kind: str, seed: int) -> np.ndarray:
+    """Mounting rotations R_seg_sensor (S, 3, 3) of one kind: ``any`` a uniformly random rotation for
+    every pack (as packs are strapped on: a pack on the side of the thigh has its x axis down the leg),
+    ``askew`` 10..30 deg about a random axis, the lower trunk's too (:func:`random_mounts`), ``aligned``
+    the identity (each pack's axes the segment's)."""
+    if kind == "any":
+        q = np.random.default_rng(seed + 2000).normal(size=(S, 4))     # uniform on SO(3) (Shoemake)
+        return rot.matrix_from_quat(q / np.linalg.norm(q, axis=-1, keepdims=True))
+    if kind == "askew":
+        return random_mounts(seed, 30.0, root="any")
+    if kind == "aligned":
+        return np.repeat(np.eye(3)[None], S, axis=0)
+    raise ValueError(f"mount must be one of {', '.join(MOUNTS)}, not {kind!r}")
+
+
 def mount_positions(motion: Motion) -> np.ndarray:
     """Where the packs sit (S, 3), segment frame: mid-segment, 5 cm in front of the bone."""
     g = motion.geometry
@@ -496,4 +514,4 @@ def with_overrides(params, **kw):
 
 
 __all__ = ["BodySim", "SensorParams", "DeviceParams", "Faults", "Disturbance", "EmulatedIsp", "SensorModel",
-           "earth_field", "random_mounts", "mount_positions", "with_overrides"]
+           "earth_field", "random_mounts", "mounts", "MOUNTS", "mount_positions", "with_overrides"]

@@ -1,0 +1,150 @@
+"""Real packs on real people, scored against optical truth: the Kiel recordings (../shared/data/real-imu/,
+bench/real.py) through the daemon's own tracker (``Tracker.from_config`` on the shipped defaults, 13
+segments, the loop at its configured rate), offline, beside VQF (9D, default parameters) on each pack's
+same samples in the same run.
+
+Each recording gets a standing hold before it (the mean of its first still moment plus that moment's
+noise: most trials start moving), the N-pose calibration at the hold's end. Scored: each joint's angle
+from its reference instant (the first where its optical truth exists), angle(R_rel(t0)^T R_rel(t)),
+against the optical one, over every later sample the markers give, per trial and pooled over all samples
+of all trials, by joint kind (knee, hip, ankle, elbow, shoulder, lumbar, neck) and all together.
+
+Each body-level feature is also run switched off (``--variants``): a feature is on by default only where
+the body is better with it. Usage: python bench/bench_real.py [--trials a,b] [--variants default,...]
+[--data DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import real  # noqa: E402
+
+from isptrack import config as cfgmod  # noqa: E402
+from isptrack.tracker import Tracker  # noqa: E402
+
+# name -> configuration overrides (dotted keys)
+VARIANTS = {
+    "default": {},
+    "no-refine": {"calibration.functional": "off"},
+    "no-footlock": {"body.foot_lock": False},
+    "no-accel-aid": {"body.accel_aid": False},
+    "no-heading-hold": {"body.heading_hold": False},
+    "fixed-root": {"body.anchor": "fixed"},
+    "all-off": {"calibration.functional": "off", "body.foot_lock": False, "body.accel_aid": False,
+                "body.heading_hold": False},
+}
+
+
+def config_for(segments: list[str], overrides: dict) -> cfgmod.Config:
+    d = cfgmod.Config().model_dump()
+    d["isp"] = [{"segment": s, "port": f"sim://{s}"} for s in segments]
+    for k, v in overrides.items():
+        a, b = k.split(".")
+        d[a][b] = v
+    return cfgmod.Config.model_validate(d)
+
+
+def run_tracker(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: int) -> dict[str, np.ndarray]:
+    """The tracker over the rows (the hold first), N-pose calibration at the hold's end; each segment's
+    R_world_seg at every optical sample instant (200 Hz, NaN where no tick lands: the loop's own rate)."""
+    tr = Tracker.from_config(cfg)
+    period_ns = int(round(1e9 / cfg.loop.rate_hz))
+    S = len(rows)
+    end_ns = hold_ns + int(n_opt / real.RATE * 1e9)
+    out = np.full((n_opt, S, 3, 3), np.nan)
+    pos = np.zeros(S, dtype=np.int64)
+    times = [r[:, 0] for r in rows]
+    calibrated = False
+    t = 0
+    while t < end_ns:
+        t += period_ns
+        for i in range(S):
+            j = int(np.searchsorted(times[i], t, side="right"))
+            if j > pos[i]:
+                tr.push(i, rows[i][pos[i]:j])
+                pos[i] = j
+        res = tr.tick(t)
+        if not calibrated and t >= hold_ns - 100_000_000:
+            tr.calibrate()
+            calibrated = True
+        k = (t - hold_ns) * real.RATE / 1e9
+        if calibrated and k >= 0 and abs(k - round(k)) < 1e-6 and int(round(k)) < n_opt:
+            out[int(round(k))] = res.pose.R_world_seg
+    return {s: out[:, i] for i, s in enumerate(cfg.segments())}
+
+
+def score(rel_est: dict, rel_opt: dict, k0: dict) -> dict[str, np.ndarray]:
+    """Per joint, the errors (n,) deg of the from-reference angle over the samples both give."""
+    out = {}
+    for j, k in k0.items():
+        a = real.angles_from(rel_opt[j], k)
+        b = real.angles_from(rel_est[j], k)
+        ok = np.isfinite(a) & np.isfinite(b)
+        ok[:k + 1] = False
+        out[j] = np.degrees(b[ok] - a[ok])
+    return out
+
+
+def pooled(errs: list[dict[str, np.ndarray]]) -> dict[str, float]:
+    out = {}
+    for kind in (*real.KINDS, "joints"):
+        e = [x for d in errs for j, x in d.items() if kind == "joints" or j.split("_")[0] == kind]
+        e = np.concatenate(e) if e else np.zeros(0)
+        out[kind] = float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", default=",".join(real.TRIALS))
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--data", default=str(real.DEFAULT_DATA))
+    ap.add_argument("--hold", type=float, default=3.0, help="the standing hold before each recording, s")
+    a = ap.parse_args(argv)
+    data = Path(a.data)
+    if not data.exists():
+        print(f"bench_real: no recordings at {data}; skipped")
+        return 0
+    segments = [s for s in cfgmod.SEGMENTS if s in real.PACKS]
+    variants = a.variants.split(",")
+    allerr = {v: [] for v in ["vqf", *variants]}
+    cols = (*real.KINDS, "joints")
+    print(f"{'trial':16s} {'method':16s} " + " ".join(f"{c:>8s}" for c in cols) + "   (RMS deg, from-reference angles)")
+    t_start = time.perf_counter()
+    for name in a.trials.split(","):
+        tri = real.load_trial(name, data)
+        rows, hold_ns = real.rows_with_hold(tri, segments, a.hold)
+        n_opt = len(next(iter(tri.markers.values())))
+        R_opt = {s: real.optical_frames(tri, s) for s in segments}
+        rel_opt = real.relative(R_opt)
+        k0 = real.reference_instants(rel_opt)
+        nh = int(round(hold_ns * real.RATE / 1e9))
+        Rv = real.vqf_orientations(rows)[nh:nh + n_opt]
+        R_vqf = {s: Rv[:, i] for i, s in enumerate(segments)}
+        results = {"vqf": score(real.relative(R_vqf), rel_opt, k0)}
+        for v in variants:
+            R_est = run_tracker(config_for(segments, VARIANTS[v]), rows, hold_ns, n_opt)
+            results[v] = score(real.relative(R_est), rel_opt, k0)
+        for m, e in results.items():
+            allerr[m].append(e)
+            p = pooled([e])
+            print(f"{name:16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols))
+    print()
+    base = pooled(allerr["vqf"])
+    for m, errs in allerr.items():
+        p = pooled(errs)
+        print(f"{'POOLED':16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols)
+              + ("" if m == "vqf" else f"   joints {p['joints'] / base['joints']:.2f} x VQF"))
+    print(f"({time.perf_counter() - t_start:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

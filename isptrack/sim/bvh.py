@@ -1,0 +1,380 @@
+"""Motion from a motion-capture clip (BVH): real human motion driving the simulated ISPs.
+
+:func:`read_bvh` parses a BVH file (any channel order, per-joint translation channels included) into
+each joint's world rotation and position per frame, in this project's world (x east, y north, z up; a
+BVH world is Y up). :class:`BvhMotion` maps the clip's bones onto the 15 segments of
+:data:`isptrack.body.SEGMENTS` and is a :class:`isptrack.sim.motion.Motion` like any other: a still
+N-pose for ``hold_s`` seconds, then a smooth blend into the clip (joint rotations interpolated from the
+identity, not world orientations), then the clip, C2 in time (uniform cubic B-splines through the
+frames' joint quaternions and the root's path), so that the simulated accelerometers see no impulses.
+
+Anatomical frames (x right, y forward, z up in the N-pose) are read off the clip, not off its rest pose
+(a rest pose can be a T-pose or degenerate): each limb's long axis is its bone's offset to the next joint
+(rigid in the bone), the knees' and elbows' x axes are the hinge axes found from the clip's own motion
+(the principal axis of the joint's relative rate), the trunk's, the pelvis's and the head's from the hip
+and shoulder lines and the vertical at the first frame, each foot's flat on the floor at its stillest
+frame. Segment positions come from the body model (``geometry``) and the clip's joint rotations; the
+root's path is the clip's, scaled by the ratio of the legs' lengths and turned to face ``heading_deg``
+at the start.
+
+Skeleton families are recognised by their joint names (:data:`FAMILIES`: CMU, Bandai Namco, Mixamo and
+this project's own ``isptrack export --format bvh``); another naming is given as ``names``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from isptrack import rotations as rot
+from isptrack.body import PARENT, SEGMENTS
+from isptrack.sim.gait import bspline
+from isptrack.sim.motion import MOTIONS, Motion, ramp
+
+S = len(SEGMENTS)
+_IDX = {s: i for i, s in enumerate(SEGMENTS)}
+# BVH (X right, Y up, Z backward) -> ours (x right, y forward, z up): v_ours = _C v_bvh
+_C = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+
+
+@dataclass
+class Clip:
+    """A parsed BVH clip: joint names (J,), parent index (J,; -1 the root), world rotations of each
+    joint's frame R (N, J, 3, 3) and positions p (N, J, 3) in our axes and the file's units, each
+    joint's end offset (J, 3: its first child's offset or End Site, in its own frame; zeros if none), the
+    frame time (s)."""
+
+    names: list[str]
+    parent: np.ndarray
+    R: np.ndarray
+    p: np.ndarray
+    end: np.ndarray
+    dt: float
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def _axis_matrix(axis: str, deg: np.ndarray) -> np.ndarray:
+    a = np.radians(deg)
+    c, s = np.cos(a), np.sin(a)
+    o, z = np.ones_like(a), np.zeros_like(a)
+    if axis == "X":
+        m = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif axis == "Y":
+        m = [[c, z, s], [z, o, z], [-s, z, c]]
+    else:
+        m = [[c, -s, z], [s, c, z], [z, z, o]]
+    return np.moveaxis(np.array(m), (0, 1), (-2, -1))
+
+
+def read_bvh(path: str) -> Clip:
+    """Parse a BVH file (ValueError with the line on malformed input)."""
+    with open(path) as fh:
+        tokens = fh.read().split()
+    pos = 0
+
+    def take() -> str:
+        nonlocal pos
+        if pos >= len(tokens):
+            raise ValueError(f"{path}: unexpected end of file")
+        pos += 1
+        return tokens[pos - 1]
+
+    names, parent, offset, channels, end = [], [], [], [], []
+    stack: list[int] = []
+    if take() != "HIERARCHY":
+        raise ValueError(f"{path}: not a BVH file (no HIERARCHY)")
+    while True:
+        tok = take()
+        if tok in ("ROOT", "JOINT"):
+            names.append(take())
+            parent.append(stack[-1] if stack else -1)
+            end.append(None)
+            offset.append(np.zeros(3))
+            channels.append([])
+            stack.append(len(names) - 1)
+            if take() != "{":
+                raise ValueError(f"{path}: '{{' expected after {names[-1]}")
+        elif tok == "OFFSET":
+            off = np.array([float(take()) for _ in range(3)])
+            j = stack[-1]
+            offset[j] = off
+            pj = parent[j]
+            if pj >= 0 and end[pj] is None:
+                end[pj] = off
+        elif tok == "CHANNELS":
+            channels[stack[-1]] = [take() for _ in range(int(take()))]
+        elif tok == "End":
+            take()                                   # "Site"
+            if take() != "{" or take() != "OFFSET":
+                raise ValueError(f"{path}: malformed End Site")
+            off = np.array([float(take()) for _ in range(3)])
+            if end[stack[-1]] is None:
+                end[stack[-1]] = off
+            if take() != "}":
+                raise ValueError(f"{path}: '}}' expected after End Site")
+        elif tok == "}":
+            stack.pop()
+        elif tok == "MOTION":
+            break
+        else:
+            raise ValueError(f"{path}: unexpected {tok!r} in the hierarchy")
+    if take() != "Frames:":
+        raise ValueError(f"{path}: 'Frames:' expected")
+    n = int(take())
+    if take() != "Frame" or take() != "Time:":
+        raise ValueError(f"{path}: 'Frame Time:' expected")
+    dt = float(take())
+    width = sum(len(c) for c in channels)
+    vals = np.array(tokens[pos:pos + n * width], dtype=float)
+    if len(vals) != n * width or n < 2 or dt <= 0:
+        raise ValueError(f"{path}: {n} frames of {width} channels expected, {len(vals)} values found")
+    data = vals.reshape(n, width)
+    J = len(names)
+    Rw = np.empty((n, J, 3, 3))
+    pw = np.empty((n, J, 3))
+    col = 0
+    for j in range(J):
+        Rl = np.broadcast_to(np.eye(3), (n, 3, 3))
+        tr = np.broadcast_to(offset[j], (n, 3)).copy()
+        for c in channels[j]:
+            v = data[:, col]
+            col += 1
+            kind, axis = c[1:], c[0].upper()
+            if kind == "position":
+                tr[:, "XYZ".index(axis)] = v
+            elif kind == "rotation":
+                Rl = Rl @ _axis_matrix(axis, v)
+            else:
+                raise ValueError(f"{path}: unknown channel {c!r} of {names[j]}")
+        pj = parent[j]
+        if pj < 0:
+            Rw[:, j] = Rl
+            pw[:, j] = tr
+        else:
+            Rw[:, j] = Rw[:, pj] @ Rl
+            pw[:, j] = pw[:, pj] + np.einsum("nij,nj->ni", Rw[:, pj], tr)
+    ends = np.array([np.zeros(3) if e is None else e for e in end])
+    # into our axes: world rotations R_ours_bone = C R_bvh_bone (the bone's own axes are kept)
+    return Clip(names, np.array(parent), _C @ Rw, pw @ _C.T, ends, dt)
+
+
+@dataclass(frozen=True)
+class Names:
+    """Which joints of a skeleton carry the segments: per segment (bone joint, distal joint or None: the
+    long axis is the bone's end offset, or the vertical for the trunk's and the head's); the hip and
+    shoulder joints that give the left-right lines."""
+
+    bones: dict[str, tuple[str, str | None]]
+    hips: tuple[str, str]          # (left, right)
+    shoulders: tuple[str, str]
+
+
+def _limbs(arm, fore, hand, thigh, shank, foot, toe, L, R):
+    out = {}
+    for side, k in (("r", R), ("l", L)):
+        out[f"upper_arm_{side}"] = (arm.format(k), fore.format(k))
+        out[f"lower_arm_{side}"] = (fore.format(k), hand.format(k))
+        out[f"hand_{side}"] = (hand.format(k), None)
+        out[f"thigh_{side}"] = (thigh.format(k), shank.format(k))
+        out[f"shank_{side}"] = (shank.format(k), foot.format(k))
+        out[f"foot_{side}"] = (foot.format(k), toe.format(k))
+    return out
+
+
+FAMILIES: dict[str, Names] = {
+    "cmu": Names({"lower_trunk": ("Hips", None), "upper_trunk": ("Chest2", None), "head": ("Head", None),
+                  **_limbs("{}Shoulder", "{}Elbow", "{}Wrist", "{}Hip", "{}Knee", "{}Ankle", "{}Toe",
+                           "Left", "Right")},
+                 ("LeftHip", "RightHip"), ("LeftShoulder", "RightShoulder")),
+    "bandai": Names({"lower_trunk": ("Hips", None), "upper_trunk": ("Chest", None), "head": ("Head", None),
+                     **_limbs("UpperArm_{}", "LowerArm_{}", "Hand_{}", "UpperLeg_{}", "LowerLeg_{}", "Foot_{}",
+                              "Toes_{}", "L", "R")},
+                    ("UpperLeg_L", "UpperLeg_R"), ("UpperArm_L", "UpperArm_R")),
+    "mixamo": Names({"lower_trunk": ("Hips", None), "upper_trunk": ("Spine2", None), "head": ("Head", None),
+                     **_limbs("{}Arm", "{}ForeArm", "{}Hand", "{}UpLeg", "{}Leg", "{}Foot", "{}ToeBase",
+                              "Left", "Right")},
+                    ("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm")),
+    "isptrack": Names({s: (s, None) for s in SEGMENTS}, ("thigh_l", "thigh_r"), ("upper_arm_l", "upper_arm_r")),
+}
+
+
+def family_of(names: list[str]) -> str:
+    """The skeleton family whose joints a clip has (ValueError naming what is missing otherwise)."""
+    stripped = {n.split(":")[-1] for n in names}
+    best, missing = None, None
+    for fam, nm in FAMILIES.items():
+        need = {b for b, _ in nm.bones.values()} | set(nm.hips) | set(nm.shoulders)
+        miss = need - stripped
+        if not miss:
+            return fam
+        if missing is None or len(miss) < len(missing):
+            best, missing = fam, miss
+    raise ValueError(f"unknown skeleton: closest is {best!r}, which lacks {', '.join(sorted(missing))}")
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def _frame(x_hint: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Columns (x, y, z): z as given (unit), x the hint made orthogonal to it, y = z x x."""
+    z = _unit(z)
+    x = _unit(x_hint - (x_hint @ z) * z)
+    return np.stack([x, np.cross(z, x), z], -1)
+
+
+def hinge_axis(R_p: np.ndarray, R_c: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
+    """The axis (3,) in the child's bone frame about which the child turns on its parent (the principal
+    axis of the relative rate; sign arbitrary), and the range of the joint's angle about it, rad."""
+    rel = np.swapaxes(R_p, -1, -2) @ R_c
+    d = np.swapaxes(rel[:-1], -1, -2) @ rel[1:]
+    w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1) / dt
+    vals, vecs = np.linalg.eigh(w.T @ w)
+    a = vecs[:, -1]
+    ang = np.cumsum(w @ a) * dt
+    return a, float(ang.max() - ang.min()) if len(ang) else 0.0
+
+
+class BvhMotion(Motion):
+    """A BVH clip on the body model (module docstring). ``path``: the file; ``names``: a skeleton family
+    of :data:`FAMILIES` or a :class:`Names` (default: recognised from the joints); ``speed``: the clip's
+    playback rate (1: as recorded); ``blend_s``: the blend from the N-pose into the clip."""
+
+    name = "bvh"
+
+    def __init__(self, *a, path: str, names: str | Names | None = None, blend_s: float = 1.5,
+                 speed: float = 1.0, **k):
+        super().__init__(*a, **k)
+        clip = read_bvh(path)
+        clip.names = [n.split(":")[-1] for n in clip.names]
+        nm = names if isinstance(names, Names) else FAMILIES[names or family_of(clip.names)]
+        self.family = names if isinstance(names, str) else (family_of(clip.names) if names is None else "custom")
+        self.path = str(path)
+        self.blend_s = blend_s
+        self.clip_dt = clip.dt / speed
+        self.clip_s = (len(clip.R) - 1) * self.clip_dt
+        self.end_s = self.hold_s + self.clip_s
+        ix = {s: clip.index(b) for s, (b, _) in nm.bones.items()}
+        Rb = clip.R[:, [ix[s] for s in SEGMENTS]]                  # (N, S, 3, 3) bone frames, our world
+        up = np.array([0.0, 0.0, 1.0])
+        p = clip.p
+        # the pelvis and the trunk from the hip and shoulder lines at the first frame, upright
+        A = {}
+        hip_r = p[0, clip.index(nm.hips[1])] - p[0, clip.index(nm.hips[0])]
+        sho_r = p[0, clip.index(nm.shoulders[1])] - p[0, clip.index(nm.shoulders[0])]
+        A["lower_trunk"] = _frame(hip_r, up)
+        A["upper_trunk"] = _frame(sho_r, up)
+        A["head"] = A["upper_trunk"]
+        right = {"lower_trunk": A["lower_trunk"][:, 0], "upper_trunk": A["upper_trunk"][:, 0]}
+        C = {s: Rb[0, _IDX[s]].T @ A[s] for s in A}               # bone -> segment, rigid
+        self.hinge_range = {}
+        for side in ("r", "l"):
+            for prox, dist, ref in ((f"thigh_{side}", f"shank_{side}", "lower_trunk"),
+                                    (f"upper_arm_{side}", f"lower_arm_{side}", "upper_trunk")):
+                ip, ic = _IDX[prox], _IDX[dist]
+                a_c, span = hinge_axis(Rb[:, ip], Rb[:, ic], clip.dt)
+                self.hinge_range[dist] = span
+                for s, i in ((prox, ip), (dist, ic)):
+                    z_l = -_unit(clip.end[ix[s]])                 # the long axis, up the limb, bone frame
+                    if span > np.radians(20.0):                   # the hinge as the x axis, pointing right
+                        a_w = Rb[:, ic] @ a_c                     # in the world, every frame
+                        x_w = a_w[0] if a_w[0] @ right[ref] > 0 else -a_w[0]
+                    else:                                         # too little flexion to tell: the body's right
+                        x_w = right[ref]
+                    A0 = _frame(Rb[0, i].T @ x_w, z_l)            # in the bone's frame
+                    C[s] = A0
+                # the hand as the lower arm, the foot flat at its stillest, lowest frame
+                if prox.startswith("upper_arm"):
+                    hs, ls = f"hand_{side}", dist
+                    C[hs] = Rb[0, _IDX[hs]].T @ (Rb[0, _IDX[ls]] @ C[ls])
+            f, sh = f"foot_{side}", f"shank_{side}"
+            i_f = _IDX[f]
+            pf = p[:, ix[f]]
+            speed_f = np.r_[np.linalg.norm(np.diff(pf, axis=0), axis=1), np.inf]
+            low = pf[:, 2] <= np.percentile(pf[:, 2], 20)
+            k_s = int(np.argmin(np.where(low, speed_f, np.inf)))
+            toe = Rb[k_s, i_f] @ clip.end[ix[f]]                  # ankle -> toe, world
+            fwd = toe - (toe @ up) * up
+            Af = np.stack([_unit(np.cross(fwd, up)), _unit(fwd), up], -1)
+            C[f] = Rb[k_s, i_f].T @ Af
+        Cm = np.array([C[s] for s in SEGMENTS])
+        Rs = Rb @ Cm                                              # (N, S, 3, 3) segment frames, world
+        # joint rotations (parent -> child) and the root's orientation, as quaternions for the splines
+        loc = np.empty_like(Rs)
+        yaw0 = np.arctan2(-Rs[0, 0, 0, 1], Rs[0, 0, 1, 1])         # the pelvis's heading at the start
+        Rz0 = rot.rot_z(-yaw0)
+        loc[:, 0] = Rz0 @ Rs[:, 0]
+        for s in SEGMENTS[1:]:
+            loc[:, _IDX[s]] = np.swapaxes(Rs[:, _IDX[PARENT[s]]], -1, -2) @ Rs[:, _IDX[s]]
+        q = rot.quat_from_matrix(loc)                             # (N, S, 4)
+        sgn = np.sign(np.einsum("nsk,nsk->ns", q[1:], q[:-1]))
+        sgn[sgn == 0] = 1.0
+        q[1:] *= np.cumprod(sgn, axis=0)[..., None]               # continuous signs
+        q *= np.where(q[:1, :, :1] < 0, -1.0, 1.0)                # each track starts with w >= 0
+        self._q = q
+        # the root's path: the legs' length ratio, the start turned to face north (then ``heading``)
+        leg_clip = np.linalg.norm(clip.end[ix["thigh_r"]]) + np.linalg.norm(clip.end[ix["shank_r"]])
+        g = self.geometry
+        leg_model = float(-g.offset["shank_r"][2] - g.offset["foot_r"][2])
+        self.scale = leg_model / max(leg_clip, 1e-9)
+        root = p[:, ix["lower_trunk"]] * self.scale
+        d = (root - root[0]) @ Rz0.T
+        d[:, 2] = root[:, 2]
+        self._d = d
+        self._d[:, 2] -= self._floor_offset()
+
+    # --- the clip in time
+    def _clip_t(self, t: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(t, dtype=float) - self.hold_s, 0.0, None)
+
+    def _weights(self, t: np.ndarray) -> np.ndarray:
+        return ramp(np.asarray(t, dtype=float), self.hold_s, self.blend_s)
+
+    def _quats(self, t: np.ndarray) -> np.ndarray:
+        q = bspline(self._clip_t(t), 0.0, self.clip_dt, self._q.reshape(len(self._q), -1))
+        q = q.reshape(len(t), S, 4)
+        return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+    def frames(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        n = len(t)
+        w = self._weights(t)[:, None]
+        axis, th = rot.axis_angle_from_quat(self._quats(t).reshape(-1, 4))
+        rv = (axis * th[:, None]).reshape(n, S, 3) * w[:, :, None]   # from the identity to the clip's
+        Rl = rot.rotvec_to_matrix(rv.reshape(-1, 3)).reshape(n, S, 3, 3)
+        Rz = rot.rot_z(self.heading)
+        d = bspline(self._clip_t(t), 0.0, self.clip_dt, self._d)
+        R = np.empty((n, S, 3, 3))
+        P = np.empty((n, S, 3))
+        R[:, 0] = Rz @ Rl[:, 0]
+        P[:, 0] = Rz @ self.geometry.offset["lower_trunk"] + (d * w) @ Rz.T
+        for c in SEGMENTS[1:]:
+            i, pi = _IDX[c], _IDX[PARENT[c]]
+            R[:, i] = R[:, pi] @ Rl[:, i]
+            P[:, i] = P[:, pi] + R[:, pi] @ self.geometry.offset[c]
+        return R, P
+
+    def _floor_offset(self) -> float:
+        """How far above the N-pose's hip height the clip's root runs while a foot is on the floor: the
+        lowest ankle of the clip's frames (its 5th percentile), on the body model, put at the N-pose's."""
+        hold, blend = self.hold_s, self.blend_s
+        self.hold_s, self.blend_s = 0.0, 1e-6
+        dvert = self._d[:, 2].copy()
+        self._d[:, 2] = 0.0
+        tt = np.arange(len(self._q)) * self.clip_dt + 1e-6
+        R, P = self.frames(tt)
+        self.hold_s, self.blend_s = hold, blend
+        self._d[:, 2] = dvert
+        g = self.geometry
+        ank = P[:, [_IDX["foot_r"], _IDX["foot_l"]], 2]          # ankle heights without the clip's vertical
+        lowest = np.percentile(ank.min(1) + dvert, 5)
+        stand = float(g.offset["lower_trunk"][2] + g.offset["thigh_r"][2] + g.offset["shank_r"][2]
+                      + g.offset["foot_r"][2])                              # the N-pose's ankle height
+        return float(lowest - stand)
+
+
+MOTIONS[BvhMotion.name] = BvhMotion
+__all__ = ["Clip", "read_bvh", "Names", "FAMILIES", "family_of", "hinge_axis", "BvhMotion"]
