@@ -37,6 +37,10 @@ VARIANTS = {
     "no-accel-aid": {"body.accel_aid": False},
     "no-heading-hold": {"body.heading_hold": False},
     "fixed-root": {"body.anchor": "fixed"},
+    "only-refine": {"body.foot_lock": False, "body.accel_aid": False, "body.heading_hold": False},
+    "only-footlock": {"calibration.functional": "off", "body.accel_aid": False, "body.heading_hold": False},
+    "only-accel-aid": {"calibration.functional": "off", "body.foot_lock": False, "body.heading_hold": False},
+    "only-heading-hold": {"calibration.functional": "off", "body.foot_lock": False, "body.accel_aid": False},
     "all-off": {"calibration.functional": "off", "body.foot_lock": False, "body.accel_aid": False,
                 "body.heading_hold": False},
 }
@@ -123,15 +127,18 @@ def main(argv=None):
         rows, hold_ns = real.rows_with_hold(tri, segments, a.hold)
         n_opt = len(next(iter(tri.markers.values())))
         R_opt = {s: real.optical_frames(tri, s) for s in segments}
-        rel_opt = real.relative(R_opt)
+        # every method on the loop's ticks (every step-th optical sample), each joint from the same t0
+        step = max(1, int(round(real.RATE / cfgmod.Config().loop.rate_hz)))
+        grid = slice(0, None, step)
+        rel_opt = {j: r[grid] for j, r in real.relative(R_opt).items()}
         k0 = real.reference_instants(rel_opt)
         nh = int(round(hold_ns * real.RATE / 1e9))
         Rv = real.vqf_orientations(rows)[nh:nh + n_opt]
-        R_vqf = {s: Rv[:, i] for i, s in enumerate(segments)}
+        R_vqf = {s: Rv[grid, i] for i, s in enumerate(segments)}
         results = {"vqf": score(real.relative(R_vqf), rel_opt, k0)}
         for v in variants:
             R_est = run_tracker(config_for(segments, VARIANTS[v]), rows, hold_ns, n_opt)
-            results[v] = score(real.relative(R_est), rel_opt, k0)
+            results[v] = score(real.relative({s: r[grid] for s, r in R_est.items()}), rel_opt, k0)
         for m, e in results.items():
             allerr[m].append(e)
             p = pooled([e])

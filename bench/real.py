@@ -112,8 +112,11 @@ def rows_with_hold(trial: Trial, segments: list[str], hold_s: float = 3.0, seed:
             x = x[:, :, c]
             w = x[a:b]
             sd = np.maximum(np.diff(w, axis=0).std(0) / np.sqrt(2.0), lsb)     # the noise, not the motion
-            # the posture's mean; the gyro's (its bias) only where the moment was still, else none
-            mean = w.mean(0) if (still or not gyro) else np.zeros(3)
+            # the posture's mean; the gyro's (its bias) only where the moment was still and it is a bias's
+            # size (under 0.1 rad/s), else none
+            mean = w.mean(0)
+            if gyro and not (still and np.linalg.norm(mean) < 0.1):
+                mean = np.zeros(3)
             hold = mean + rng.normal(0, 1, (nh, 3)) * sd
             parts.append(_quantise(np.concatenate([hold, x]), lsb))
         out.append(make(t, *parts))
@@ -176,8 +179,9 @@ def angles_from(rel: np.ndarray, k0: int) -> np.ndarray:
 
 def vqf_orientations(rows: list[np.ndarray]) -> np.ndarray:
     """VQF (9D, default parameters, online) on each pack's rows: R_world_sensor (n, S, 3, 3)."""
-    from isptrack.rows import ACC, GYR, MAG
     from vqf import VQF
+
+    from isptrack.rows import ACC, GYR, MAG
     out = []
     for r in rows:
         v = VQF(1.0 / RATE)

@@ -25,12 +25,11 @@ import zenoh
 
 import isptrack
 from isptrack import config as cfgmod
-from isptrack import fusion, kernels, recording
+from isptrack import kernels, recording
 from isptrack import messages as msg
 from isptrack.align import AutoDelay, AutoDelayParams
-from isptrack.body import BodyModel, CalibrationError, MountCalibration
+from isptrack.body import CalibrationError, MountCalibration
 from isptrack.functional import ADVICE, HINGES, JOINTS
-from isptrack.locomotion import LocomotionParams
 from isptrack.protocol import REFERENCE_LSB
 from isptrack.smoothing import FrameSmoother, SmootherParams, lag_problem
 from isptrack.tracker import Tracker
@@ -127,6 +126,7 @@ class Daemon:
         self.health_snapshot: dict = {}
         self.gc_frozen = 0                  # objects frozen out of the collector once the loop starts
         self.health_file = os.environ.get("ISPTRACK_HEALTH_FILE") or None
+        body = self.tracker.body
         self.frame_static = dict(segments=segs, joints=body.joints,
                                  parent=[segs[i] for i in body.joint_parent],
                                  child=[segs[i] for i in body.joint_child])

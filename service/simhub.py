@@ -18,7 +18,7 @@ import numpy as np
 
 from isptrack.body import SEGMENTS
 from isptrack.sim.motion import make_motion
-from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, Faults, SensorParams, random_mounts
+from isptrack.sim.sensors import BodySim, DeviceParams, EmulatedIsp, Faults, SensorParams, mounts
 
 log = logging.getLogger("isptrack.sim")
 
@@ -44,7 +44,10 @@ class SimOptions:
     unplug_at: float | None = None
     unplug_s: float = 3.0
     dev: int = 0
-    askew: bool = False                # every pack askew on its segment, the lower trunk's too
+    askew: bool = False                # every pack askew on its segment, the lower trunk's too (mount=askew)
+    mount: str = ""                    # any | askew | aligned (isptrack.sim.sensors.mounts); "": 10-40 deg
+                                       # askew, the lower trunk's only tilted (its heading right)
+    bvh: str = ""                      # a motion-capture clip to play (isptrack.sim.bvh), instead of motion
     clock0_us: int = -1                # the device clock at the start (-1: drawn from the seed; near 2**32
                                        # to see the 32-bit t_us wrap soon)
     unreachable_s: float = 0.0         # >0: opening blocks this long, then fails (a socket:// port whose
@@ -71,7 +74,18 @@ class SimOptions:
         return o
 
     def body_key(self) -> tuple:
-        return (self.motion, self.seed, self.hold, self.heading)
+        return (self.motion, self.bvh, self.seed, self.hold, self.heading)
+
+    def make_motion(self):
+        """The body these options move: the BVH clip when ``bvh`` is given, else the named motion."""
+        if self.bvh:
+            return make_motion("bvh", path=self.bvh, hold_s=self.hold, heading_deg=self.heading, seed=self.seed)
+        return make_motion(self.motion, hold_s=self.hold, heading_deg=self.heading, seed=self.seed)
+
+    def mounts(self):
+        """Each pack's mounting R_seg_sensor (S, 3, 3), or None for the simulator's default."""
+        kind = self.mount or ("askew" if self.askew else "")
+        return mounts(kind, self.seed) if kind else None
 
 
 def make_isp(segment: str, o: SimOptions, motion) -> EmulatedIsp:
@@ -85,8 +99,7 @@ def make_isp(segment: str, o: SimOptions, motion) -> EmulatedIsp:
     sensors = SensorParams() if o.noise else SensorParams.ideal()
     faults = Faults(frame_loss=o.loss, byte_corruption=o.corrupt, burst_ms=o.burst_ms,
                     unplug_at=o.unplug_at, unplug_s=o.unplug_s)
-    mounts = random_mounts(o.seed, 30.0, root="any") if o.askew else None
-    return EmulatedIsp(motion, segment, dev, sensors, faults, seed=o.seed, mounts=mounts)
+    return EmulatedIsp(motion, segment, dev, sensors, faults, seed=o.seed, mounts=o.mounts())
 
 
 class Stream:
@@ -133,8 +146,7 @@ class Hub:
         with self.lock:
             key = o.body_key()
             if key not in self.bodies:
-                motion = make_motion(o.motion, hold_s=o.hold, heading_deg=o.heading, seed=o.seed)
-                self.bodies[key] = (motion, [])
+                self.bodies[key] = (o.make_motion(), [])
             motion, streams = self.bodies[key]
             st = Stream(make_isp(segment, o, motion), fd, self.now())
             streams.append(st)

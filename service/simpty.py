@@ -21,7 +21,6 @@ import numpy as np
 
 from isptrack import rotations as rot
 from isptrack.body import SEGMENTS, BodyModel
-from isptrack.sim.motion import make_motion
 from isptrack.sim.sensors import BodySim
 from service.simhub import SimOptions, make_isp
 
@@ -84,7 +83,7 @@ def run(directory: str, opts: SimOptions, segments: list[str], rates: dict[str, 
         period_s: float = 0.004) -> int:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    motion = make_motion(opts.motion, hold_s=opts.hold, heading_deg=opts.heading, seed=opts.seed)
+    motion = opts.make_motion()
     isps = []
     for s in segments:
         o = SimOptions(**{**opts.__dict__, "rate": rates.get(s, opts.rate)})

@@ -290,7 +290,7 @@ class BvhMotion(Motion):
                 if prox.startswith("upper_arm"):
                     hs, ls = f"hand_{side}", dist
                     C[hs] = Rb[0, _IDX[hs]].T @ (Rb[0, _IDX[ls]] @ C[ls])
-            f, sh = f"foot_{side}", f"shank_{side}"
+            f = f"foot_{side}"
             i_f = _IDX[f]
             pf = p[:, ix[f]]
             speed_f = np.r_[np.linalg.norm(np.diff(pf, axis=0), axis=1), np.inf]

@@ -489,7 +489,7 @@ MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, Daily, Functiona
 
 
 def make_motion(name: str, **kw) -> Motion:
-    from isptrack.sim import gait  # noqa: F401  (registers the motions through the room)
+    from isptrack.sim import bvh, gait  # noqa: F401  (register the motions through the room and from clips)
     try:
         cls = MOTIONS[name]
     except KeyError:

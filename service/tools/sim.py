@@ -8,6 +8,11 @@ import sys
 def add_arguments(p) -> None:
     p.add_argument("--dir", required=True, help="where the port links DIR/<segment> are made")
     p.add_argument("--motion", default="walk")
+    p.add_argument("--bvh", metavar="FILE", help="play this motion-capture clip (BVH: CMU, Bandai Namco, Mixamo "
+                   "or isptrack's own skeleton) after the hold, instead of --motion (docs/simulator.md)")
+    p.add_argument("--mount", choices=["any", "askew", "aligned"], help="how the packs sit on their segments: any "
+                   "(a uniformly random rotation, as packs are strapped on), askew (10-30 deg), aligned "
+                   "(default: 10-40 deg, the lower trunk's only tilted)")
     p.add_argument("--rate", type=float, default=100.0, help="sample rate of every ISP, Hz")
     p.add_argument("--rates", help="per-segment rates, e.g. head=50,hand_r=200")
     p.add_argument("--segments", help="comma-separated subset (default: all 15)")
@@ -48,5 +53,11 @@ def run(args) -> int:
         unplug.append((seg, float(at), float(dur)))
     o = SimOptions(motion=args.motion, rate=args.rate, seed=args.seed, hold=args.hold, heading=args.heading,
                    protocol=args.protocol, drift_ppm=args.drift_ppm, noise=not args.ideal, loss=args.loss,
-                   corrupt=args.corrupt, burst_ms=args.burst_ms, askew=args.askew)
+                   corrupt=args.corrupt, burst_ms=args.burst_ms, askew=args.askew,
+                   mount=args.mount or "", bvh=args.bvh or "")
+    try:
+        o.make_motion()
+    except (OSError, ValueError) as e:
+        print(f"isptrack sim: {e}", file=sys.stderr)
+        return 2
     return simpty.run(args.dir, o, segs, rates, args.truth, args.truth_hz, args.duration, unplug)
