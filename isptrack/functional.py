@@ -86,6 +86,8 @@ class AxisFit:
     planarity: float
     usable: bool
     reason: str = ""
+    signed: bool = True            # the sign came from anatomy (the way the joint flexed); False: either way,
+                                   # resolved by :func:`solve` against the signed joints' heading
 
     @property
     def weight(self) -> float:
@@ -129,11 +131,14 @@ def fit_axis(joint: str, segment: str, S: np.ndarray, m: np.ndarray, sign: float
              params: FunctionalParams = FunctionalParams()) -> AxisFit:
     """The flexion axis in ``segment``'s frame from the second moment ``S`` (3, 3) of the other segment's
     long axis seen from it and ``m`` (3,), the mean of z x that axis (its sign says which way it turned);
-    ``sign`` the anatomical direction of flexion about +x (0: unknown, the axis nearest +x)."""
+    ``sign`` the anatomical direction of flexion about +x (0: unknown). Where the sign or the joint's mean
+    turn does not tell, the axis is returned nearest +x and ``signed`` False: it is right only while the
+    heading error is under 90 deg, so :func:`solve` turns it by 180 deg where the signed joints say so."""
     lam, vec = np.linalg.eigh(0.5 * (S + S.T))
     n = vec[:, 0]
     turn = float(np.dot(m, n))
-    flip = (turn * sign < 0) if (sign and abs(turn) > 0.02) else (n[0] < 0)
+    signed = bool(sign) and abs(turn) > 0.02
+    flip = (turn * sign < 0) if signed else (n[0] < 0)
     if flip:
         n = -n
     exc = float(max(lam[1], 0.0))
@@ -143,7 +148,43 @@ def fit_axis(joint: str, segment: str, S: np.ndarray, m: np.ndarray, sign: float
         usable, reason = False, f"{joint} did not flex enough ({ADVICE[joint]})"
     elif plan > params.max_planarity:
         usable, reason = False, f"{joint} did not move about one axis (seen from {segment})"
-    return AxisFit(joint, segment, n, float(np.arctan2(-n[1], n[0])), exc, plan, usable, reason)
+    return AxisFit(joint, segment, n, float(np.arctan2(-n[1], n[0])), exc, plan, usable, reason, signed)
+
+
+def _circular_mean(d: np.ndarray, w: np.ndarray, near_deg: float) -> float:
+    """Weighted circular mean of angles ``d`` (rad), then again without those more than ``near_deg`` from
+    it (segments held differently in the N-pose must not pull the body's heading)."""
+    keep = np.ones(len(d), dtype=bool)
+    heading = 0.0
+    for _ in range(3):
+        heading = float(np.arctan2((w * keep * np.sin(d)).sum(), (w * keep * np.cos(d)).sum()))
+        near = np.abs((d - heading + np.pi) % (2 * np.pi) - np.pi) <= np.radians(near_deg)
+        if not near.any() or (near == keep).all():
+            break
+        keep = near
+    return heading
+
+
+def resolve_signs(fits: list[AxisFit]) -> list[AxisFit]:
+    """The fits whose sign anatomy could not give (ankles; a hip or knee whose mean turn was too small)
+    turned by 180 deg where that brings them nearer the heading of the signed, usable ones; without any
+    signed one they cannot be used (the heading error may exceed 90 deg)."""
+    signed = [f for f in fits if f.signed and f.weight > 0]
+    if signed:
+        ref = _circular_mean(np.array([f.d for f in signed]), np.array([f.weight for f in signed]), 90.0)
+    out = []
+    for f in fits:
+        if f.signed or not f.usable:
+            out.append(f)
+        elif not signed:
+            out.append(AxisFit(f.joint, f.segment, f.axis, f.d, f.excitation, f.planarity, False,
+                               f"{f.joint}'s axis has no sign until a knee or elbow flexes", False))
+        elif abs((f.d - ref + np.pi) % (2 * np.pi) - np.pi) > np.pi / 2:
+            d = (f.d + 2 * np.pi) % (2 * np.pi) - np.pi                # f.d + pi, in [-pi, pi)
+            out.append(AxisFit(f.joint, f.segment, -f.axis, float(d), f.excitation, f.planarity, True, "", False))
+        else:
+            out.append(f)
+    return out
 
 
 def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
@@ -153,6 +194,7 @@ def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
     than ``own_deg`` takes its own (only estimates of joints excited by ``own_excitation`` count for that),
     every other segment the body's. Confidence: the largest weight among
     the estimates used, min(1, excitation / full_excitation)."""
+    fits = resolve_signs(fits)
     S = len(segments)
     idx = {s: i for i, s in enumerate(segments)}
     cs = np.zeros((S, 2))
@@ -169,15 +211,7 @@ def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
     if used:
         # the body's heading error: a weighted circular mean, then again without the estimates more than
         # own_deg from it (segments held differently in the N-pose must not pull the body's heading)
-        d_all = np.array([f.d for f in used])
-        w_all = np.array([f.weight for f in used])
-        keep = np.ones(len(used), dtype=bool)
-        for _ in range(3):
-            heading = float(np.arctan2((w_all * keep * np.sin(d_all)).sum(), (w_all * keep * np.cos(d_all)).sum()))
-            near = np.abs((d_all - heading + np.pi) % (2 * np.pi) - np.pi) <= np.radians(own_deg)
-            if not near.any() or (near == keep).all():
-                break
-            keep = near
+        heading = _circular_mean(np.array([f.d for f in used]), np.array([f.weight for f in used]), own_deg)
     d_own = np.arctan2(cs[:, 1], cs[:, 0])
     apart = np.abs((d_own - heading + np.pi) % (2 * np.pi) - np.pi)
     use_own = (conf > 0) & (apart > np.radians(own_deg))

@@ -25,6 +25,7 @@ import numpy as np
 
 from isptrack import fusion, kernels
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
+from isptrack.functional import HINGES as HINGES_SIGNED
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
 from isptrack.fusion.zhu2004 import Zhu2004, Zhu2004Params
 from isptrack.locomotion import AccelAid, Locomotion, LocomotionParams
@@ -34,6 +35,11 @@ MAX_STEP = 32          # samples per segment in one Kalman step at most (320 ms 
 FLAG_RECOVERING = 8    # the filter lost track (gyro saturated, or disagreed with acc/mag) and is recovering
 FLAG_MOUNT_UNCERTAIN = 16   # the pack's turn about its segment's long axis is not yet confirmed by motion
 FLAG_HEADING_HELD = 32      # the segment's heading is held by its joints (its magnetometer is disturbed)
+FLAG_HEADING_UNKNOWN = 64   # the body's heading from motion is not yet known (functional online, since the
+                            # N-pose): the frame may turn about the segments' long axes when it is found
+HEADING_SETTLED_DEG = 3.0   # the heading from motion is known once HEADING_SETTLED_FITS refits in a row
+HEADING_SETTLED_FITS = 3    # agree within this, from hinges excited to a confidence of 0.5 or more
+HEADING_RATE_DPS = 2.0      # once known, a segment's turn follows new refits at most this fast
 FUNCTIONAL_HZ = 50.0   # rate at which ticks feed the functional calibration's statistics
 _NEVER = np.iinfo(np.int64).max   # the age of a segment without a sample (np.iinfo costs microseconds a call)
 
@@ -136,6 +142,11 @@ class Tracker:
         self._fn_dt = self._fn_every / loop_hz
         self._fn_fit_every = max(1, int(round(self.hinges.params.update_s * loop_hz)))
         self._mount_flags = np.zeros(self.S, dtype=np.uint8)
+        # the heading from motion: unknown (frames flagged) until refits settle, then followed slowly
+        self.heading_known = False
+        self._heading_fits: list[float] = []
+        self._d_applied: np.ndarray | None = None    # the turns (S,) and heading correction applied, rad
+        self._h_applied = 0.0
         # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
         self.locomotion = (Locomotion(self.body, locomotion_params, locomotion, self.compiled) if locomotion is not None
                            else None)
@@ -583,6 +594,9 @@ class Tracker:
         if new_base:
             self.hinges.reset()
             self.functional_result = None
+            self.heading_known = False
+            self._heading_fits = []
+            self._d_applied = None
             if self.locomotion is not None:   # a new N-pose: the subject stands on floor 0, at the origin
                 self.locomotion.reset()
         self._set_mount_flags()
@@ -596,13 +610,37 @@ class Tracker:
             return None
         res = self.hinges.solve()
         self.functional_result = res
-        if res.ok:
-            self.calibration = self.calibration.refined(res.d, res.heading_error, res.confidence, res.to_dict())
-            self._set_mount_flags()
+        if not res.ok:
+            return res
+        d = np.asarray(res.d, dtype=float)
+        if not self.heading_known:
+            # until the heading is known the frames are flagged, and each refit is taken as it is; known once
+            # HEADING_SETTLED_FITS confident refits in a row agree
+            self._d_applied = d.copy()
+            self._h_applied = float(res.heading_error)
+            hinge_conf = max((f.weight for f in res.fits if f.joint in HINGES_SIGNED and f.signed), default=0.0)
+            self._heading_fits = (self._heading_fits + [res.heading_error])[-HEADING_SETTLED_FITS:]
+            h = np.array(self._heading_fits)
+            spread = np.abs((h - h[-1] + np.pi) % (2 * np.pi) - np.pi).max()
+            if (hinge_conf >= 0.5 and len(h) == HEADING_SETTLED_FITS
+                    and spread <= np.radians(HEADING_SETTLED_DEG)):
+                self.heading_known = True
+        else:
+            # known: later refits are followed at a bounded rate, never as a jump of every joint's axes
+            step = np.radians(HEADING_RATE_DPS) * self.hinges.params.update_s
+            delta = (d - self._d_applied + np.pi) % (2 * np.pi) - np.pi
+            self._d_applied = self._d_applied + np.clip(delta, -step, step)
+            dh = (res.heading_error - self._h_applied + np.pi) % (2 * np.pi) - np.pi
+            self._h_applied += float(np.clip(dh, -step, step))
+        self.calibration = self.calibration.refined(self._d_applied, self._h_applied, res.confidence, res.to_dict())
+        self._set_mount_flags()
         return res
 
     def _set_mount_flags(self) -> None:
         unsure = self.functional == "online" and self.calibrated
         conf = self.calibration.confidence
-        self._mount_flags = np.where(unsure & (conf < 0.5), FLAG_MOUNT_UNCERTAIN, 0).astype(np.uint8)
+        flags = np.where(unsure & (conf < 0.5), FLAG_MOUNT_UNCERTAIN, 0).astype(np.uint8)
+        if unsure and not self.heading_known:
+            flags |= FLAG_HEADING_UNKNOWN
+        self._mount_flags = flags
 

@@ -30,7 +30,7 @@ import numpy as np
 from isptrack import rotations as rot
 from isptrack.body import PARENT, SEGMENTS
 from isptrack.sim.gait import bspline
-from isptrack.sim.motion import MOTIONS, Motion, ramp
+from isptrack.sim.motion import Motion, ramp
 
 S = len(SEGMENTS)
 _IDX = {s: i for i, s in enumerate(SEGMENTS)}
@@ -226,16 +226,17 @@ def _frame(x_hint: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], -1)
 
 
-def hinge_axis(R_p: np.ndarray, R_c: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
-    """The axis (3,) in the child's bone frame about which the child turns on its parent (the principal
-    axis of the relative rate; sign arbitrary), and the range of the joint's angle about it, rad."""
-    rel = np.swapaxes(R_p, -1, -2) @ R_c
-    d = np.swapaxes(rel[:-1], -1, -2) @ rel[1:]
-    w = 0.5 * np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1) / dt
-    vals, vecs = np.linalg.eigh(w.T @ w)
-    a = vecs[:, -1]
-    ang = np.cumsum(w @ a) * dt
-    return a, float(ang.max() - ang.min()) if len(ang) else 0.0
+def hinge_axis(R_p: np.ndarray, R_c: np.ndarray, z_c: np.ndarray) -> tuple[np.ndarray, float]:
+    """A joint's flexion axis (3,) in the parent's bone frame: the normal of the plane its child's long axis
+    ``z_c`` (child bone frame) sweeps as seen from the parent (the eigenvector of the smallest eigenvalue
+    of its second moment; sign arbitrary), as isptrack.functional finds it, so that a joint that also
+    twists (an elbow that pronates) still has its flexion axis; and the flexion's range about it, rad."""
+    u = (np.swapaxes(R_p, -1, -2) @ R_c) @ z_c
+    vals, vecs = np.linalg.eigh(u.T @ u / len(u))
+    n = vecs[:, 0]
+    e1 = _unit(u.mean(0) - (u.mean(0) @ n) * n)
+    ang = np.arctan2(u @ np.cross(n, e1), u @ e1)
+    return n, float(ang.max() - ang.min())
 
 
 class BvhMotion(Motion):
@@ -275,17 +276,14 @@ class BvhMotion(Motion):
             for prox, dist, ref in ((f"thigh_{side}", f"shank_{side}", "lower_trunk"),
                                     (f"upper_arm_{side}", f"lower_arm_{side}", "upper_trunk")):
                 ip, ic = _IDX[prox], _IDX[dist]
-                a_c, span = hinge_axis(Rb[:, ip], Rb[:, ic], clip.dt)
+                a_p, span = hinge_axis(Rb[:, ip], Rb[:, ic], -_unit(clip.end[ix[dist]]))
                 self.hinge_range[dist] = span
+                # the hinge as both segments' x axis at the first frame, pointing right; too little
+                # flexion to tell: the body's right
+                a_w = Rb[0, ip] @ a_p
+                x_w = (a_w if a_w @ right[ref] > 0 else -a_w) if span > np.radians(20.0) else right[ref]
                 for s, i in ((prox, ip), (dist, ic)):
-                    z_l = -_unit(clip.end[ix[s]])                 # the long axis, up the limb, bone frame
-                    if span > np.radians(20.0):                   # the hinge as the x axis, pointing right
-                        a_w = Rb[:, ic] @ a_c                     # in the world, every frame
-                        x_w = a_w[0] if a_w[0] @ right[ref] > 0 else -a_w[0]
-                    else:                                         # too little flexion to tell: the body's right
-                        x_w = right[ref]
-                    A0 = _frame(Rb[0, i].T @ x_w, z_l)            # in the bone's frame
-                    C[s] = A0
+                    C[s] = _frame(Rb[0, i].T @ x_w, -_unit(clip.end[ix[s]]))   # z: up the limb, bone frame
                 # the hand as the lower arm, the foot flat at its stillest, lowest frame
                 if prox.startswith("upper_arm"):
                     hs, ls = f"hand_{side}", dist
@@ -376,5 +374,4 @@ class BvhMotion(Motion):
         return float(lowest - stand)
 
 
-MOTIONS[BvhMotion.name] = BvhMotion
 __all__ = ["Clip", "read_bvh", "Names", "FAMILIES", "family_of", "hinge_axis", "BvhMotion"]

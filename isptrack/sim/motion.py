@@ -489,7 +489,11 @@ MOTIONS = {m.name: m for m in (NPose, Walk, Wave, RandomMotion, Daily, Functiona
 
 
 def make_motion(name: str, **kw) -> Motion:
-    from isptrack.sim import bvh, gait  # noqa: F401  (register the motions through the room and from clips)
+    """The motion ``name`` of :data:`MOTIONS` (or ``"bvh"``: a clip, ``path=`` its file) made with ``kw``."""
+    from isptrack.sim import gait  # noqa: F401  (registers the motions through the room)
+    if name == "bvh":
+        from isptrack.sim.bvh import BvhMotion
+        return BvhMotion(**kw)
     try:
         cls = MOTIONS[name]
     except KeyError:
