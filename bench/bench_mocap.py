@@ -99,13 +99,15 @@ def main(argv=None) -> int:
                 worst = max(r["joints"] for r in rs)
                 summary[(clip.stem, sens, v)] = mean
                 print(f"{clip.stem:40s} {sens:7s} {v:18s} {mean['joints']:7.2f} {mean['heading']:8.1f} "
-                      f"{mean['all']:7.2f} {mean['known_s']:8.1f} {mean['path_cm']:8.1f} {mean['path_pct']:7.1f} {mean['vert_cm']:8.1f}   ({worst:.2f})",
+                      f"{mean['all']:7.2f} {mean['known_s']:8.1f} {mean['path_cm']:8.1f} {mean['path_pct']:7.1f} "
+                      f"{mean['vert_cm']:8.1f}   ({worst:.2f})",
                       flush=True)
     print()
     for sens in sensors:
         for v in variants:
             js = [summary[(c.stem, sens, v)]["joints"] for c in clips]
-            print(f"{'ALL CLIPS':40s} {sens:7s} {v:18s} mean {np.mean(js):6.2f}  worst clip {max(js):6.2f}")
+            print(f"{'ALL CLIPS':40s} {sens:7s} {v:18s} mean {np.nanmean(js):6.2f}  worst clip {np.nanmax(js):6.2f}  "
+                  f"(heading never known on {int(np.isnan(js).sum())} clips)")
     print(f"({time.perf_counter() - t0:.0f} s)")
     return 0
 

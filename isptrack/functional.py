@@ -68,6 +68,8 @@ class FunctionalParams:
     update_s: float = 1.0          # online: refit this often, s
     own_excitation: float = 0.04   # and only from joints that flexed this much (about 11 deg rms): a small
                                    # flexion turns the axis with any tilt error in phase with it
+    own_planarity: float = 0.01    # and only from joints that moved as clean hinges (an elbow that pronates
+                                   # and abducts, as real ones do, turns its axis by tens of degrees)
     own_deg: float = 8.0           # a segment's own estimate replaces the body's when they differ by more
                                    # (an N-pose held imperfectly: a foot turned out); closer, the body's
                                    # mean of all joints is the better estimate
@@ -188,10 +190,11 @@ def resolve_signs(fits: list[AxisFit]) -> list[AxisFit]:
 
 
 def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
-          own_excitation: float = 0.04) -> FunctionalResult:
+          own_excitation: float = 0.04, own_planarity: float = 0.01) -> FunctionalResult:
     """Per-segment turns from axis fits. The body's heading error is the weighted circular mean of every
     usable estimate. A segment whose own usable estimates (their weighted mean) differ from it by more
-    than ``own_deg`` takes its own (only estimates of joints excited by ``own_excitation`` count for that),
+    than ``own_deg`` takes its own (only estimates of joints excited by ``own_excitation`` and as planar as
+    ``own_planarity`` count for that),
     every other segment the body's. Confidence: the largest weight among
     the estimates used, min(1, excitation / full_excitation)."""
     fits = resolve_signs(fits)
@@ -201,7 +204,7 @@ def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
     conf = np.zeros(S)
     used = [f for f in fits if f.weight > 0]
     for f in used:
-        if f.excitation < own_excitation:
+        if f.excitation < own_excitation or f.planarity > own_planarity:
             continue
         i = idx[f.segment]
         cs[i] += f.weight * np.array([np.cos(f.d), np.sin(f.d)])
@@ -315,7 +318,8 @@ class AxisStats:
         return out
 
     def solve(self) -> FunctionalResult:
-        return solve(self.segments, self.fits(), self.params.own_deg, self.params.own_excitation)
+        return solve(self.segments, self.fits(), self.params.own_deg, self.params.own_excitation,
+                     self.params.own_planarity)
 
 
 def corrected(R_sensor_seg: np.ndarray, d: np.ndarray) -> np.ndarray:
