@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import real  # noqa: E402
 
 from isptrack import config as cfgmod  # noqa: E402
-from isptrack.tracker import Tracker  # noqa: E402
+from isptrack.tracker import FLAG_HEADING_UNKNOWN, Tracker  # noqa: E402
 
 # name -> configuration overrides (dotted keys)
 VARIANTS = {
@@ -57,12 +57,14 @@ def config_for(segments: list[str], overrides: dict) -> cfgmod.Config:
 
 def run_tracker(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: int) -> dict[str, np.ndarray]:
     """The tracker over the rows (the hold first), N-pose calibration at the hold's end; each segment's
-    R_world_seg at every optical sample instant (200 Hz, NaN where no tick lands: the loop's own rate)."""
+    R_world_seg at every optical sample instant (200 Hz, NaN where no tick lands: the loop's own rate), and
+    whether that frame was flagged "heading not yet known" (n_opt,) bool."""
     tr = Tracker.from_config(cfg)
     period_ns = int(round(1e9 / cfg.loop.rate_hz))
     S = len(rows)
     end_ns = hold_ns + int(n_opt / real.RATE * 1e9)
     out = np.full((n_opt, S, 3, 3), np.nan)
+    unknown = np.zeros(n_opt, dtype=bool)
     pos = np.zeros(S, dtype=np.int64)
     times = [r[:, 0] for r in rows]
     calibrated = False
@@ -81,7 +83,8 @@ def run_tracker(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt:
         k = (t - hold_ns) * real.RATE / 1e9
         if calibrated and k >= 0 and abs(k - round(k)) < 1e-6 and int(round(k)) < n_opt:
             out[int(round(k))] = res.pose.R_world_seg
-    return {s: out[:, i] for i, s in enumerate(cfg.segments())}
+            unknown[int(round(k))] = bool((res.flags & FLAG_HEADING_UNKNOWN).any())
+    return {s: out[:, i] for i, s in enumerate(cfg.segments())}, unknown
 
 
 def score(rel_est: dict, rel_opt: dict, k0: dict) -> dict[str, np.ndarray]:
@@ -119,6 +122,7 @@ def main(argv=None):
     segments = [s for s in cfgmod.SEGMENTS if s in real.PACKS]
     variants = a.variants.split(",")
     allerr = {v: [] for v in ["vqf", *variants]}
+    known = {v: [] for v in ["vqf", *variants]}
     cols = (*real.KINDS, "joints")
     print(f"{'trial':16s} {'method':16s} " + " ".join(f"{c:>8s}" for c in cols) + "   (RMS deg, from-reference angles)")
     t_start = time.perf_counter()
@@ -135,20 +139,34 @@ def main(argv=None):
         nh = int(round(hold_ns * real.RATE / 1e9))
         Rv = real.vqf_orientations(rows)[nh:nh + n_opt]
         R_vqf = {s: Rv[grid, i] for i, s in enumerate(segments)}
-        results = {"vqf": score(real.relative(R_vqf), rel_opt, k0)}
+        rel = {"vqf": real.relative(R_vqf)}
+        t_known = None
         for v in variants:
-            R_est = run_tracker(config_for(segments, VARIANTS[v]), rows, hold_ns, n_opt)
-            results[v] = score(real.relative({s: r[grid] for s, r in R_est.items()}), rel_opt, k0)
-        for m, e in results.items():
+            R_est, unknown = run_tracker(config_for(segments, VARIANTS[v]), rows, hold_ns, n_opt)
+            rel[v] = real.relative({s: r[grid] for s, r in R_est.items()})
+            if t_known is None and VARIANTS[v].get("calibration.functional", "online") == "online":
+                u = unknown[grid]
+                t_known = int(np.argmax(~u)) if (~u).any() else len(u)
+        t_known = t_known or 0
+        # every method from the reference instant the first refining variant's heading became known on (frames
+        # before it are flagged: a consumer is told they may turn), on the same samples
+        k0_known = {j: max(k, t_known) for j, k in k0.items() if max(k, t_known) < len(rel_opt[j])}
+        for m, r in rel.items():
+            e, ek = score(r, rel_opt, k0), score(r, rel_opt, k0_known)
             allerr[m].append(e)
-            p = pooled([e])
-            print(f"{name:16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols))
+            known[m].append(ek)
+            p, pk = pooled([e]), pooled([ek])
+            print(f"{name:16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols)
+                  + f"   known after {t_known * step / real.RATE:4.1f} s: joints {pk['joints']:6.2f}")
     print()
-    base = pooled(allerr["vqf"])
-    for m, errs in allerr.items():
-        p = pooled(errs)
-        print(f"{'POOLED':16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols)
-              + ("" if m == "vqf" else f"   joints {p['joints'] / base['joints']:.2f} x VQF"))
+    for title, table in (("POOLED", allerr), ("POOLED KNOWN", known)):
+        base = pooled(table["vqf"])
+        for m, errs in table.items():
+            p = pooled(errs)
+            print(f"{title:16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols)
+                  + ("" if m == "vqf" else f"   joints {p['joints'] / base['joints']:.2f} x VQF"))
+    print("POOLED: from each joint's first optical instant; POOLED KNOWN: from the instant the heading became "
+          "known in the first variant that refines it (its earlier frames flagged), every method on the same samples")
     print(f"({time.perf_counter() - t_start:.0f} s)")
     return 0
 

@@ -93,7 +93,12 @@ class AxisFit:
 
     @property
     def weight(self) -> float:
-        return 0.0 if not self.usable else min(1.0, self.excitation / FunctionalParams.full_excitation)
+        """How far to trust the fit: its excitation, times how planar the motion was (a joint that also
+        rotated about another axis, a lumbar spine that bends sideways, turns its axis)."""
+        if not self.usable:
+            return 0.0
+        p = FunctionalParams
+        return min(1.0, self.excitation / p.full_excitation) * max(0.0, 1.0 - self.planarity / p.max_planarity)
 
     def to_dict(self) -> dict:
         return {"joint": self.joint, "segment": self.segment, "axis": self.axis.round(6).tolist(),

@@ -37,9 +37,15 @@ FLAG_MOUNT_UNCERTAIN = 16   # the pack's turn about its segment's long axis is n
 FLAG_HEADING_HELD = 32      # the segment's heading is held by its joints (its magnetometer is disturbed)
 FLAG_HEADING_UNKNOWN = 64   # the body's heading from motion is not yet known (functional online, since the
                             # N-pose): the frame may turn about the segments' long axes when it is found
-HEADING_SETTLED_DEG = 3.0   # the heading from motion is known once HEADING_SETTLED_FITS refits in a row
-HEADING_SETTLED_FITS = 3    # agree within this, from hinges excited to a confidence of 0.5 or more
-HEADING_RATE_DPS = 2.0      # once known, a segment's turn follows new refits at most this fast
+HEADING_SETTLED_DEG = 5.0   # the heading from motion is found once HEADING_SETTLED_FITS refits in a row
+HEADING_SETTLED_FITS = 4    # agree within this
+HEADING_CONFIDENCE = 0.5   # ... from hinges excited this much (1: FunctionalParams.full_excitation)
+HEADING_SEARCH_S = 0.25     # until then, a refit this often (later every FunctionalParams.update_s)
+HEADING_LAND_DPS = 180.0    # when it is found, the correction is blended in at this rate (a 180 deg turn
+                            # in 1 s, still flagged), never as a jump of every joint's axes
+HEADING_RATE_DPS = 0.5      # once known and landed, a segment's turn follows later refits this fast, or
+HEADING_FOLLOW_DEG = 10.0   # where they differ by more than this
+HEADING_FOLLOW_S = 2.0      # with this time constant (a blend, not a jump)
 FUNCTIONAL_HZ = 50.0   # rate at which ticks feed the functional calibration's statistics
 _NEVER = np.iinfo(np.int64).max   # the age of a segment without a sample (np.iinfo costs microseconds a call)
 
@@ -141,12 +147,17 @@ class Tracker:
         self._fn_every = max(1, int(round(loop_hz / FUNCTIONAL_HZ)))
         self._fn_dt = self._fn_every / loop_hz
         self._fn_fit_every = max(1, int(round(self.hinges.params.update_s * loop_hz)))
+        self._fn_search_every = self._fn_every * max(1, int(round(HEADING_SEARCH_S * loop_hz / self._fn_every)))
         self._mount_flags = np.zeros(self.S, dtype=np.uint8)
         # the heading from motion: unknown (frames flagged) until refits settle, then followed slowly
         self.heading_known = False
         self._heading_fits: list[float] = []
-        self._d_applied: np.ndarray | None = None    # the turns (S,) and heading correction applied, rad
-        self._h_applied = 0.0
+        self._d_applied = np.zeros(self.S)   # the turns (S,) and heading correction applied, rad, and the
+        self._h_applied = 0.0                # newest refit's, towards which they slew (_slew)
+        self._d_target, self._h_target, self._conf_target = np.zeros(self.S), 0.0, np.zeros(self.S)
+        self._slewing = False
+        self._landing = False
+        self._slew_rate = np.radians(HEADING_LAND_DPS)
         # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
         self.locomotion = (Locomotion(self.body, locomotion_params, locomotion, self.compiled) if locomotion is not None
                            else None)
@@ -370,8 +381,11 @@ class Tracker:
         self.last_R = R_seg
         if self.functional == "online" and self.calibrated and self.tick_no % self._fn_every == 0:
             self.hinges.add_sensor(R_ws, self.calibration.npose_R_sensor_seg, self._fn_dt, valid)
-            if self.tick_no % self._fn_fit_every == 0:
+            searching = not (self.heading_known or self._landing)
+            if self.tick_no % (self._fn_search_every if searching else self._fn_fit_every) == 0:
                 self.refine()
+        if self._slewing:
+            self._slew()
         pose = self.body.pose(R_seg)
         flags = f.flags | self._mount_flags
         if self._timed_on:
@@ -596,15 +610,20 @@ class Tracker:
             self.functional_result = None
             self.heading_known = False
             self._heading_fits = []
-            self._d_applied = None
+            self._d_applied, self._h_applied = np.zeros(self.S), 0.0
+            self._slewing = self._landing = False
+            self._slew_rate = np.radians(HEADING_LAND_DPS)
             if self.locomotion is not None:   # a new N-pose: the subject stands on floor 0, at the origin
                 self.locomotion.reset()
         self._set_mount_flags()
 
-    def refine(self) -> FunctionalResult | None:
+    def refine(self, accept: bool = False) -> FunctionalResult | None:
         """Functional calibration from the hinge statistics gathered since the N-pose: when a hinge was
         excited, each segment's turn about its long axis and the body's heading are corrected (the
-        calibration is replaced; the N-pose's own stays its base). Returns the result, or None before any
+        calibration is replaced; the N-pose's own stays its base). Online, the correction waits until
+        the heading is known (refits settled; FLAG_HEADING_UNKNOWN meanwhile), is then blended in, and later
+        refits are followed slowly (:meth:`_slew`); ``accept`` (the guided procedure, whose motion was
+        checked) takes this refit as known and applies it at once. Returns the result, or None before any
         motion was seen."""
         if not self.calibrated or self.hinges.weight <= 0:
             return None
@@ -613,28 +632,51 @@ class Tracker:
         if not res.ok:
             return res
         d = np.asarray(res.d, dtype=float)
-        if not self.heading_known:
-            # until the heading is known the frames are flagged, and each refit is taken as it is; known once
-            # HEADING_SETTLED_FITS confident refits in a row agree
-            self._d_applied = d.copy()
-            self._h_applied = float(res.heading_error)
+        self._d_target, self._h_target, self._conf_target = d, float(res.heading_error), res.confidence
+        if accept:
+            self.heading_known = True
+            self._d_applied, self._h_applied = d.copy(), float(res.heading_error)
+            self._slew_rate = np.radians(HEADING_RATE_DPS)
+            self._slew()
+        elif self._landing:
+            self._slewing = True
+        elif not self.heading_known:
+            # until the heading is known the N-pose's calibration stays (the frames flagged): refits that still
+            # move would make the frames jump; known once HEADING_SETTLED_FITS confident refits in a row agree
             hinge_conf = max((f.weight for f in res.fits if f.joint in HINGES_SIGNED and f.signed), default=0.0)
             self._heading_fits = (self._heading_fits + [res.heading_error])[-HEADING_SETTLED_FITS:]
             h = np.array(self._heading_fits)
             spread = np.abs((h - h[-1] + np.pi) % (2 * np.pi) - np.pi).max()
-            if (hinge_conf >= 0.5 and len(h) == HEADING_SETTLED_FITS
+            if (hinge_conf >= HEADING_CONFIDENCE and len(h) == HEADING_SETTLED_FITS
                     and spread <= np.radians(HEADING_SETTLED_DEG)):
-                self.heading_known = True
+                self._landing = True            # known once the blend has landed (_slew)
+                self._slew_rate = np.radians(HEADING_LAND_DPS)
+                self._slewing = True
         else:
-            # known: later refits are followed at a bounded rate, never as a jump of every joint's axes
-            step = np.radians(HEADING_RATE_DPS) * self.hinges.params.update_s
-            delta = (d - self._d_applied + np.pi) % (2 * np.pi) - np.pi
-            self._d_applied = self._d_applied + np.clip(delta, -step, step)
-            dh = (res.heading_error - self._h_applied + np.pi) % (2 * np.pi) - np.pi
-            self._h_applied += float(np.clip(dh, -step, step))
-        self.calibration = self.calibration.refined(self._d_applied, self._h_applied, res.confidence, res.to_dict())
-        self._set_mount_flags()
+            self._slewing = True
         return res
+
+    def _slew(self) -> None:
+        """One tick of the calibration's turns moving towards the newest refit's, at most ``_slew_rate``
+        (rad/s): the landing blend, then the slow following; the calibration replaced (a few rotations)."""
+        dd = (self._d_target - self._d_applied + np.pi) % (2 * np.pi) - np.pi
+        dh = (self._h_target - self._h_applied + np.pi) % (2 * np.pi) - np.pi
+        # the slew rate; a difference of more than HEADING_FOLLOW_DEG is closed with a time constant of
+        # HEADING_FOLLOW_S (a pack that slipped), smaller ones slowly (refits wobble on real joints)
+        big = max(np.abs(dd).max(), abs(dh))
+        step = (max(self._slew_rate, big / HEADING_FOLLOW_S) if big > np.radians(HEADING_FOLLOW_DEG)
+                else self._slew_rate) * self._tick_s
+        self._d_applied = self._d_applied + np.clip(dd, -step, step)
+        self._h_applied += float(np.clip(dh, -step, step))
+        if np.abs(dd).max() <= step and abs(dh) <= step:
+            self._slewing = False
+            self._slew_rate = np.radians(HEADING_RATE_DPS)
+            if self._landing:
+                self._landing = False
+                self.heading_known = True
+        info = self.functional_result.to_dict() if self.functional_result is not None else None
+        self.calibration = self.calibration.refined(self._d_applied, self._h_applied, self._conf_target, info)
+        self._set_mount_flags()
 
     def _set_mount_flags(self) -> None:
         unsure = self.functional == "online" and self.calibrated

@@ -308,7 +308,7 @@ class Daemon:
                             "joints": joints})
             return
         self.functional_proc = None
-        result = tr.refine()
+        result = tr.refine(accept=done)
         if done and result is not None and result.ok:
             err = self._save_calibration(tr.calibration)
             self._fn_saved = time.monotonic()
