@@ -30,15 +30,16 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_DATA = HERE.parent.parent / "shared" / "data" / "mocap"
 HOLD = 3.0
 
-# name -> (functional, tracker keywords)
+# name -> (functional, tracker keywords): the refinement with each other feature added alone, all of them
+# (the daemon's features as configured by default are "default"), none
+_NOLOCK = LocomotionParams(lock_max_m=0.0)
 VARIANTS = {
-    "default": ("online", {}),
-    "all-off": ("off", dict(accel_aid=False, hold_heading=False, locomotion_params=LocomotionParams(lock_max_m=0.0))),
-    "only-refine": ("online", dict(accel_aid=False, hold_heading=False,
-                                   locomotion_params=LocomotionParams(lock_max_m=0.0))),
-    "only-footlock": ("off", dict(accel_aid=False, hold_heading=False)),
-    "only-accel-aid": ("off", dict(hold_heading=False, locomotion_params=LocomotionParams(lock_max_m=0.0))),
-    "only-heading-hold": ("off", dict(accel_aid=False, locomotion_params=LocomotionParams(lock_max_m=0.0))),
+    "all-on": ("online", {}),
+    "only-refine": ("online", dict(accel_aid=False, hold_heading=False, locomotion_params=_NOLOCK)),
+    "refine+footlock": ("online", dict(accel_aid=False, hold_heading=False)),
+    "refine+accel-aid": ("online", dict(hold_heading=False, locomotion_params=_NOLOCK)),
+    "refine+heading-hold": ("online", dict(accel_aid=False, locomotion_params=_NOLOCK)),
+    "all-off": ("off", dict(accel_aid=False, hold_heading=False, locomotion_params=_NOLOCK)),
 }
 
 

@@ -133,9 +133,12 @@ class BodyConfig(_Model):
     anchor: Literal["contacts", "fixed", "stance_foot"] = Field(
         "contacts", description="world translation of the body: contacts (the feet pin it, ballistic in "
                                 "flight; docs/body.md), fixed (the pelvis stays), stance_foot (the lower foot)")
-    foot_lock: bool = Field(True, description="with anchor contacts, the legs' IK keeps each foot on the floor "
-                                              "where it landed (docs/body.md)")
-    accel_aid: bool = Field(True, description="with anchor contacts: the body's horizontal acceleration, from the "
+    # off by default: on real motion (bench/bench_real.py, bench/bench_mocap.py) the lock costs the knees
+    # more than the feet's slide it saves
+    foot_lock: bool = Field(False, description="with anchor contacts, the legs' IK keeps each foot on the floor "
+                                               "where it landed (docs/body.md)")
+    # off by default: it ties on real recordings and real motion (bench/bench_real.py, bench/bench_mocap.py)
+    accel_aid: bool = Field(False, description="with anchor contacts: the body's horizontal acceleration, from the "
                                                "root's path, taken out of every accelerometer before the fusion "
                                                "(better tilt in walks and stairs; docs/body.md)")
     heading_hold: bool = Field(True, description="a pack whose magnetometer is disturbed takes its heading from its "

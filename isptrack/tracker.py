@@ -678,6 +678,13 @@ class Tracker:
         self.calibration = self.calibration.refined(self._d_applied, self._h_applied, self._conf_target, info)
         self._set_mount_flags()
 
+    def heading_state(self) -> str:
+        """The heading from motion: ``off`` (functional off, or no N-pose yet), ``searching`` (frames flagged
+        FLAG_HEADING_UNKNOWN), ``landing`` (found, being blended in; still flagged) or ``known``."""
+        if self.functional != "online" or not self.calibrated:
+            return "off"
+        return "known" if self.heading_known else ("landing" if self._landing else "searching")
+
     def _set_mount_flags(self) -> None:
         unsure = self.functional == "online" and self.calibrated
         conf = self.calibration.confidence

@@ -328,7 +328,8 @@ class Daemon:
         tr = self.tracker
         cal = tr.calibration
         r = tr.functional_result
-        return {"mode": tr.functional, "heading_deg": round(float(np.degrees(cal.heading_rad)), 3),
+        return {"mode": tr.functional, "heading": tr.heading_state(),
+                "heading_deg": round(float(np.degrees(cal.heading_rad)), 3),
                 "heading_correction_deg": (round(float(np.degrees(cal.npose_heading_rad - cal.heading_rad)), 3)
                                            if cal.npose_heading_rad is not None else 0.0),
                 "confidence": {s: round(float(c), 3) for s, c in zip(tr.segments, cal.confidence)},

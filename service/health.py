@@ -133,7 +133,14 @@ def health(daemon, res=None) -> dict:
         reasons.append(f"magnetometer ignored on {', '.join(mag)}")
     if reasons and (state == "running" or (state == "starting" and time.monotonic() - daemon.t_start > STARTING_S)):
         state = "degraded"     # running without some of it (or never got all of it: a pack missing from start)
-    return {"v": 1, "subject": daemon.subject, "state": state, "reasons": reasons, "version": isptrack.__version__,
+    # what the frames say that is no fault (a fresh start): the state stays as it is
+    notes = []
+    hs = daemon.tracker.heading_state()
+    if hs != "known" and hs != "off":
+        notes.append("heading from motion not yet known (frames flagged 64): walk a few steps or bend the "
+                     "elbows" if hs == "searching" else "heading from motion found: blending it in (frames flagged 64)")
+    return {"v": 1, "subject": daemon.subject, "state": state, "reasons": reasons, "notes": notes,
+            "version": isptrack.__version__,
             "uptime_s": time.monotonic() - daemon.t_start, "isp": isp,
             "loop": {**daemon.loop_stats.summary(daemon.cfg.loop.rate_hz), "kernels": kernels.status(),
                      "realtime": daemon.realtime, "realtime_reason": daemon.realtime_reason,

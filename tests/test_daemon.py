@@ -231,7 +231,7 @@ def test_health_and_status(run):
     assert h.loop["gc_frozen"] > 10000           # the start's objects are out of the collector's way
     assert 0.0 <= h.loop["steal_pct"] <= 100.0 and 0.0 <= h.loop["steal_pct_run"] <= 100.0   # Linux counts it
     body = run.health()["body"]
-    assert body["root_mode"] == "contacts" and body["foot_lock"] is True and body["locked_ticks"] >= 0
+    assert body["root_mode"] == "contacts" and body["foot_lock"] is False and body["locked_ticks"] >= 0
     assert run.status, "no status published"
     st = Status.model_validate(msgpack.unpackb(run.status[-1]))
     assert st.subject == "s1" and len(st.isp) == 15
