@@ -442,7 +442,7 @@ class MountCalibration:
         if self.functional is not None:
             d.update(npose_R_sensor_seg=self.npose_R_sensor_seg.round(12).tolist(),
                      npose_heading_rad=self.npose_heading_rad, functional=self.functional,
-                     confidence=np.round(self.confidence, 4).tolist())
+                     confidence=np.round(self.confidence, 6).tolist())
         return d
 
     @classmethod

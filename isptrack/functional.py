@@ -70,6 +70,8 @@ class FunctionalParams:
                                    # flexion turns the axis with any tilt error in phase with it
     own_planarity: float = 0.01    # and only from joints that moved as clean hinges (an elbow that pronates
                                    # and abducts, as real ones do, turns its axis by tens of degrees)
+    own_max_deg: float = 45.0      # but never when they differ by more than this: no N-pose is held that far
+                                   # off (a foot turned out is 10-30 deg); such a fit caught the wrong axis
     own_deg: float = 8.0           # a segment's own estimate replaces the body's when they differ by more
                                    # (an N-pose held imperfectly: a foot turned out); closer, the body's
                                    # mean of all joints is the better estimate
@@ -195,11 +197,11 @@ def resolve_signs(fits: list[AxisFit]) -> list[AxisFit]:
 
 
 def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
-          own_excitation: float = 0.04, own_planarity: float = 0.01) -> FunctionalResult:
+          own_excitation: float = 0.04, own_planarity: float = 0.01, own_max_deg: float = 45.0) -> FunctionalResult:
     """Per-segment turns from axis fits. The body's heading error is the weighted circular mean of every
     usable estimate. A segment whose own usable estimates (their weighted mean) differ from it by more
     than ``own_deg`` takes its own (only estimates of joints excited by ``own_excitation`` and as planar as
-    ``own_planarity`` count for that),
+    ``own_planarity`` count for that, and never beyond ``own_max_deg``),
     every other segment the body's. Confidence: the largest weight among
     the estimates used, min(1, excitation / full_excitation)."""
     fits = resolve_signs(fits)
@@ -222,7 +224,7 @@ def solve(segments: list[str], fits: list[AxisFit], own_deg: float = 8.0,
         heading = _circular_mean(np.array([f.d for f in used]), np.array([f.weight for f in used]), own_deg)
     d_own = np.arctan2(cs[:, 1], cs[:, 0])
     apart = np.abs((d_own - heading + np.pi) % (2 * np.pi) - np.pi)
-    use_own = (conf > 0) & (apart > np.radians(own_deg))
+    use_own = (conf > 0) & (apart > np.radians(own_deg)) & (apart <= np.radians(own_max_deg))
     d = np.where(use_own, d_own, heading)
     conf = np.where(use_own, conf, w_best)
     missing = sorted({f.reason for f in fits if not f.usable})
@@ -324,7 +326,7 @@ class AxisStats:
 
     def solve(self) -> FunctionalResult:
         return solve(self.segments, self.fits(), self.params.own_deg, self.params.own_excitation,
-                     self.params.own_planarity)
+                     self.params.own_planarity, self.params.own_max_deg)
 
 
 def corrected(R_sensor_seg: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -157,6 +157,7 @@ class Tracker:
         self._d_target, self._h_target, self._conf_target = np.zeros(self.S), 0.0, np.zeros(self.S)
         self._slewing = False
         self._landing = False
+        self._fast = False
         self._slew_rate = np.radians(HEADING_LAND_DPS)
         # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
         self.locomotion = (Locomotion(self.body, locomotion_params, locomotion, self.compiled) if locomotion is not None
@@ -661,11 +662,12 @@ class Tracker:
         (rad/s): the landing blend, then the slow following; the calibration replaced (a few rotations)."""
         dd = (self._d_target - self._d_applied + np.pi) % (2 * np.pi) - np.pi
         dh = (self._h_target - self._h_applied + np.pi) % (2 * np.pi) - np.pi
-        # the slew rate; a difference of more than HEADING_FOLLOW_DEG is closed with a time constant of
-        # HEADING_FOLLOW_S (a pack that slipped), smaller ones slowly (refits wobble on real joints)
+        # the slew rate; a difference of more than HEADING_FOLLOW_DEG (a pack that slipped, a foot found
+        # turned out) is closed with a time constant of HEADING_FOLLOW_S down to 1 deg, smaller ones slowly
+        # (refits wobble by a few degrees on real joints)
         big = max(np.abs(dd).max(), abs(dh))
-        step = (max(self._slew_rate, big / HEADING_FOLLOW_S) if big > np.radians(HEADING_FOLLOW_DEG)
-                else self._slew_rate) * self._tick_s
+        self._fast = big > np.radians(1.0) and (self._fast or big > np.radians(HEADING_FOLLOW_DEG))
+        step = (max(self._slew_rate, big / HEADING_FOLLOW_S) if self._fast else self._slew_rate) * self._tick_s
         self._d_applied = self._d_applied + np.clip(dd, -step, step)
         self._h_applied += float(np.clip(dh, -step, step))
         if np.abs(dd).max() <= step and abs(dh) <= step:
