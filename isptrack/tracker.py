@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from isptrack import fusion, kernels
+from isptrack import rotations as rot
 from isptrack.body import BodyModel, CalibrationError, MountCalibration, Pose, calibrate_npose
 from isptrack.functional import HINGES as HINGES_SIGNED
 from isptrack.functional import JOINTS, AxisStats, FunctionalParams, FunctionalResult
@@ -46,6 +47,7 @@ HEADING_LAND_DPS = 180.0    # when it is found, the correction is blended in at 
 HEADING_RATE_DPS = 0.5      # once known and landed, a segment's turn follows later refits this fast, or
 HEADING_FOLLOW_DEG = 10.0   # where they differ by more than this
 HEADING_FOLLOW_S = 2.0      # with this time constant (a blend, not a jump)
+RECOVER_AFTER_S = 0.03  # a lost segment moving recovers this long after its gyro's last saturated sample
 FUNCTIONAL_HZ = 50.0   # rate at which ticks feed the functional calibration's statistics
 _NEVER = np.iinfo(np.int64).max   # the age of a segment without a sample (np.iinfo costs microseconds a call)
 
@@ -192,6 +194,12 @@ class Tracker:
         self._recover_ticks, self._held_ticks = self._timed      # views: each watch writes its own row
         self._timed_on = False            # whether any may be set: a Python bool, where _timed.any() costs 1 us
         self.recoveries = np.zeros(self.S, dtype=np.int64)
+        self.recoveries_moving = np.zeros(self.S, dtype=np.int64)   # of them, without waiting for stillness
+        # while lost: the saturated samples' signs per gyro axis (S, 3): the axis the gyro lost angle about,
+        # and the time since the last saturated sample, s
+        self._sat_axis = np.zeros((self.S, 3))
+        self._since_sat = np.zeros(self.S)
+        self._rest_reset = np.zeros(self.S, dtype=bool)   # recovered moving: start afresh at the next stillness
         # relative heading held by the knees: a pack whose field departs from the one it learned (a magnet
         # near the thigh) takes its heading from its hinge neighbour (their x axes coincide)
         idx = {s: i for i, s in enumerate(self.segments)}
@@ -454,8 +462,11 @@ class Tracker:
         rest (the filter's orientation, the field, the joints) runs at most every 20 ms, or at once when
         a lost segment may restart."""
         if self.compiled:                       # the same up to the gate, one call (kernels.watch_step)
-            if not kernels.watch_step(kernels.arg(rows), counts, self.gyr_sat, dt.sum(1), self._sat_n,
-                                      self._quasi_u8, self.saturated, self._lost, self._quiet, self._since):
+            go = kernels.watch_step(kernels.arg(rows), counts, self.gyr_sat, dt.sum(1), self._sat_n,
+                                    self._quasi_u8, self.saturated, self._lost, self._quiet, self._since)
+            if go & 2:                          # saturated samples in this step
+                self._note_saturation(rows, counts, self._sat_n > 0)
+            if not go & 1:
                 return
             have, quasi = counts > 0, self._quasi_u8.astype(bool)
         else:
@@ -467,6 +478,7 @@ class Tracker:
             if sat.any():
                 self.saturated += sat_rows.sum(1)
                 self._lost |= sat
+                self._note_saturation(rows, counts, sat)
             # quasi-static: every sample of the step near 1 g and slowly turning; the restart waits for 0.1 s
             still = ((np.abs(np.sqrt((acc_r * acc_r).sum(-1)) - 9.80665) < 0.25) &
                      ((gyr_r * gyr_r).sum(-1) < 0.6**2))
@@ -477,9 +489,13 @@ class Tracker:
             if self._since.max() < 0.02 and not (self._lost & quasi & (self._quiet >= 0.1)).any():
                 return
         span, self._since = self._since, np.zeros(self.S)
+        self._since_sat += span
         R_ws = None
         if len(self._knees) and hasattr(self.filter, "turn_heading"):
             R_ws = self._hold_heading(rows, span, counts, have)
+        moving = self._lost & (self._since_sat >= RECOVER_AFTER_S) & ~quasi & self.filter.initialised & have
+        if moving.any() and hasattr(self.filter, "turn_sensor"):
+            self._recover_moving(moving, rows, counts)
         if not quasi.any():
             return
         f = self.filter
@@ -492,16 +508,62 @@ class Tracker:
         cos = (g_est * acc).sum(-1) / np.maximum(an, 1e-9)
         bad = quasi & (cos < self.recover_cos)
         self._disagree = np.where(bad, self._disagree + span, np.where(quasi, 0.0, self._disagree))
-        restart = (quasi & (self._quiet >= 0.1) & (self._lost | (self._disagree > self.recover_s))
+        restart = (quasi & (self._quiet >= 0.1) & (self._lost | self._rest_reset | (self._disagree > self.recover_s))
                    & f.initialised)
         self._recover_ticks[self._lost & ~restart] = np.maximum(self._recover_ticks[self._lost & ~restart], 1)
         self._timed_on = True
         if restart.any() and hasattr(f, "reset"):
             f.reset(restart, acc, mag)
-            self.recoveries += restart
+            self._sat_axis[restart] = 0.0
+            self.recoveries += restart & ~self._rest_reset
+            self._rest_reset &= ~restart
             self._recover_ticks[restart] = int(round(self._loop_hz)) + 1                          # 1 s
         self._lost &= ~restart
         self._disagree[restart] = 0.0
+
+    def _note_saturation(self, rows: np.ndarray, counts: np.ndarray, sat: np.ndarray) -> None:
+        """The segments ``sat`` (S,) had saturated gyro samples in ``rows``: add each axis's signed count of
+        them (the gyro lost angle about the saturated axes, the way they point), restart their clocks."""
+        ok = (self._ar[:rows.shape[1]] < counts[:, None])[sat]
+        g = rows[sat][:, :, GYR]
+        hit = (np.abs(g) >= self.gyr_sat[sat][:, None, None]) & ok[:, :, None]
+        self._sat_axis[sat] += (np.sign(g) * hit).sum(1)
+        self._since_sat[sat] = 0.0
+
+    def _recover_moving(self, moving: np.ndarray, rows: np.ndarray, counts: np.ndarray) -> None:
+        """Recovery of a lost track without stillness (a swinging hand never stands still): the angle a
+        saturated gyro lost is about the axis it saturated on (the others measured), so the filter's
+        orientation is turned about that axis, in the sensor's frame, by the angle that brings its field
+        vector onto the magnetometer's newest sample (the one sensor that linear acceleration does not
+        disturb). Needs the field undisturbed (within 10 % of the learned norm) and not along the axis;
+        else the segment waits for a still moment as before."""
+        f = self.filter
+        idx = np.nonzero(moving)[0]
+        mag = rows[idx, np.maximum(counts[idx] - 1, 0), MAG]
+        u = self._sat_axis[idx]
+        un = np.linalg.norm(u, axis=-1)
+        u = u / np.maximum(un, 1e-12)[:, None]
+        H = f.x[idx, 3:6]
+        a = H - (H * u).sum(-1)[:, None] * u
+        b = mag - (mag * u).sum(-1)[:, None] * u
+        hn = np.linalg.norm(mag, axis=-1)
+        ref = f.field_norm[idx]
+        ok = ((un > 0) & (np.abs(hn - ref) < 0.1 * ref) & (np.linalg.norm(a, axis=-1) > 0.3 * hn)
+              & (np.linalg.norm(b, axis=-1) > 0.3 * hn))
+        if not ok.any():
+            return
+        idx, u, a, b = idx[ok], u[ok], a[ok], b[ok]
+        theta = np.arctan2((u * np.cross(a, b)).sum(-1), (a * b).sum(-1))
+        m = np.zeros(self.S, dtype=bool)
+        m[idx] = True
+        f.turn_sensor(m, rot.rot_axis_angle(u, theta))
+        self._lost[idx] = False
+        self._rest_reset[idx] = True        # what the filter's updates did meanwhile: undone at rest
+        self._sat_axis[idx] = 0.0
+        self.recoveries[idx] += 1
+        self.recoveries_moving[idx] += 1
+        self._recover_ticks[idx] = int(round(self._loop_hz)) + 1                                   # 1 s
+        self._timed_on = True
 
     def _hold_heading(self, rows: np.ndarray, span: np.ndarray, counts: np.ndarray, have: np.ndarray) -> np.ndarray:
         """Relative heading held by the knees (after a Kalman step). Each pack's field (norm and dip against

@@ -179,3 +179,59 @@ def test_a_magnet_near_the_thigh_the_knee_holds_its_heading():
                 tracker_kw=dict(hold_heading=False))
     je = dict(zip(free.body.joints, np.sqrt((free.joint_errors_deg(8.0) ** 2).mean(0))))
     assert je["hip_r"] > 4.0 and je["knee_r"] > 4.0, je
+
+
+class _SwingFlick:
+    """A walk whose right arm swings hard (the hand never still for 0.1 s) and whose hand is flicked about
+    its forward axis past a +-1000 deg/s gyro's range (1700 deg/s peaks) from 4 s after the hold."""
+
+    @staticmethod
+    def make(seed):
+        from isptrack.sim.motion import Flick, Walk
+
+        class SwingFlick(Walk):
+            name = "swing_flick"
+
+            def __init__(self, *a, **k):
+                super().__init__(*a, **k)
+                self.flick = Flick(*a, start_s=4.0, flicks=3, period_s=0.5, **k)
+
+            def joint_rotvecs(self, t):
+                out = super().joint_rotvecs(t)
+                ph = 2 * np.pi * t / self.period
+                z = np.zeros_like(t)
+                out["upper_arm_r"] = np.stack([-0.9 * np.sin(ph), z - 0.1, z], -1)
+                out["lower_arm_r"] = np.stack([0.9 + 0.5 * np.sin(ph + 0.5), z, z], -1)
+                out["hand_r"] = out["hand_r"] + self.flick.joint_rotvecs(t)["hand_r"]
+                return out
+        return SwingFlick(hold_s=2.0, heading_deg=30.0, seed=seed)
+
+
+def test_recovery_while_moving_a_swinging_hand_comes_back_without_standing_still():
+    """The gyro saturates on every flick of a hand that swings with its arm: its track comes back within
+    2 s of the last flick though it never stands still (the lost angle is about the saturated axis, and
+    the magnetometer, which the hand's acceleration does not disturb, tells how much), flagged; without
+    it the hand stays lost until it stops."""
+    lsb = np.radians(1000.0) / 32767
+    kw = dict(seed=2, sensors=SensorParams(), functional="off", heading_rad=np.radians(30.0), gyr_lsb=lsb)
+    i = SEGS.index("hand_r")
+    r = run_body(_SwingFlick.make(2), 12.0, **kw)
+    e = r.orientation_errors_deg()[:, i]
+    end = 2.0 + 4.0 + 1.5                         # hold, start, three flicks of 0.5 s
+    assert r.tracker.saturated[i] > 0 and r.tracker.recoveries_moving[i] >= 1
+    # back to what the fusion gives this hard-swinging hand before any flick (about 4 deg), within 2 s
+    before = np.sqrt(np.mean(e[(r.t > 3.0) & (r.t < 5.9)] ** 2))
+    after = np.sqrt(np.mean(e[r.t >= end + 2.0] ** 2))
+    assert after <= before + 1.0 and after < 6.0, (before, after)
+    flagged = r.t[(r.flags[:, i] & FLAG_RECOVERING) > 0]
+    assert len(flagged) and flagged.max() > end - 0.5
+    assert r.tracker.recoveries.sum() == r.tracker.recoveries[i]       # no other segment restarted
+    import isptrack.tracker as T
+    saved = T.RECOVER_AFTER_S
+    T.RECOVER_AFTER_S = 1e9                        # the stillness-only recovery of before
+    try:
+        still = run_body(_SwingFlick.make(2), 12.0, **kw)
+    finally:
+        T.RECOVER_AFTER_S = saved
+    e0 = still.orientation_errors_deg()[:, i]
+    assert np.sqrt(np.mean(e0[still.t >= end + 2.0] ** 2)) > 4 * after

@@ -296,6 +296,20 @@ class Zhu2004:
         self.x[m, 6:] = xb
         self.P[m, 6:, 6:] = Pb
 
+    def turn_sensor(self, mask, R) -> None:
+        """Turn the orientation of the segments of ``mask`` (B,) bool by R (k, 3, 3), one per segment of the
+        mask, in the sensor's own axes (R_world_sensor <- R_world_sensor R^T): the state's gravity and field
+        vectors, and the accelerometer's low-pass that lives in the same axes, become R times themselves. A
+        rotation the gyro missed (it saturated), found from outside (isptrack.tracker)."""
+        m = np.asarray(mask, dtype=bool)
+        st = self.state
+        for name in ("acc_lpf", "acc_lpf_rate", "rest_acc"):
+            a = getattr(st, name)
+            a[m] = (R @ a[m][:, :, None])[:, :, 0]
+        x = self.x
+        x[m, :3] = (R @ x[m, :3, None])[:, :, 0]
+        x[m, 3:6] = (R @ x[m, 3:6, None])[:, :, 0]
+
     def turn_heading(self, angle) -> None:
         """Turn every segment's orientation by ``angle`` (B,) rad about the world's vertical (R_world_sensor
         <- R_z(angle) R_world_sensor), the state's field vector rotated about its gravity: a heading set

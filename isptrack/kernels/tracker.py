@@ -111,17 +111,19 @@ def watch_step(rows, counts, gyr_sat, span, sat_n, quasi, saturated, lost, quiet
     segment the saturated samples counted (saturated (S,) int64) and the segment marked lost (lost (S,)
     bool), the time quasi-static without a break (quiet (S,) s: plus ``span`` (S,) s where quasi-static,
     else 0) and since the last full watch (since (S,) s, plus span), in place. Returns 1 when the rest of
-    the watch runs (20 ms since the last, or a lost segment quasi-static for 0.1 s), else 0."""
+    the watch runs (20 ms since the last, or a lost segment quasi-static for 0.1 s), else 0; plus 2 when
+    any segment had saturated samples in this step."""
     _watch_scan(rows, counts, gyr_sat, sat_n, quasi)
     go = 0
     for i in range(rows.shape[0]):
         if sat_n[i] > 0:
             saturated[i] += sat_n[i]
             lost[i] = True
+            go |= 2
         quiet[i] = quiet[i] + span[i] if quasi[i] else 0.0
         since[i] += span[i]
         if not since[i] < 0.02 or (lost[i] and quasi[i] and quiet[i] >= 0.1):
-            go = 1
+            go |= 1
     return go
 
 
