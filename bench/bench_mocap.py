@@ -4,9 +4,10 @@ rotation each, the lower trunk's too), the subject facing a random direction, id
 simulator's sensor errors, several seeds; tracked offline (isptrack.sim.session.run_body) with each
 body-level feature on and off in the same run.
 
-Printed per clip and case: joints RMS (deg, anatomical frames, from the end of the blend into the clip),
-the segments' heading RMS (deg), and, for the feet-on-the-floor features, the root's final horizontal
-position error (cm and % of the path) and its vertical error (cm).
+Printed per clip and case, from the instant the heading is known (frames flagged before it): joints RMS
+(deg, anatomical frames), the segments' heading RMS (deg), the root's final horizontal position error (cm
+and % of the path travelled meanwhile) and its vertical error (cm); and the joints RMS over every frame
+after the blend into the clip, flagged ones included.
 
 Usage: python bench/bench_mocap.py [--clips a.bvh,b.bvh] [--seeds N] [--variants ...] [--quick]
 """
@@ -43,9 +44,14 @@ VARIANTS = {
 }
 
 
-def path_errors(run, motion) -> tuple[float, float, float]:
-    """(final horizontal error cm, as % of the true path, final vertical error cm) of the root."""
-    pe, pt = run.P_est[:, 0], run.P_true[:, 0]
+def path_errors(run, motion, t_from: float = 0.0) -> tuple[float, float, float]:
+    """(final horizontal error cm, as % of the true path, final vertical error cm) of the root's travel
+    from ``t_from`` s (the instant the heading is known: before it the legs may be turned about their long
+    axes and step backwards) to the end."""
+    k = run.t >= t_from
+    if not k.any():
+        return float("nan"), float("nan"), float("nan")
+    pe, pt = run.P_est[k, 0], run.P_true[k, 0]
     de, dt = pe[-1] - pe[0], pt[-1] - pt[0]
     length = float(np.linalg.norm(np.diff(pt[:, :2], axis=0), axis=1).sum())
     h = float(np.linalg.norm((de - dt)[:2])) * 100
@@ -66,7 +72,7 @@ def case(clip: Path, seed: int, noisy: bool, variant: str) -> dict:
     s = r.summary(max(t_from, t_known)) if np.isfinite(t_known) else {"joint_rms_deg": np.nan,
                                                                         "heading_rms_deg": np.nan}
     s_all = r.summary(t_from)
-    h, pct, v = path_errors(r, m)
+    h, pct, v = path_errors(r, m, t_known)
     return {"joints": s["joint_rms_deg"], "heading": s["heading_rms_deg"], "all": s_all["joint_rms_deg"],
             "known_s": t_known - HOLD, "path_cm": h, "path_pct": pct, "vert_cm": v}
 

@@ -323,6 +323,7 @@ class BvhMotion(Motion):
         d[:, 2] = root[:, 2]
         self._d = d
         self._d[:, 2] -= self._floor_offset()
+        self._plant_feet()
 
     # --- the clip in time
     def _clip_t(self, t: np.ndarray) -> np.ndarray:
@@ -355,17 +356,44 @@ class BvhMotion(Motion):
             P[:, i] = P[:, pi] + R[:, pi] @ self.geometry.offset[c]
         return R, P
 
+    def _model_frames(self, d: np.ndarray):
+        """The body model at the clip's frames (no hold, no blend, facing north) with root path ``d``."""
+        saved = self.hold_s, self.blend_s, self.heading, self._d
+        self.hold_s, self.blend_s, self.heading, self._d = 0.0, 1e-6, 0.0, d
+        try:
+            return self.frames(np.arange(len(self._q)) * self.clip_dt + 1e-6)
+        finally:
+            self.hold_s, self.blend_s, self.heading, self._d = saved
+
+    def _plant_feet(self, band_m: float = 0.03) -> None:
+        """The root's horizontal path made the one that keeps the feet on the floor still: the clip's own
+        feet skate once its joint angles drive the body model's segment lengths (tens of cm/s in stance),
+        and a tracker whose feet carry the body would be scored against a path no feet made. Where a foot's
+        ankle is within ``band_m`` of its standing height in two frames running, the root moves by minus
+        that foot's step relative to it (two such feet weighted by how low they are); in flight (no foot
+        down) by the clip's own root velocity, scaled."""
+        d0 = self._d.copy()
+        flat = d0.copy()
+        flat[:, :2] = 0.0
+        _, P = self._model_frames(flat)
+        feet = [_IDX["foot_r"], _IDX["foot_l"]]
+        rel = P[:, feet, :2] - P[:, :1, :2]                         # (n, 2, 2) the feet from the root
+        g = self.geometry
+        stand = float(g.offset["lower_trunk"][2] + g.offset["thigh_r"][2] + g.offset["shank_r"][2]
+                      + g.offset["foot_r"][2])
+        w = np.clip(1.0 - (P[:, feet, 2] - stand) / band_m, 0.0, 1.0)   # (n, 2) 1 on the floor
+        wk = w[1:] * w[:-1]
+        step = -(wk[:, :, None] * np.diff(rel, axis=0)).sum(1) / np.maximum(wk.sum(1), 1e-12)[:, None]
+        step = np.where((wk.sum(1) > 1e-6)[:, None], step, np.diff(d0[:, :2], axis=0))
+        self._d[:, :2] = np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+
     def _floor_offset(self) -> float:
         """How far above the N-pose's hip height the clip's root runs while a foot is on the floor: the
         lowest ankle of the clip's frames (its 5th percentile), on the body model, put at the N-pose's."""
-        hold, blend = self.hold_s, self.blend_s
-        self.hold_s, self.blend_s = 0.0, 1e-6
         dvert = self._d[:, 2].copy()
-        self._d[:, 2] = 0.0
-        tt = np.arange(len(self._q)) * self.clip_dt + 1e-6
-        R, P = self.frames(tt)
-        self.hold_s, self.blend_s = hold, blend
-        self._d[:, 2] = dvert
+        flat = self._d.copy()
+        flat[:, 2] = 0.0
+        _, P = self._model_frames(flat)
         g = self.geometry
         ank = P[:, [_IDX["foot_r"], _IDX["foot_l"]], 2]          # ankle heights without the clip's vertical
         lowest = np.percentile(ank.min(1) + dvert, 5)
