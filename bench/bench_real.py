@@ -123,6 +123,7 @@ def main(argv=None):
     variants = a.variants.split(",")
     allerr = {v: [] for v in ["vqf", *variants]}
     known = {v: [] for v in ["vqf", *variants]}
+    lags: dict[str, list[float]] = {}
     cols = (*real.KINDS, "joints")
     print(f"{'trial':16s} {'method':16s} " + " ".join(f"{c:>8s}" for c in cols) + "   (RMS deg, from-reference angles)")
     t_start = time.perf_counter()
@@ -151,6 +152,13 @@ def main(argv=None):
         # every method from the reference instant the first refining variant's heading became known on (frames
         # before it are flagged: a consumer is told they may turn), on the same samples
         k0_known = {j: max(k, t_known) for j, k in k0.items() if max(k, t_known) < len(rel_opt[j])}
+        # frame instants: each method's knee angles against VQF's on the same samples (cross-correlation)
+        for m, r in rel.items():
+            if m == "vqf":
+                continue
+            ls = [real.lag_ms(real.angles_from(r[j], k0[j]), real.angles_from(rel["vqf"][j], k0[j]),
+                              real.RATE / step) for j in ("knee_r", "knee_l") if j in k0]
+            lags.setdefault(m, []).extend(ls)
         for m, r in rel.items():
             e, ek = score(r, rel_opt, k0), score(r, rel_opt, k0_known)
             allerr[m].append(e)
@@ -165,6 +173,9 @@ def main(argv=None):
             p = pooled(errs)
             print(f"{title:16s} {m:16s} " + " ".join(f"{p[c]:8.2f}" for c in cols)
                   + ("" if m == "vqf" else f"   joints {p['joints'] / base['joints']:.2f} x VQF"))
+    for m, ls in lags.items():
+        print(f"{'KNEE LAG':16s} {m:16s} median {np.nanmedian(ls):+6.2f} ms against VQF on the same samples "
+              f"(range {np.nanmin(ls):+.2f} to {np.nanmax(ls):+.2f}; positive: later)")
     print("POOLED: from each joint's first optical instant; POOLED KNOWN: from the instant the heading became "
           "known in the first variant that refines it (its earlier frames flagged), every method on the same samples")
     print(f"({time.perf_counter() - t_start:.0f} s)")

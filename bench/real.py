@@ -177,6 +177,29 @@ def angles_from(rel: np.ndarray, k0: int) -> np.ndarray:
     return ang
 
 
+def lag_ms(a: np.ndarray, b: np.ndarray, rate_hz: float, max_ms: float = 40.0) -> float:
+    """How much later series ``a`` shows the motion than ``b`` (both (N,) on the same instants at
+    ``rate_hz``, NaN where missing), ms: the peak of the cross-correlation of their rates of change over
+    lags of +-max_ms in 0.25 ms steps (``b`` interpolated linearly between its samples), refined by a
+    parabola through the peak."""
+    t = np.arange(len(a)) / rate_hz
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 20:
+        return float("nan")
+    da = np.gradient(np.where(ok, a, 0.0))
+    db = np.gradient(np.where(ok, b, 0.0))
+    lags = np.arange(-max_ms, max_ms + 1e-9, 0.25) * 1e-3
+    inner = ok & (t > max_ms * 1e-3) & (t < t[-1] - max_ms * 1e-3)
+    c = np.array([np.dot(da[inner], np.interp(t[inner] - L, t, db)) for L in lags])
+    k = int(np.argmax(c))
+    if 0 < k < len(c) - 1:
+        den = c[k - 1] - 2 * c[k] + c[k + 1]
+        off = 0.5 * (c[k - 1] - c[k + 1]) / den if den != 0 else 0.0
+    else:
+        off = 0.0
+    return float((lags[k] + off * 0.25e-3) * 1e3)
+
+
 def vqf_orientations(rows: list[np.ndarray]) -> np.ndarray:
     """VQF (9D, default parameters, online) on each pack's rows: R_world_sensor (n, S, 3, 3)."""
     from vqf import VQF
