@@ -87,6 +87,37 @@ def run_tracker(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt:
     return {s: out[:, i] for i, s in enumerate(cfg.segments())}, unknown
 
 
+def run_daemon(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: int, tmp: Path):
+    """The same rows through the daemon's own path: written as a raw recording (2 ms reads, ideal device
+    clocks), replayed by ``isptrackd --replay --fast --frames-out`` (clock alignment, the automatic delay
+    and prediction, the loop's ticks). Each frame is put at the instant its ``t_ns`` names: R_world_seg at
+    every optical sample instant it lands on (within 0.1 ms), NaN elsewhere."""
+    import socket
+    import subprocess
+
+    from isptrack import rotations as rot
+    from service.export import read_frames
+    d = cfg.model_dump()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    d["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    d["calibration"]["file"] = str(tmp / "calibration.json")
+    rec, frames = tmp / "trial.isprec", tmp / "trial.frames"
+    t0 = real.write_recording(rec, rows, cfg.segments(), d)
+    env = dict(__import__("os").environ, STATE_DIRECTORY=str(tmp))
+    subprocess.run([str(Path(sys.executable).parent / "isptrackd"), "--replay", str(rec), "--fast",
+                    "--frames-out", str(frames)], check=True, env=env, stderr=subprocess.DEVNULL)
+    fr = read_frames(str(frames))
+    q = np.array([f["q"] for f in fr])
+    t = (np.array([f["t_ns"] for f in fr]) - t0 - hold_ns) * real.RATE / 1e9
+    out = np.full((n_opt, len(cfg.segments()), 3, 3), np.nan)
+    k = np.round(t).astype(np.int64)
+    ok = (np.abs(t - k) < real.RATE * 1e-4) & (k >= 0) & (k < n_opt)
+    out[k[ok]] = rot.matrix_from_quat(q[ok])
+    return {s: out[:, i] for i, s in enumerate(cfg.segments())}
+
+
 def score(rel_est: dict, rel_opt: dict, k0: dict) -> dict[str, np.ndarray]:
     """Per joint, the errors (n,) deg of the from-reference angle over the samples both give."""
     out = {}
@@ -114,6 +145,9 @@ def main(argv=None):
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--data", default=str(real.DEFAULT_DATA))
     ap.add_argument("--hold", type=float, default=3.0, help="the standing hold before each recording, s")
+    ap.add_argument("--daemon", action="store_true", help="also replay each trial through isptrackd (a raw "
+                    "recording of 2 ms reads, --replay --fast --frames-out): the daemon's own path, and its "
+                    "frames' instants")
     a = ap.parse_args(argv)
     data = Path(a.data)
     if not data.exists():
@@ -121,8 +155,8 @@ def main(argv=None):
         return 0
     segments = [s for s in cfgmod.SEGMENTS if s in real.PACKS]
     variants = a.variants.split(",")
-    allerr = {v: [] for v in ["vqf", *variants]}
-    known = {v: [] for v in ["vqf", *variants]}
+    allerr = {v: [] for v in ["vqf", *variants, *(["daemon"] if a.daemon else [])]}
+    known = {v: [] for v in allerr}
     lags: dict[str, list[float]] = {}
     cols = (*real.KINDS, "joints")
     print(f"{'trial':16s} {'method':16s} " + " ".join(f"{c:>8s}" for c in cols) + "   (RMS deg, from-reference angles)")
@@ -142,6 +176,11 @@ def main(argv=None):
         R_vqf = {s: Rv[grid, i] for i, s in enumerate(segments)}
         rel = {"vqf": real.relative(R_vqf)}
         t_known = None
+        if a.daemon:
+            import tempfile
+            with tempfile.TemporaryDirectory() as tmp:
+                R_d = run_daemon(config_for(segments, {}), rows, hold_ns, n_opt, Path(tmp))
+            rel["daemon"] = real.relative({s: r[grid] for s, r in R_d.items()})
         for v in variants:
             R_est, unknown = run_tracker(config_for(segments, VARIANTS[v]), rows, hold_ns, n_opt)
             rel[v] = real.relative({s: r[grid] for s, r in R_est.items()})
@@ -156,8 +195,10 @@ def main(argv=None):
         for m, r in rel.items():
             if m == "vqf":
                 continue
-            ls = [real.lag_ms(real.angles_from(r[j], k0[j]), real.angles_from(rel["vqf"][j], k0[j]),
-                              real.RATE / step) for j in ("knee_r", "knee_l") if j in k0]
+            # from the instant the heading is known (its landing turns every joint's axes)
+            ls = [real.lag_ms(real.angles_from(r[j], k0[j])[t_known:],
+                              real.angles_from(rel["vqf"][j], k0[j])[t_known:], real.RATE / step)
+                  for j in ("knee_r", "knee_l") if j in k0]
             lags.setdefault(m, []).extend(ls)
         for m, r in rel.items():
             e, ek = score(r, rel_opt, k0), score(r, rel_opt, k0_known)

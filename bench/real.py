@@ -200,6 +200,33 @@ def lag_ms(a: np.ndarray, b: np.ndarray, rate_hz: float, max_ms: float = 40.0) -
     return float((lags[k] + off * 0.25e-3) * 1e3)
 
 
+def write_recording(path: Path, rows: list[np.ndarray], segments: list[str], config: dict,
+                    burst_ms: float = 2.0, latency_ms: float = 0.5, t0_ns: int = 10**12) -> int:
+    """The rows as the raw recording ``isptrackd`` writes (isptrack.recording): each pack's samples in
+    reads every ``burst_ms`` (what a USB adapter delivers), received ``latency_ms`` after the read's
+    window closes, ideal device clocks (device time = the sample's instant, from an origin of its own per
+    pack). Returns the host monotonic instant (ns) of the rows' t = 0."""
+    from isptrack import recording
+    from isptrack.rows import ACC, GYR, MAG
+    import msgpack
+    burst = int(burst_ms * 1e6)
+    recs = []
+    for i, (seg, r) in enumerate(zip(segments, rows)):
+        t = r[:, 0].astype(np.int64)
+        k = t // burst                                   # the read each sample goes out in
+        for kk in np.unique(k):
+            sel = k == kk
+            t_us = (t[sel] // 1000 + 1_000_000 * (i + 1)) % 2**32
+            rx = t0_ns + int((kk + 1) * burst + latency_ms * 1e6)
+            recs.append((rx, i, recording.samples(seg, 0, rx, t_us, None, r[sel, GYR], r[sel, ACC], r[sel, MAG])))
+    recs.sort(key=lambda x: (x[0], x[1]))
+    with open(path, "wb") as fh:
+        fh.write(msgpack.packb(recording.header(config, None, {}, 0, t0_ns), use_bin_type=True))
+        for _, _, rec in recs:
+            fh.write(msgpack.packb(rec, use_bin_type=True))
+    return t0_ns
+
+
 def vqf_orientations(rows: list[np.ndarray]) -> np.ndarray:
     """VQF (9D, default parameters, online) on each pack's rows: R_world_sensor (n, S, 3, 3)."""
     from vqf import VQF
