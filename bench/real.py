@@ -206,9 +206,10 @@ def write_recording(path: Path, rows: list[np.ndarray], segments: list[str], con
     reads every ``burst_ms`` (what a USB adapter delivers), received ``latency_ms`` after the read's
     window closes, ideal device clocks (device time = the sample's instant, from an origin of its own per
     pack). Returns the host monotonic instant (ns) of the rows' t = 0."""
+    import msgpack
+
     from isptrack import recording
     from isptrack.rows import ACC, GYR, MAG
-    import msgpack
     burst = int(burst_ms * 1e6)
     recs = []
     for i, (seg, r) in enumerate(zip(segments, rows)):
