@@ -37,6 +37,7 @@ VARIANTS = {
     "no-accel-aid": {"body.accel_aid": False},
     "no-heading-hold": {"body.heading_hold": False},
     "fixed-root": {"body.anchor": "fixed"},
+    "no-disagree-restart": {"fusion.recover_disagree_deg": 180.0},
     "only-refine": {"body.foot_lock": False, "body.accel_aid": False, "body.heading_hold": False},
     "only-footlock": {"calibration.functional": "off", "body.accel_aid": False, "body.heading_hold": False},
     "only-accel-aid": {"calibration.functional": "off", "body.foot_lock": False, "body.heading_hold": False},
@@ -163,9 +164,9 @@ def main(argv=None):
     t_start = time.perf_counter()
     for name in a.trials.split(","):
         tri = real.load_trial(name, data)
-        rows, hold_ns = real.rows_with_hold(tri, segments, a.hold)
-        n_opt = len(next(iter(tri.markers.values())))
-        R_opt = {s: real.optical_frames(tri, s) for s in segments}
+        rows, hold_ns, start = real.rows_with_hold(tri, segments, a.hold)
+        R_opt = {s: real.optical_frames(tri, s)[start:] for s in segments}
+        n_opt = len(next(iter(R_opt.values())))
         # every method on the loop's ticks (every step-th optical sample), each joint from the same t0
         step = max(1, int(round(real.RATE / cfgmod.Config().loop.rate_hz)))
         grid = slice(0, None, step)

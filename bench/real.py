@@ -5,9 +5,9 @@ markers), read, turned into the tracker's sample rows, and scored against the op
 - :func:`rows_with_hold` makes each used pack's sample rows ([t_ns, gyr, acc, mag], isptrack.rows) at the
   recording's 200 Hz, the acceleration in m/s^2, the normalised magnetometer scaled to a 50 uT field, every
   value quantised to PROTOCOL.md's counts (what the ISP wire would carry), with a standing hold of
-  ``hold_s`` before the recording: the mean of each pack's samples over the recording's first still
-  moment, plus noise of that moment's spread (most trials start moving; the hold is what a subject's
-  N-pose would give, taken from the posture the recording has).
+  ``hold_s`` before the recording's first still moment: the mean of each pack's samples over that moment,
+  plus noise of its sample-to-sample spread (most trials start moving; the hold is what a subject's
+  N-pose would give, taken from the standing posture the recording has), and the recording from there.
 - :func:`optical_frames` fits each segment's marker cluster to its shape at a reference frame (Kabsch);
   the frame is the cluster's, not anatomical. :func:`joint_angles_from_reference` turns any segment
   orientations into each joint's angle from its reference instant, angle(R_rel(t0)^T R_rel(t)), which a
@@ -93,15 +93,17 @@ def still_window(trial: Trial, segments: list[str], win_s: float = 0.5) -> tuple
 
 
 def rows_with_hold(trial: Trial, segments: list[str], hold_s: float = 3.0, seed: int = 0):
-    """Per segment the sample rows (n, 10) with the hold first (times from 0 ns), and the recording's
-    first sample's time (ns)."""
+    """Per segment the sample rows (n, 10): the hold, then the recording from its first still moment on
+    (what comes before it, a subject already moving, is left out: a hold put before the recording's first
+    sample would jump to another posture where the recording starts, a jump no gyro saw); times from 0 ns.
+    Returns the rows, the time (ns) the recording's part starts at, and the sample it starts from."""
     from isptrack.rows import make
     a, b = still_window(trial, segments)
     cols = [trial.packs.index(PACKS[s]) for s in segments]
     still = np.linalg.norm(trial.gyr[a:b][:, :, cols], axis=1).max() < 0.3
     rng = np.random.default_rng(seed)
     nh = int(hold_s * RATE)
-    n = len(trial.acc)
+    n = len(trial.acc) - a
     t = np.arange(nh + n) / RATE * 1e9
     out = []
     for s in segments:
@@ -118,9 +120,9 @@ def rows_with_hold(trial: Trial, segments: list[str], hold_s: float = 3.0, seed:
             if gyro and not (still and np.linalg.norm(mean) < 0.1):
                 mean = np.zeros(3)
             hold = mean + rng.normal(0, 1, (nh, 3)) * sd
-            parts.append(_quantise(np.concatenate([hold, x]), lsb))
+            parts.append(_quantise(np.concatenate([hold, x[a:]]), lsb))
         out.append(make(t, *parts))
-    return out, int(round(nh / RATE * 1e9))
+    return out, int(round(nh / RATE * 1e9)), a
 
 
 def kabsch(ref: np.ndarray, cur: np.ndarray) -> tuple[np.ndarray, float]:

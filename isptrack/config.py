@@ -115,6 +115,10 @@ class FusionConfig(_Model):
     gyr_noise_rps_rthz: float | None = Field(None, gt=0.0, description="gyro noise density, rad/s/sqrt(Hz)")
     acc_noise_mps2_rthz: float | None = Field(None, gt=0.0, description="accelerometer noise density")
     mag_noise_ut_rthz: float | None = Field(None, gt=0.0, description="magnetometer noise density, uT/sqrt(Hz)")
+    recover_disagree_deg: float = Field(10.0, gt=0.0, le=180.0,
+                                        description="restart a segment's filter whose gravity disagrees with a "
+                                                    "quasi-static accelerometer by more than this for 0.5 s "
+                                                    "(180: never; a saturated gyro restarts it either way)")
     correct_hz: float = Field(100.0, ge=10.0, le=2000.0,
                               description="Kalman correction rate, Hz: every round(loop.rate_hz / correct_hz) "
                                           "ticks; the gyro carries the orientation every tick")

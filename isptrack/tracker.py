@@ -237,6 +237,7 @@ class Tracker:
                    locomotion="contacts" if contacts else "fixed",
                    locomotion_params=None if cfg.body.foot_lock else LocomotionParams(lock_max_m=0.0),
                    accel_aid=cfg.body.accel_aid and contacts, hold_heading=cfg.body.heading_hold,
+                   recover_deg=f.recover_disagree_deg,
                    compiled=compiled)
 
     def push(self, i: int, rows: np.ndarray) -> None:
