@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from isptrack import rotations as rot
-from isptrack.body import PARENT, SEGMENTS
+from isptrack.body import PARENT, SEGMENTS, Geometry
 from isptrack.sim.gait import bspline
 from isptrack.sim.motion import Motion, ramp
 
@@ -170,6 +170,7 @@ class Names:
     bones: dict[str, tuple[str, str | None]]
     hips: tuple[str, str]          # (left, right)
     shoulders: tuple[str, str]
+    unit_m: float = 0.01           # the file's unit, m
 
 
 def _limbs(arm, fore, hand, thigh, shank, foot, toe, L, R):
@@ -188,7 +189,7 @@ FAMILIES: dict[str, Names] = {
     "cmu": Names({"lower_trunk": ("Hips", None), "upper_trunk": ("Chest2", None), "head": ("Head", None),
                   **_limbs("{}Shoulder", "{}Elbow", "{}Wrist", "{}Hip", "{}Knee", "{}Ankle", "{}Toe",
                            "Left", "Right")},
-                 ("LeftHip", "RightHip"), ("LeftShoulder", "RightShoulder")),
+                 ("LeftHip", "RightHip"), ("LeftShoulder", "RightShoulder"), 0.0254 / 0.45),
     "bandai": Names({"lower_trunk": ("Hips", None), "upper_trunk": ("Chest", None), "head": ("Head", None),
                      **_limbs("UpperArm_{}", "LowerArm_{}", "Hand_{}", "UpperLeg_{}", "LowerLeg_{}", "Foot_{}",
                               "Toes_{}", "L", "R")},
@@ -239,19 +240,39 @@ def hinge_axis(R_p: np.ndarray, R_c: np.ndarray, z_c: np.ndarray) -> tuple[np.nd
     return n, float(ang.max() - ang.min())
 
 
+def clip_geometry(clip: Clip, nm: Names) -> Geometry:
+    """The body model of the clip's own skeleton (m): its thighs', shanks', upper and lower arms' lengths,
+    hip and shoulder widths; the rest from the anthropometric ratios of the height its legs imply."""
+    u = nm.unit_m
+    ix = {s: clip.index(b) for s, (b, _) in nm.bones.items()}
+    L = {s: float(np.linalg.norm(clip.end[ix[s]])) * u for s in
+         ("thigh_r", "thigh_l", "shank_r", "shank_l", "upper_arm_r", "upper_arm_l", "lower_arm_r", "lower_arm_l")}
+    height = 0.5 * (L["thigh_r"] + L["shank_r"] + L["thigh_l"] + L["shank_l"]) / 0.491
+    p0 = clip.p[0]
+    hw = 0.5 * float(np.linalg.norm(p0[clip.index(nm.hips[1])] - p0[clip.index(nm.hips[0])])) * u
+    sw = 0.5 * float(np.linalg.norm(p0[clip.index(nm.shoulders[1])] - p0[clip.index(nm.shoulders[0])])) * u
+    return Geometry.from_dimensions(height, lengths=L, shoulder_half_width_m=sw, hip_half_width_m=hw)
+
+
 class BvhMotion(Motion):
     """A BVH clip on the body model (module docstring). ``path``: the file; ``names``: a skeleton family
     of :data:`FAMILIES` or a :class:`Names` (default: recognised from the joints); ``speed``: the clip's
-    playback rate (1: as recorded); ``blend_s``: the blend from the N-pose into the clip."""
+    playback rate (1: as recorded); ``blend_s``: the blend from the N-pose into the clip; ``geometry``:
+    the body it is played on (default: the clip's own, :func:`clip_geometry`; another body is retargeted:
+    the root's path scaled by the legs' lengths, the standing feet kept still)."""
 
     name = "bvh"
 
     def __init__(self, *a, path: str, names: str | Names | None = None, blend_s: float = 1.5,
                  speed: float = 1.0, **k):
-        super().__init__(*a, **k)
         clip = read_bvh(path)
         clip.names = [n.split(":")[-1] for n in clip.names]
         nm = names if isinstance(names, Names) else FAMILIES[names or family_of(clip.names)]
+        own = k.get("geometry") is None
+        if own:                     # the clip's own body: its feet stay where the clip put them
+            k["geometry"] = clip_geometry(clip, nm)
+        super().__init__(*a, **k)
+        self.own_geometry = own
         self.family = names if isinstance(names, str) else (family_of(clip.names) if names is None else "custom")
         self.path = str(path)
         self.blend_s = blend_s
@@ -366,9 +387,10 @@ class BvhMotion(Motion):
             self.hold_s, self.blend_s, self.heading, self._d = saved
 
     def _plant_feet(self, band_m: float = 0.03) -> None:
-        """The root's horizontal path made the one that keeps the feet on the floor still: the clip's own
-        feet skate once its joint angles drive the body model's segment lengths (tens of cm/s in stance),
-        and a tracker whose feet carry the body would be scored against a path no feet made. Where a foot's
+        """The root's horizontal path made the one that keeps the feet on the floor still: a clip's feet
+        skate (tens of cm/s in stance on the Bandai clips, on their own skeleton too; more once its joint
+        angles drive another body's segment lengths), and a tracker whose feet carry the body would be
+        scored against a path no feet made. Where a foot's
         ankle is within ``band_m`` of its standing height in two frames running, the root moves by minus
         that foot's step relative to it (two such feet weighted by how low they are); in flight (no foot
         down) by the clip's own root velocity, scaled."""
