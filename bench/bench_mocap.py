@@ -55,7 +55,8 @@ def path_errors(run, motion, t_from: float = 0.0) -> tuple[float, float, float]:
     de, dt = pe[-1] - pe[0], pt[-1] - pt[0]
     length = float(np.linalg.norm(np.diff(pt[:, :2], axis=0), axis=1).sum())
     h = float(np.linalg.norm((de - dt)[:2])) * 100
-    return h, 100 * h / 100 / max(length, 1e-9), abs(float(de[2] - dt[2])) * 100
+    pct = 100 * h / 100 / length if length > 0.25 else float("nan")     # no % of a path of a few steps
+    return h, pct, abs(float(de[2] - dt[2])) * 100
 
 
 def case(clip: Path, seed: int, noisy: bool, variant: str) -> dict:

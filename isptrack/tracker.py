@@ -45,7 +45,8 @@ HEADING_SEARCH_S = 0.25     # until then, a refit this often (later every Functi
 HEADING_LAND_DPS = 180.0    # when it is found, the correction is blended in at this rate (a 180 deg turn
                             # in 1 s, still flagged), never as a jump of every joint's axes
 HEADING_RATE_DPS = 0.5      # once known and landed, a segment's turn follows later refits this fast, or
-HEADING_FOLLOW_DEG = 10.0   # where they differ by more than this
+HEADING_FOLLOW_DEG = 10.0   # where they differ by more than this in HEADING_FOLLOW_FITS refits in a row (a
+HEADING_FOLLOW_FITS = 2     # passing misfit is not followed fast)
 HEADING_FOLLOW_S = 2.0      # with this time constant (a blend, not a jump)
 RECOVER_AFTER_S = 0.03  # a lost segment moving recovers this long after its gyro's last saturated sample
 FUNCTIONAL_HZ = 50.0   # rate at which ticks feed the functional calibration's statistics
@@ -160,6 +161,7 @@ class Tracker:
         self._slewing = False
         self._landing = False
         self._fast = False
+        self._big_fits = 0
         self._slew_rate = np.radians(HEADING_LAND_DPS)
         # the body through the room (isptrack.locomotion): contacts, the root's travel, centre of mass
         self.locomotion = (Locomotion(self.body, locomotion_params, locomotion, self.compiled) if locomotion is not None
@@ -696,6 +698,10 @@ class Tracker:
         if not res.ok:
             return res
         d = np.asarray(res.d, dtype=float)
+        if not (accept or self.heading_known):
+            # what lands is the body's heading, every segment alike: a segment's own turn (an imperfect
+            # N-pose) is the less certain part, and comes in afterwards as a later refit does
+            d = np.full(self.S, float(res.heading_error))
         self._d_target, self._h_target, self._conf_target = d, float(res.heading_error), res.confidence
         if accept:
             self.heading_known = True
@@ -717,6 +723,10 @@ class Tracker:
                 self._slew_rate = np.radians(HEADING_LAND_DPS)
                 self._slewing = True
         else:
+            # known: followed slowly, or fast once refits in a row are far from what is applied
+            far = max(np.abs((d - self._d_applied + np.pi) % (2 * np.pi) - np.pi).max(),
+                      abs((res.heading_error - self._h_applied + np.pi) % (2 * np.pi) - np.pi))
+            self._big_fits = self._big_fits + 1 if far > np.radians(HEADING_FOLLOW_DEG) else 0
             self._slewing = True
         return res
 
@@ -729,7 +739,7 @@ class Tracker:
         # turned out) is closed with a time constant of HEADING_FOLLOW_S down to 1 deg, smaller ones slowly
         # (refits wobble by a few degrees on real joints)
         big = max(np.abs(dd).max(), abs(dh))
-        self._fast = big > np.radians(1.0) and (self._fast or big > np.radians(HEADING_FOLLOW_DEG))
+        self._fast = big > np.radians(1.0) and (self._fast or self._big_fits >= HEADING_FOLLOW_FITS)
         step = (max(self._slew_rate, big / HEADING_FOLLOW_S) if self._fast else self._slew_rate) * self._tick_s
         self._d_applied = self._d_applied + np.clip(dd, -step, step)
         self._h_applied += float(np.clip(dh, -step, step))

@@ -386,6 +386,8 @@ class BvhMotion(Motion):
         finally:
             self.hold_s, self.blend_s, self.heading, self._d = saved
 
+    sigma_s = 0.08          # the smoothing of the planted path, s
+
     def _plant_feet(self, band_m: float = 0.03) -> None:
         """The root's horizontal path made the one that keeps the feet on the floor still: a clip's feet
         skate (tens of cm/s in stance on the Bandai clips, on their own skeleton too; more once its joint
@@ -407,7 +409,15 @@ class BvhMotion(Motion):
         wk = w[1:] * w[:-1]
         step = -(wk[:, :, None] * np.diff(rel, axis=0)).sum(1) / np.maximum(wk.sum(1), 1e-12)[:, None]
         step = np.where((wk.sum(1) > 1e-6)[:, None], step, np.diff(d0[:, :2], axis=0))
-        self._d[:, :2] = np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+        path = np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+        # smoothed (a Gaussian of sigma_s, zero phase): where the carrying foot changes, the steps above turn
+        # the root's velocity at once, which every accelerometer would read as a knock
+        sig = max(1.0, self.sigma_s / self.clip_dt)
+        k = np.arange(-int(3 * sig), int(3 * sig) + 1)
+        g_ = np.exp(-0.5 * (k / sig) ** 2)
+        g_ /= g_.sum()
+        pad = np.concatenate([np.repeat(path[:1], len(k) // 2, 0), path, np.repeat(path[-1:], len(k) // 2, 0)])
+        self._d[:, :2] = np.stack([np.convolve(pad[:, c], g_, mode="valid") for c in (0, 1)], -1)
 
     def _floor_offset(self) -> float:
         """How far above the N-pose's hip height the clip's root runs while a foot is on the floor: the
