@@ -160,6 +160,7 @@ class Tracker:
         self._d_target, self._h_target, self._conf_target = np.zeros(self.S), 0.0, np.zeros(self.S)
         self._slewing = False
         self._landing = False
+        self._fn_info: dict | None = None
         self._fast = False
         self._big_fits = 0
         self._slew_rate = np.radians(HEADING_LAND_DPS)
@@ -396,8 +397,8 @@ class Tracker:
             searching = not (self.heading_known or self._landing)
             if self.tick_no % (self._fn_search_every if searching else self._fn_fit_every) == 0:
                 self.refine()
-        if self._slewing:
-            self._slew()
+        if self._slewing and self.tick_no % self._fn_every == 0:
+            self._slew(self._fn_dt)
         pose = self.body.pose(R_seg)
         flags = f.flags | self._mount_flags
         if self._timed_on:
@@ -496,9 +497,10 @@ class Tracker:
         R_ws = None
         if len(self._knees) and hasattr(self.filter, "turn_heading"):
             R_ws = self._hold_heading(rows, span, counts, have)
-        moving = self._lost & (self._since_sat >= RECOVER_AFTER_S) & ~quasi & self.filter.initialised & have
-        if moving.any() and hasattr(self.filter, "turn_sensor"):
-            self._recover_moving(moving, rows, counts)
+        if self._lost.any() and hasattr(self.filter, "turn_sensor"):
+            moving = self._lost & (self._since_sat >= RECOVER_AFTER_S) & ~quasi & self.filter.initialised & have
+            if moving.any():
+                self._recover_moving(moving, rows, counts)
         if not quasi.any():
             return
         f = self.filter
@@ -703,11 +705,12 @@ class Tracker:
             # N-pose) is the less certain part, and comes in afterwards as a later refit does
             d = np.full(self.S, float(res.heading_error))
         self._d_target, self._h_target, self._conf_target = d, float(res.heading_error), res.confidence
+        self._fn_info = res.to_dict()
         if accept:
             self.heading_known = True
             self._d_applied, self._h_applied = d.copy(), float(res.heading_error)
             self._slew_rate = np.radians(HEADING_RATE_DPS)
-            self._slew()
+            self._slew(0.0)
         elif self._landing:
             self._slewing = True
         elif not self.heading_known:
@@ -730,9 +733,10 @@ class Tracker:
             self._slewing = True
         return res
 
-    def _slew(self) -> None:
-        """One tick of the calibration's turns moving towards the newest refit's, at most ``_slew_rate``
-        (rad/s): the landing blend, then the slow following; the calibration replaced (a few rotations)."""
+    def _slew(self, dt: float) -> None:
+        """``dt`` s of the calibration's turns moving towards the newest refit's, at most ``_slew_rate``
+        (rad/s): the landing blend, then the slow following; the calibration replaced (a few rotations, at
+        the functional statistics' 50 Hz while it moves)."""
         dd = (self._d_target - self._d_applied + np.pi) % (2 * np.pi) - np.pi
         dh = (self._h_target - self._h_applied + np.pi) % (2 * np.pi) - np.pi
         # the slew rate; a difference of more than HEADING_FOLLOW_DEG (a pack that slipped, a foot found
@@ -740,7 +744,7 @@ class Tracker:
         # (refits wobble by a few degrees on real joints)
         big = max(np.abs(dd).max(), abs(dh))
         self._fast = big > np.radians(1.0) and (self._fast or self._big_fits >= HEADING_FOLLOW_FITS)
-        step = (max(self._slew_rate, big / HEADING_FOLLOW_S) if self._fast else self._slew_rate) * self._tick_s
+        step = (max(self._slew_rate, big / HEADING_FOLLOW_S) if self._fast else self._slew_rate) * dt
         self._d_applied = self._d_applied + np.clip(dd, -step, step)
         self._h_applied += float(np.clip(dh, -step, step))
         if np.abs(dd).max() <= step and abs(dh) <= step:
@@ -749,8 +753,8 @@ class Tracker:
             if self._landing:
                 self._landing = False
                 self.heading_known = True
-        info = self.functional_result.to_dict() if self.functional_result is not None else None
-        self.calibration = self.calibration.refined(self._d_applied, self._h_applied, self._conf_target, info)
+        self.calibration = self.calibration.refined(self._d_applied, self._h_applied, self._conf_target,
+                                                    self._fn_info)
         self._set_mount_flags()
 
     def heading_state(self) -> str:
