@@ -137,8 +137,8 @@ class BodyConfig(_Model):
     anchor: Literal["contacts", "fixed", "stance_foot"] = Field(
         "contacts", description="world translation of the body: contacts (the feet pin it, ballistic in "
                                 "flight; docs/body.md), fixed (the pelvis stays), stance_foot (the lower foot)")
-    # off by default: on real motion (bench/bench_real.py, bench/bench_mocap.py) the lock costs the knees
-    # more than the feet's slide it saves
+    # off by default: on real motion (bench/bench_mocap.py) the lock costs the joints more than the feet's
+    # slide it saves, and it ties on the real recordings (bench/bench_real.py)
     foot_lock: bool = Field(False, description="with anchor contacts, the legs' IK keeps each foot on the floor "
                                                "where it landed (docs/body.md)")
     # off by default: it ties on real recordings and real motion (bench/bench_real.py, bench/bench_mocap.py)
