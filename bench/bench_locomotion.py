@@ -22,7 +22,7 @@ from isptrack.body import Geometry
 from isptrack.locomotion import LocomotionParams
 from isptrack.sim.gait import Course, ForwardJumps
 from isptrack.sim.locoscore import score, smoothed
-from isptrack.sim.sensors import SensorParams
+from isptrack.sim.sensors import SensorParams, mounts
 from isptrack.sim.session import run_body
 
 # a body of its own dimensions (tape measurements configured as body.dimensions), not the height ratios
@@ -87,7 +87,10 @@ def main():
         for seed in range(1, a.seeds + 1):
             m = make(seed, float(rng.uniform(0, 360)))
             sensors = None if a.ideal else SensorParams()
+            # askew packs: the scores count every frame from the N-pose on (at any mounting the first seconds'
+            # legs are turned until the heading is known; bench_mocap.py scores the path from then)
             r = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated,
+                         mounts=mounts("askew", seed),
                          tracker_kw={"accel_aid": False} if a.no_accel_aid else None)
             rows.append(score(r, m))
             sm = r.summary(4.0)
@@ -96,6 +99,7 @@ def main():
                 srows.append(score(smoothed(r)[0], m))
             if a.lock_cost:
                 r0 = run_body(m, m.end_s, seed=seed, sensors=sensors, mag_calibrated=a.mag_calibrated,
+                              mounts=mounts("askew", seed),
                               tracker_kw={"locomotion_params": LocomotionParams(lock_max_m=0.0),
                                           **({"accel_aid": False} if a.no_accel_aid else {})})
                 costs.append((name, seed, leg_joint_rms_deg(r0), leg_joint_rms_deg(r), score(r0, m)["skating_max_m"],

@@ -1,5 +1,5 @@
 """Calibration from motion, body dimensions and recovery after a lost track, tested the way packs are
-worn: every pack askew (the lower trunk's too), the subject facing anywhere, the whole pipeline from
+worn: every pack at any angle (run_body's default; the lower trunk's too), the subject facing anywhere, the whole pipeline from
 simulated sensor samples through the tracker."""
 
 import numpy as np

@@ -11,7 +11,7 @@ from isptrack.locomotion import Locomotion, centre_of_mass, com_points
 from isptrack.sim.gait import Course, ForwardJumps, bspline
 from isptrack.sim.locoscore import score
 from isptrack.sim.motion import derivatives
-from isptrack.sim.sensors import SensorParams
+from isptrack.sim.sensors import SensorParams, mounts
 from isptrack.sim.session import run_body
 
 GEOM = Geometry.from_dimensions(1.68, {"hip_height": 0.87, "knee_height": 0.47, "shoulder_width": 0.37,
@@ -19,7 +19,11 @@ GEOM = Geometry.from_dimensions(1.68, {"hip_height": 0.87, "knee_height": 0.47, 
 
 
 def run(motion, seed=2):
-    return run_body(motion, motion.end_s, seed=seed, sensors=SensorParams())
+    # packs askew by 10-30 deg (not at any angle, run_body's default): these scores count every frame from
+    # the N-pose on, and at any mounting the legs are turned about their long axes until the heading is
+    # known (frames flagged 64, 2-3 s of motion), stepping where no foot stepped; the path from the
+    # instant the heading is known, at any mounting, is bench/bench_mocap.py's
+    return run_body(motion, motion.end_s, seed=seed, sensors=SensorParams(), mounts=mounts("askew", seed))
 
 
 def test_the_simulated_feet_stand_still_in_stance_and_the_paths_are_smooth():

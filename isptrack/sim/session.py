@@ -15,7 +15,8 @@ from isptrack import rotations as rot
 from isptrack.body import SEGMENTS, BodyModel, Geometry, heading_of
 from isptrack.rows import MAG
 from isptrack.sim.motion import Motion
-from isptrack.sim.sensors import BodySim, DeviceParams, Disturbance, EmulatedIsp, SensorParams, random_mounts
+from isptrack.sim.sensors import BodySim, DeviceParams, Disturbance, EmulatedIsp, SensorParams
+from isptrack.sim.sensors import mounts as packs_at
 from isptrack.tracker import Tracker
 
 
@@ -99,13 +100,14 @@ def run_body(motion: Motion, duration_s: float, *, sensors: SensorParams | None 
              disturbances: tuple[Disturbance, ...] = (), tracker_kw: dict | None = None,
              record_every: int = 1, mag_calibrated: bool = False) -> BodyRun:
     """Simulate ``motion`` for ``duration_s`` s with 15 ISPs (``mounts`` R_seg_sensor, default: every pack
-    askew, the lower trunk's too) and track it: N-pose calibration at ``calibrate_at`` (default the end of
+    at a uniformly random rotation, the lower trunk's too: isptrack.sim.sensors.mounts("any")) and track
+    it: N-pose calibration at ``calibrate_at`` (default the end of
     the motion's hold), functional calibration as ``functional`` ("online" or "off"). ``geometry`` is the
     tracker's body model (default: the motion's own). ``mag_calibrated``: each pack's magnetometer
     calibrated first, as a user does (:func:`magnetometer_fits`), and the fit applied to its samples as the
     daemon does (mag' = A (mag - offset))."""
     sensors = SensorParams.ideal() if sensors is None else sensors
-    mounts = random_mounts(seed, 30.0, root="any") if mounts is None else mounts
+    mounts = packs_at("any", seed) if mounts is None else mounts
     lsb = DeviceParams().lsb if gyr_lsb is None else (DeviceParams().lsb[0], gyr_lsb, DeviceParams().lsb[2])
     isps = [EmulatedIsp(motion, s, DeviceParams(dev=i, rate_hz=rate_hz, lsb=lsb), sensors, seed=seed,
                         mounts=mounts, disturbances=disturbances) for i, s in enumerate(SEGMENTS)]
