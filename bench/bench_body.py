@@ -1,8 +1,9 @@
 """Body-level accuracy the way packs are worn: every pack at a uniformly random rotation on its segment (the
-lower trunk's too: isptrack.sim.sensors.mounts("any")), the subject facing a random direction, the whole pipeline (simulated samples -> fusion ->
-N-pose -> calibration from motion -> body model) at 100 Hz, scored against the simulator's truth in
-anatomical frames (isptrack/sim/session.py). Each row: the mean and worst over seeds, and the N-pose
-alone (the previous release's calibration) in the same run as the baseline.
+lower trunk's too: isptrack.sim.sensors.mounts("any")), the subject facing a random direction, the whole
+pipeline (simulated samples -> fusion -> N-pose -> calibration from motion -> body model) at 100 Hz,
+scored against the simulator's truth in anatomical frames (isptrack/sim/session.py). Each row: the mean
+and worst over seeds, and the N-pose alone (the previous release's calibration) in the same run as the
+baseline.
 
 Usage: python bench/bench_body.py [--seeds N]
 """

@@ -1,6 +1,6 @@
 """Calibration from motion, body dimensions and recovery after a lost track, tested the way packs are
-worn: every pack at any angle (run_body's default; the lower trunk's too), the subject facing anywhere, the whole pipeline from
-simulated sensor samples through the tracker."""
+worn: every pack at any angle (run_body's default; the lower trunk's too), the subject facing anywhere,
+the whole pipeline from simulated sensor samples through the tracker."""
 
 import numpy as np
 import pytest
