@@ -119,6 +119,90 @@ def run_daemon(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: 
     return {s: out[:, i] for i, s in enumerate(cfg.segments())}
 
 
+def run_live(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: int, tmp: Path):
+    """The same rows live: each pack's samples encoded as SAMPLE frames (PROTOCOL.md, ideal device clocks)
+    on a pseudo-terminal of its own, streamed in real time in 2 ms reads (bench/ptystream.py), read by a
+    running ``isptrackd`` (its serial ports, clock alignment, automatic delay and prediction, loop), its
+    frames recorded over zenoh by ``isptrack record`` in another process. Each frame is put at the
+    instant its ``t_ns`` names, as :func:`run_daemon` does."""
+    import os
+    import socket
+    import subprocess
+
+    from isptrack import protocol as P
+    from isptrack import rotations as rot
+    from isptrack.rows import ACC, GYR, MAG
+    from service.export import read_frames
+    bindir = Path(sys.executable).parent
+    ptys = tmp / "pty"
+    ptys.mkdir()
+    segs = cfg.segments()
+    for i, (seg, r) in enumerate(zip(segs, rows)):
+        counts = np.concatenate([r[:, ACC] / P.REFERENCE_LSB[0], r[:, GYR] / P.REFERENCE_LSB[1],
+                                 r[:, MAG] / P.REFERENCE_LSB[2]], axis=1)
+        counts = np.clip(np.round(counts), -32768, 32767).astype(np.int64)
+        t_us = (r[:, 0].astype(np.int64) // 1000 + 1_000_000 * (i + 1)) % 2**32
+        (ptys / f"{seg}.isp").write_bytes(P.encode_samples(0, np.arange(len(r)), t_us, counts))
+        np.save(ptys / f"{seg}.t.npy", r[:, 0].astype(np.int64))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    lines = ['subject = "s1"', "[zenoh]", 'mode = "router"', f'listen = ["tcp/127.0.0.1:{port}"]',
+             "[calibration]", f'file = "{tmp / "calibration.json"}"']
+    for seg in segs:
+        lines += ["[[isp]]", f'segment = "{seg}"', f'port = "{ptys / seg}"']
+    conf = tmp / "live.toml"
+    conf.write_text("\n".join(lines) + "\n")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp))
+    stream = subprocess.Popen([sys.executable, str(Path(__file__).parent / "ptystream.py"), str(ptys)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert stream.stdout.readline().strip() == "ready"
+    daemon = subprocess.Popen([str(bindir / "isptrackd"), "--config", str(conf)], env=env,
+                              stderr=subprocess.DEVNULL)
+    frames = tmp / "live.frames"
+    try:
+        time.sleep(2.0)
+        dur = max(r[-1, 0] for r in rows) * 1e-9 + 3.0
+        rec = subprocess.Popen([str(bindir / "isptrack"), "record", str(frames), "--duration", f"{dur:.1f}",
+                                "-e", f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL, env=env)
+        time.sleep(1.0)
+        stream.stdin.write("go\n")
+        stream.stdin.flush()
+        t0 = int(stream.stdout.readline().split()[1])
+        rec.wait(dur + 30)
+    finally:
+        daemon.terminate()
+        daemon.wait(20)
+        stream.kill()
+    fr = read_frames(str(frames))
+    order = [fr[0]["segments"].index(s) for s in segs]
+    q = np.array([f["q"] for f in fr])[:, order]
+    t = (np.array([f["t_ns"] for f in fr]) - t0 - hold_ns) * 1e-9        # s from the recording's start
+    keep = (t >= 0) & (t < n_opt / real.RATE)
+    R = rot.matrix_from_quat(q[keep])
+    return t[keep], {s: R[:, i] for i, s in enumerate(segs)}
+
+
+def live_lags(t: np.ndarray, R: dict, R_vqf_full: dict, k0: dict, step: int, t_from_s: float) -> list[float]:
+    """The live frames' knee angles (at the instants their t_ns name, ``t`` s) against VQF's on the same
+    samples interpolated to those instants, ms (positive: the frames show the motion later than they say),
+    from ``t_from_s`` on, each knee from its reference instant (k0 on the loop's grid of ``step`` samples)."""
+    out = []
+    rel_l, rel_v = real.relative(R), real.relative(R_vqf_full)
+    tv = np.arange(len(next(iter(R_vqf_full.values())))) / real.RATE
+    for j in ("knee_r", "knee_l"):
+        if j not in k0:
+            continue
+        t_ref = k0[j] * step / real.RATE
+        i_l, i_v = int(np.argmin(np.abs(t - t_ref))), int(round(t_ref * real.RATE))
+        a = real.angles_from(rel_l[j], i_l)
+        b = np.interp(t, tv, real.angles_from(rel_v[j], i_v))
+        sel = t >= max(t_from_s, t_ref)
+        rate = 1.0 / float(np.median(np.diff(t)))
+        out.append(real.lag_ms(a[sel], b[sel], rate))
+    return out
+
+
 def score(rel_est: dict, rel_opt: dict, k0: dict) -> dict[str, np.ndarray]:
     """Per joint, the errors (n,) deg of the from-reference angle over the samples both give."""
     out = {}
@@ -146,6 +230,9 @@ def main(argv=None):
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--data", default=str(real.DEFAULT_DATA))
     ap.add_argument("--hold", type=float, default=3.0, help="the standing hold before each recording, s")
+    ap.add_argument("--live", action="store_true", help="also stream each trial live: its samples as ISP frames "
+                    "on pseudo-terminals in real time (2 ms reads) to a running isptrackd, its frames recorded "
+                    "over zenoh (about the trials' length in real time)")
     ap.add_argument("--daemon", action="store_true", help="also replay each trial through isptrackd (a raw "
                     "recording of 2 ms reads, --replay --fast --frames-out): the daemon's own path, and its "
                     "frames' instants")
@@ -182,6 +269,11 @@ def main(argv=None):
             with tempfile.TemporaryDirectory() as tmp:
                 R_d = run_daemon(config_for(segments, {}), rows, hold_ns, n_opt, Path(tmp))
             rel["daemon"] = real.relative({s: r[grid] for s, r in R_d.items()})
+        live = None
+        if a.live:
+            import tempfile
+            with tempfile.TemporaryDirectory() as tmp:
+                live = run_live(config_for(segments, {}), rows, hold_ns, n_opt, Path(tmp))
         for v in variants:
             R_est, unknown = run_tracker(config_for(segments, VARIANTS[v]), rows, hold_ns, n_opt)
             rel[v] = real.relative({s: r[grid] for s, r in R_est.items()})
@@ -189,6 +281,10 @@ def main(argv=None):
                 u = unknown[grid]
                 t_known = int(np.argmax(~u)) if (~u).any() else len(u)
         t_known = t_known or 0
+        if live is not None:
+            ls = live_lags(*live, {s: Rv[:, i] for i, s in enumerate(segments)}, k0, step,
+                           t_known * step / real.RATE)
+            lags.setdefault("live", []).extend(ls)
         # every method from the reference instant the first refining variant's heading became known on (frames
         # before it are flagged: a consumer is told they may turn), on the same samples
         k0_known = {j: max(k, t_known) for j, k in k0.items() if max(k, t_known) < len(rel_opt[j])}
