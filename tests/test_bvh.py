@@ -262,3 +262,43 @@ def test_the_heading_from_motion_at_any_mounting_is_flagged_until_known_then_rig
     est = rot.quat_from_matrix(r.R_est[:, 0])
     _, step = rot.axis_angle_from_quat(rot.quat_mul(rot.quat_conj(est[:-1]), est[1:]))
     assert np.degrees(step).max() < 5.0
+
+
+def test_isptrack_sim_plays_a_clip_on_ptys_and_refuses_a_missing_one(tmp_path):
+    """The command line: ``isptrack sim --bvh FILE --mount any`` makes the ptys and streams frames that
+    decode; a clip that is not there is a clear error (exit 2), before any pty is made."""
+    import os
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from isptrack import protocol as P
+    exe = str(Path(sys.executable).parent / "isptrack")
+    bad = subprocess.run([exe, "sim", "--dir", str(tmp_path / "x"), "--bvh", str(tmp_path / "none.bvh")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "none.bvh" in bad.stderr and not (tmp_path / "x").exists()
+    d = tmp_path / "isp"
+    p = subprocess.Popen([exe, "sim", "--dir", str(d), "--bvh", _cmu_like_clip(), "--mount", "any",
+                          "--segments", "thigh_r,shank_r", "--duration", "6"], stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(200):
+            if (d / "shank_r").exists():
+                break
+            time.sleep(0.05)
+        fd = os.open(d / "shank_r", os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        data = b""
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            try:
+                data += os.read(fd, 65536)
+            except BlockingIOError:
+                time.sleep(0.02)
+        os.close(fd)
+    finally:
+        p.terminate()
+        p.wait(10)
+    dec = P.BinaryDecoder()
+    out = dec.feed(data)
+    c = dec.counters
+    assert c.samples > 100 and c.crc_errors == 0 and len(out.infos) >= 1, c
