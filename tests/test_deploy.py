@@ -316,3 +316,36 @@ def test_systemd_notify_readiness_status_and_watchdog(tmp_path):
         d.terminate()
         assert d.wait(10) == 0
         srv.close()
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed "
+                    "(.ci/run installs Debian's systemd package)")
+def test_the_unit_lets_the_loop_ask_for_its_realtime_priority():
+    """The unit's SystemCallFilter= lines taken in order as systemd does (the first, an allow list, sets
+    the default; a later ~ line removes its calls, a later plain line adds them back), each group expanded
+    by systemd-analyze itself: the calls that set the loop's SCHED_FIFO priority end up allowed (@resources
+    alone would deny them, and RestrictRealtime=no and LimitRTPRIO would then do nothing)."""
+    def expand(names):
+        out = set()
+        for n in names:
+            if n.startswith("@"):
+                r = subprocess.run(["systemd-analyze", "syscall-filter", n], capture_output=True, text=True)
+                assert r.returncode == 0, r.stderr
+                for line in r.stdout.splitlines()[1:]:
+                    w = line.strip()
+                    if w and not w.startswith("#"):
+                        out |= expand([w]) if w.startswith("@") else {w}
+            else:
+                out.add(n)
+        return out
+    lines = [ln.split("=", 1)[1].split() for ln in UNIT.read_text().splitlines()
+             if ln.startswith("SystemCallFilter=")]
+    assert lines and not lines[0][0].startswith("~")          # an allow list first: the default is deny
+    allowed = expand(lines[0])
+    for ln in lines[1:]:
+        if ln[0].startswith("~"):
+            allowed -= expand([ln[0][1:]] + ln[1:])
+        else:
+            allowed |= expand(ln)
+    assert {"sched_setscheduler", "sched_setattr", "sched_setparam"} <= allowed
+    assert "reboot" not in allowed and "mount" not in allowed and "setrlimit" not in allowed
