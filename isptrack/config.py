@@ -90,12 +90,42 @@ class LoopConfig(_Model):
 
 class ZenohConfig(_Model):
     mode: Literal["router", "peer", "client"] = "router"
-    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    allow_plain_network: bool = Field(False, description="let the daemon listen on plain TCP/UDP beyond this "
+                                                         "machine (no TLS, no access control: anyone on the "
+                                                         "network reads and publishes body/**)")
+    listen: list[str] = Field(["tcp/127.0.0.1:7447"], description="endpoints to listen on, as written: [] "
+                                                                  "listens nowhere (unless config_file gives some)")
     connect: list[str] = []
     multicast_scouting: bool = False
     shared_memory: bool = Field(False, description="zenoh's shared-memory transport for consumers on this machine "
                                                   "(a 16 MiB pool for messages of 3 KiB or more: the health report)")
-    config_file: str | None = Field(None, description="zenoh json5 file; the keys above override it")
+    config_file: str | None = Field(None, description="zenoh json5 file; its listen endpoints win where it gives "
+                                                      "any, the keys above override the rest")
+
+    @field_validator("listen")
+    @classmethod
+    def _plain_network(cls, v: list[str], info) -> list[str]:
+        bad = plain_network_endpoints(v)
+        if bad and not info.data.get("allow_plain_network", False):
+            raise ValueError(f"{', '.join(bad)} listens on plain TCP/UDP beyond this machine (anyone on the "
+                             "network reads and publishes body/**): use TLS (deploy/zenoh/, docs/deployment.md), "
+                             "or set zenoh.allow_plain_network = true on a trusted network")
+        return v
+
+
+_PLAIN = ("tcp", "udp", "ws")
+
+
+def plain_network_endpoints(endpoints: list[str]) -> list[str]:
+    """The zenoh endpoints of ``endpoints`` that listen unencrypted beyond loopback (tcp/udp/ws on any host
+    but localhost, 127.x and ::1)."""
+    out = []
+    for e in endpoints:
+        proto, _, rest = e.partition("/")
+        host = rest.split("#", 1)[0].split("?", 1)[0].rpartition(":")[0].strip("[]")
+        if proto in _PLAIN and not (host == "localhost" or host.startswith("127.") or host == "::1"):
+            out.append(e)
+    return out
 
 
 class PublishConfig(_Model):

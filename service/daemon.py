@@ -42,7 +42,7 @@ from service.ports import PortManager
 from service.recorder import Recorder
 from service.replay import ReplayError, ReplayFeeder
 from service.zapi import ZenohApi
-from service.zsession import make_config
+from service.zsession import listen_endpoints, make_config
 
 log = logging.getLogger("isptrackd")
 READER_STALL_S = 5.0      # a reader that shows no progress this long has stalled (health; the watchdog)
@@ -79,6 +79,7 @@ class Daemon:
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
         self.replay_path = replay
+        self._refuse_plain_network(source)
         self.realtime, self.realtime_reason = False, "not started"     # the loop's scheduling (health)
         cal = self._load_calibration() if replay is None else None
         self.tracker = Tracker.from_config(cfg, calibration=cal, gyr_range_rps=self._gyr_ranges())
@@ -215,9 +216,27 @@ class Daemon:
             return str(e)
 
     # --- zenoh
+    def _refuse_plain_network(self, source: str) -> None:
+        """The endpoints of ``zenoh.config_file`` that listen on plain TCP/UDP beyond this machine, unless
+        ``zenoh.allow_plain_network``: a ConfigError naming the key (``zenoh.listen``'s own are the
+        configuration's validation's)."""
+        z = self.cfg.zenoh
+        if not z.config_file or z.allow_plain_network:
+            return
+        try:
+            bad = cfgmod.plain_network_endpoints(listen_endpoints(self._zenoh_config()))
+        except zenoh.ZError:
+            return                      # a file zenoh cannot read: its own error when the session opens
+        if bad:
+            raise cfgmod.ConfigError([("zenoh.config_file", f"{z.config_file} listens on {', '.join(bad)}: plain "
+                                       "TCP/UDP beyond this machine (anyone on the network reads and publishes "
+                                       "body/**); use TLS, or set zenoh.allow_plain_network = true on a "
+                                       "trusted network")], source)
+
     def _zenoh_config(self) -> zenoh.Config:
         z = self.cfg.zenoh
-        return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting, z.shared_memory)
+        return make_config(z.mode, z.listen, z.connect, z.config_file, z.multicast_scouting, z.shared_memory,
+                           listen_exact=True)
 
     def start_procedure(self, proc: str, isp: str) -> dict:
         """Start a sensor calibration procedure (raises ValueError with the reason). Zenoh's threads call

@@ -28,13 +28,18 @@ def add_zenoh_args(ap: argparse.ArgumentParser, default_mode: str = "client",
 
 def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
                 config_file: str | None = None, multicast_scouting: bool = False,
-                shared_memory: bool | None = None) -> zenoh.Config:
+                shared_memory: bool | None = None, listen_exact: bool = False) -> zenoh.Config:
     """A session's configuration: ``config_file`` (json5) if given, with the other arguments over it.
     ``shared_memory`` None leaves zenoh's own setting (or the file's); the daemon passes its
-    ``zenoh.shared_memory``."""
+    ``zenoh.shared_memory``. ``listen_exact`` (the daemon): the file's listen endpoints win where it gives
+    any, else ``listen`` as written, an empty list listening nowhere (never zenoh's own default, every
+    interface on plain TCP)."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
-    if listen:
+    if listen_exact:
+        if not (config_file and listen_endpoints(conf)):
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    elif listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -44,6 +49,17 @@ def make_config(mode: str, listen: list[str] | None = None, connect: list[str] |
     if mode == "router":
         conf.insert_json5("scouting/delay", json.dumps(0))
     return conf
+
+
+def listen_endpoints(conf: zenoh.Config) -> list[str]:
+    """The endpoints a configuration listens on, as written in it ([] where none are)."""
+    try:
+        v = json.loads(conf.get_json("listen/endpoints"))
+    except (ValueError, zenoh.ZError):
+        return []
+    if isinstance(v, dict):                 # per mode: {router: [...], peer: [...]}
+        v = [e for x in v.values() for e in (x or [])]
+    return [str(e) for e in (v or [])]
 
 
 def config_from_args(args) -> zenoh.Config:

@@ -108,3 +108,75 @@ def test_the_reader_runs_in_a_process_above_150_hz_unless_told():
                                                                                          True]
     assert LoopConfig(rate_hz=100, io_reader="process").io_in_process
     assert not LoopConfig(rate_hz=1000, io_reader="thread").io_in_process
+
+
+def test_plain_network_listening_needs_the_opt_in():
+    p = problems(BASE + '\n[zenoh]\nlisten = ["tcp/0.0.0.0:7447"]\n')
+    assert "zenoh.listen" in p and "allow_plain_network" in p["zenoh.listen"]
+    p = problems(BASE + '\n[zenoh]\nlisten = ["tcp/127.0.0.1:7447", "udp/[::]:7447"]\n')
+    assert "udp/[::]:7447" in p["zenoh.listen"] and "127.0.0.1" not in p["zenoh.listen"]
+    for ok in ('listen = ["tcp/0.0.0.0:7447"]\nallow_plain_network = true',
+               'listen = ["tls/0.0.0.0:7447", "tcp/[::1]:7447", "tcp/localhost:7448"]', "listen = []"):
+        config.loads(BASE + f"\n[zenoh]\n{ok}\n")
+
+
+def test_the_daemon_refuses_a_zenoh_file_that_listens_on_the_plain_network(tmp_path):
+    z = tmp_path / "z.json5"
+    z.write_text('{ listen: { endpoints: ["tcp/0.0.0.0:17447"] } }')
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE + f'\n[zenoh]\nlisten = []\nconfig_file = "{z}"\n')
+    r = subprocess.run([tool("isptrackd"), "--config", str(cfg)], capture_output=True, text=True, timeout=60,
+                       env={**__import__("os").environ, "STATE_DIRECTORY": str(tmp_path)})
+    assert r.returncode == 78 and "zenoh.config_file" in r.stderr and "tcp/0.0.0.0:17447" in r.stderr
+
+
+def test_an_empty_listen_list_listens_nowhere():
+    """listen = [] is as written: no endpoint at all (zenoh's own default would be every interface on
+    plain TCP); a config_file's endpoints win where it gives some."""
+    import json
+
+    from service.zsession import listen_endpoints, make_config
+    assert listen_endpoints(make_config("router", [], listen_exact=True)) == []
+    assert listen_endpoints(make_config("router", ["tcp/127.0.0.1:1"], listen_exact=True)) == ["tcp/127.0.0.1:1"]
+    import tempfile
+    with tempfile.NamedTemporaryFile("w", suffix=".json5", delete=False) as f:
+        f.write(json.dumps({"listen": {"endpoints": ["tls/127.0.0.1:9"]}}))
+    assert listen_endpoints(make_config("router", [], config_file=f.name, listen_exact=True)) == ["tls/127.0.0.1:9"]
+    assert listen_endpoints(make_config("router", ["tcp/127.0.0.1:1"], config_file=f.name,
+                                        listen_exact=True)) == ["tls/127.0.0.1:9"]
+
+
+def test_a_daemon_told_listen_nowhere_has_no_listening_socket(tmp_path):
+    """A real daemon with listen = []: none of its sockets listens (/proc), where zenoh's own default
+    would listen on every interface."""
+    import os
+    import time
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(BASE.replace('port = "/dev/isp/upper_trunk"', 'port = "sim://upper_trunk"')
+                   + '\n[zenoh]\nlisten = []\n')
+    health = tmp_path / "health.json"
+    d = subprocess.Popen([tool("isptrackd"), "--config", str(cfg)], stderr=subprocess.DEVNULL,
+                         env={**os.environ, "STATE_DIRECTORY": str(tmp_path), "ISPTRACK_HEALTH_FILE": str(health)})
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and d.poll() is None and not health.exists():
+            time.sleep(0.2)             # written once its loop runs, with its zenoh session open
+        links = []
+        for f in os.listdir(f"/proc/{d.pid}/fd"):
+            try:
+                links.append(os.readlink(f"/proc/{d.pid}/fd/{f}"))
+            except OSError:
+                pass
+        inodes = {x[8:-1] for x in links if x.startswith("socket:[")}
+        assert d.poll() is None, "the daemon exited"
+        listening = set()
+        for table in ("tcp", "tcp6", "udp", "udp6"):
+            with open(f"/proc/{d.pid}/net/{table}") as f:
+                for line in f.readlines()[1:]:
+                    col = line.split()
+                    if (table.startswith("tcp") and col[3] == "0A") or table.startswith("udp"):
+                        listening.add(col[9])
+        assert not (listening & inodes), "the daemon listens on a socket"
+    finally:
+        d.terminate()
+        d.wait(20)

@@ -50,7 +50,7 @@ def two_hosts():
 def test_consumer_on_another_host_receives_frames_and_health(two_hosts, tmp_path):
     cfg = tmp_path / "config.toml"
     lines = ['subject = "s1"', "[loop]", "rate_hz = 50", "[zenoh]", 'mode = "router"',
-             f'listen = ["tcp/{ADDR_A}:7447"]', "[calibration]", "on_start = false"]
+             f'listen = ["tcp/{ADDR_A}:7447"]', "allow_plain_network = true", "[calibration]", "on_start = false"]
     for s in ("lower_trunk", "thigh_r", "shank_r"):
         lines += ["[[isp]]", f'segment = "{s}"', f'port = "sim://{s}?motion=walk&rate=100"']
     cfg.write_text("\n".join(lines) + "\n")
