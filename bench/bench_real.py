@@ -88,65 +88,69 @@ def run_tracker(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt:
     return {s: out[:, i] for i, s in enumerate(cfg.segments())}, unknown
 
 
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _frames(path: Path, segs: list[str], t0_ns: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A frames file's instants (s from the recording's start ``t0_ns``: the frames' ``t_ns``, the instant
+    each describes) and each segment's R_world_seg (N, 3, 3)."""
+    from isptrack import rotations as rot
+    from service.export import read_frames
+    fr = read_frames(str(path))
+    order = [fr[0]["segments"].index(s) for s in segs]
+    R = rot.matrix_from_quat(np.array([f["q"] for f in fr])[:, order])
+    t = (np.array([f["t_ns"] for f in fr]) - t0_ns) * 1e-9
+    return t, {s: R[:, i] for i, s in enumerate(segs)}
+
+
 def run_daemon(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: int, tmp: Path):
     """The same rows through the daemon's own path: written as a raw recording (2 ms reads, ideal device
     clocks), replayed by ``isptrackd --replay --fast --frames-out`` (clock alignment, the automatic delay
     and prediction, the loop's ticks). Each frame is put at the instant its ``t_ns`` names: R_world_seg at
     every optical sample instant it lands on (within 0.1 ms), NaN elsewhere."""
-    import socket
+    import os
     import subprocess
-
-    from isptrack import rotations as rot
-    from service.export import read_frames
     d = cfg.model_dump()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    d["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    d["zenoh"]["listen"] = [f"tcp/127.0.0.1:{_free_port()}"]
     d["calibration"]["file"] = str(tmp / "calibration.json")
     rec, frames = tmp / "trial.isprec", tmp / "trial.frames"
     t0 = real.write_recording(rec, rows, cfg.segments(), d)
-    env = dict(__import__("os").environ, STATE_DIRECTORY=str(tmp))
     subprocess.run([str(Path(sys.executable).parent / "isptrackd"), "--replay", str(rec), "--fast",
-                    "--frames-out", str(frames)], check=True, env=env, stderr=subprocess.DEVNULL)
-    fr = read_frames(str(frames))
-    q = np.array([f["q"] for f in fr])
-    t = (np.array([f["t_ns"] for f in fr]) - t0 - hold_ns) * real.RATE / 1e9
-    out = np.full((n_opt, len(cfg.segments()), 3, 3), np.nan)
-    k = np.round(t).astype(np.int64)
-    ok = (np.abs(t - k) < real.RATE * 1e-4) & (k >= 0) & (k < n_opt)
-    out[k[ok]] = rot.matrix_from_quat(q[ok])
-    return {s: out[:, i] for i, s in enumerate(cfg.segments())}
+                    "--frames-out", str(frames)], check=True, env=dict(os.environ, STATE_DIRECTORY=str(tmp)),
+                   stderr=subprocess.DEVNULL)
+    t, R = _frames(frames, cfg.segments(), t0 + hold_ns)
+    k = np.round(t * real.RATE).astype(np.int64)
+    ok = (np.abs(t * real.RATE - k) < real.RATE * 1e-4) & (k >= 0) & (k < n_opt)
+    out = {}
+    for s, r in R.items():
+        out[s] = np.full((n_opt, 3, 3), np.nan)
+        out[s][k[ok]] = r[ok]
+    return out
 
 
 def run_live(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: int, tmp: Path):
     """The same rows live: each pack's samples encoded as SAMPLE frames (PROTOCOL.md, ideal device clocks)
     on a pseudo-terminal of its own, streamed in real time in 2 ms reads (bench/ptystream.py), read by a
     running ``isptrackd`` (its serial ports, clock alignment, automatic delay and prediction, loop), its
-    frames recorded over zenoh by ``isptrack record`` in another process. Each frame is put at the
-    instant its ``t_ns`` names, as :func:`run_daemon` does."""
+    frames recorded over zenoh by ``isptrack record`` in another process. Returns the frames' instants
+    (s from the recording's start, as their ``t_ns`` name them) and each segment's R_world_seg."""
     import os
-    import socket
     import subprocess
 
     from isptrack import protocol as P
-    from isptrack import rotations as rot
-    from isptrack.rows import ACC, GYR, MAG
-    from service.export import read_frames
     bindir = Path(sys.executable).parent
     ptys = tmp / "pty"
     ptys.mkdir()
     segs = cfg.segments()
     for i, (seg, r) in enumerate(zip(segs, rows)):
-        counts = np.concatenate([r[:, ACC] / P.REFERENCE_LSB[0], r[:, GYR] / P.REFERENCE_LSB[1],
-                                 r[:, MAG] / P.REFERENCE_LSB[2]], axis=1)
-        counts = np.clip(np.round(counts), -32768, 32767).astype(np.int64)
         t_us = (r[:, 0].astype(np.int64) // 1000 + 1_000_000 * (i + 1)) % 2**32
-        (ptys / f"{seg}.isp").write_bytes(P.encode_samples(0, np.arange(len(r)), t_us, counts))
+        (ptys / f"{seg}.isp").write_bytes(P.encode_samples(0, np.arange(len(r)), t_us, real.wire_counts(r)))
         np.save(ptys / f"{seg}.t.npy", r[:, 0].astype(np.int64))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _free_port()
     lines = ['subject = "s1"', "[zenoh]", 'mode = "router"', f'listen = ["tcp/127.0.0.1:{port}"]',
              "[calibration]", f'file = "{tmp / "calibration.json"}"']
     for seg in segs:
@@ -174,13 +178,9 @@ def run_live(cfg: cfgmod.Config, rows: list[np.ndarray], hold_ns: int, n_opt: in
         daemon.terminate()
         daemon.wait(20)
         stream.kill()
-    fr = read_frames(str(frames))
-    order = [fr[0]["segments"].index(s) for s in segs]
-    q = np.array([f["q"] for f in fr])[:, order]
-    t = (np.array([f["t_ns"] for f in fr]) - t0 - hold_ns) * 1e-9        # s from the recording's start
+    t, R = _frames(frames, segs, t0 + hold_ns)
     keep = (t >= 0) & (t < n_opt / real.RATE)
-    R = rot.matrix_from_quat(q[keep])
-    return t[keep], {s: R[:, i] for i, s in enumerate(segs)}
+    return t[keep], {s: r[keep] for s, r in R.items()}
 
 
 def live_lags(t: np.ndarray, R: dict, R_vqf_full: dict, k0: dict, step: int, t_from_s: float) -> list[float]:

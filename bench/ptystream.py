@@ -10,15 +10,14 @@ Usage: python bench/ptystream.py DIR [--burst-ms 2]
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
-import tty
 from pathlib import Path
 
 import numpy as np
 
 from isptrack import protocol as P
+from service.simpty import PtyPort
 
 
 def main() -> int:
@@ -29,13 +28,9 @@ def main() -> int:
     a = ap.parse_args()
     d = Path(a.dir)
     names = sorted(p.stem for p in d.glob("*.isp"))
-    fds, frames, times, info = {}, {}, {}, {}
+    ports, frames, times, info = {}, {}, {}, {}
     for i, n in enumerate(names):
-        m, s = os.openpty()
-        tty.setraw(s)
-        os.set_blocking(m, False)
-        os.symlink(os.ttyname(s), d / n)
-        fds[n] = (m, s)
+        ports[n] = PtyPort(d / n)                  # the simulator's own: a raw pty linked at DIR/<name>
         frames[n] = (d / f"{n}.isp").read_bytes()
         times[n] = np.load(d / f"{n}.t.npy")
         info[n] = P.encode_info(P.Info(0, f"KIEL{i:04d}", 1, 0, a.rate, *P.REFERENCE_LSB))
@@ -44,28 +39,21 @@ def main() -> int:
     t0 = time.monotonic_ns()
     print("t0", t0, flush=True)
     sent = {n: 0 for n in names}
-    pending = {n: bytearray(info[n]) for n in names}
+    for n in names:
+        ports[n].write(info[n])
     burst = int(a.burst_ms * 1e6)
     last_info = t0
     end = max(t[-1] for t in times.values())
     while True:
         now = time.monotonic_ns()
         el = (now - t0) // burst * burst                     # what the last read's window closed on
-        if now - last_info >= 1_000_000_000:
+        info_due = now - last_info >= 1_000_000_000
+        if info_due:
             last_info = now
-            for n in names:
-                pending[n] += info[n]
         for n in names:
             k = int(np.searchsorted(times[n], el, side="right"))
-            if k > sent[n]:
-                pending[n] += frames[n][31 * sent[n]:31 * k]
-                sent[n] = k
-            if pending[n]:
-                try:
-                    w = os.write(fds[n][0], pending[n])
-                    del pending[n][:w]
-                except BlockingIOError:
-                    pass
+            ports[n].write((info[n] if info_due else b"") + frames[n][31 * sent[n]:31 * k])
+            sent[n] = k
         if el > end + 500_000_000:
             break
         time.sleep(max(0.0, (burst - (time.monotonic_ns() - t0) % burst) * 1e-9))

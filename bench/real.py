@@ -76,8 +76,20 @@ def load_trial(name: str, data: Path = DEFAULT_DATA) -> Trial:
                  np.asarray(d.magn, float) * FIELD_UT, [str(x) for x in d.imu_location], markers)
 
 
+def _counts(x: np.ndarray, lsb: float) -> np.ndarray:
+    """Values in SI units as PROTOCOL.md's 16-bit counts of ``lsb`` each (rounded, saturated)."""
+    return np.clip(np.round(x / lsb), -32768, 32767)
+
+
 def _quantise(x: np.ndarray, lsb: float) -> np.ndarray:
-    return np.clip(np.round(x / lsb), -32768, 32767) * lsb
+    return _counts(x, lsb) * lsb
+
+
+def wire_counts(rows: np.ndarray) -> np.ndarray:
+    """Sample rows (n, 10) as a SAMPLE frame's counts (n, 9): acc, gyr, mag at the reference sensitivities."""
+    from isptrack.rows import ACC, GYR, MAG
+    return np.concatenate([_counts(rows[:, ACC], REFERENCE_LSB[0]), _counts(rows[:, GYR], REFERENCE_LSB[1]),
+                           _counts(rows[:, MAG], REFERENCE_LSB[2])], axis=1).astype(np.int64)
 
 
 def still_window(trial: Trial, segments: list[str], win_s: float = 0.5) -> tuple[int, int]:

@@ -196,6 +196,11 @@ class Geometry:
             off[s] = v(*o)
         return cls(off, dist)
 
+    def npose_positions(self, distal: bool = False) -> dict[str, np.ndarray]:
+        """Each segment's proximal joint (``distal``: its distal end) in the N-pose, world, m (facing north,
+        the hips' midpoint above the origin)."""
+        return _npose_positions(self, distal)
+
     def describe(self) -> list[dict]:
         """The model as rows: segment, parent, joint, proximal offset in the parent's frame, distal end,
         length, and the N-pose height of the proximal joint, m."""

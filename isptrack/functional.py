@@ -33,7 +33,7 @@ eigenproblem of 3x3 matrices, which also serves 2-DoF joints from their parent's
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -186,11 +186,9 @@ def resolve_signs(fits: list[AxisFit]) -> list[AxisFit]:
         if f.signed or not f.usable:
             out.append(f)
         elif not signed:
-            out.append(AxisFit(f.joint, f.segment, f.axis, f.d, f.excitation, f.planarity, False,
-                               f"{f.joint}'s axis has no sign until a knee or elbow flexes", False))
+            out.append(replace(f, usable=False, reason=f"{f.joint}'s axis has no sign until a knee or elbow flexes"))
         elif abs((f.d - ref + np.pi) % (2 * np.pi) - np.pi) > np.pi / 2:
-            d = (f.d + 2 * np.pi) % (2 * np.pi) - np.pi                # f.d + pi, in [-pi, pi)
-            out.append(AxisFit(f.joint, f.segment, -f.axis, float(d), f.excitation, f.planarity, True, "", False))
+            out.append(replace(f, axis=-f.axis, d=float((f.d + 2 * np.pi) % (2 * np.pi) - np.pi)))   # f.d + pi
         else:
             out.append(f)
     return out

@@ -71,10 +71,6 @@ class Daemon:
         segs = cfg.segments()
         self.segments = segs
         self.seg_index = {s: i for i, s in enumerate(segs)}
-        anchor = cfg.body.anchor
-        pinned = cfg.body.root in ("foot_l", "foot_r") and cfg.body.root in segs
-        # contacts and the centre of mass always; the root moves with the contacts unless it is held
-        self.root_mode = anchor if anchor != "contacts" or not pinned else "fixed"
         self.cal_path = Path(cfg.calibration.file)
         if not self.cal_path.is_absolute():
             self.cal_path = state_dir() / self.cal_path
@@ -83,6 +79,10 @@ class Daemon:
         self.realtime, self.realtime_reason = False, "not started"     # the loop's scheduling (health)
         cal = self._load_calibration() if replay is None else None
         self.tracker = Tracker.from_config(cfg, calibration=cal, gyr_range_rps=self._gyr_ranges())
+        # contacts and the centre of mass always; the root moves with the contacts unless it is held (or
+        # pinned at a foot: body.root)
+        anchor = cfg.body.anchor
+        self.root_mode = anchor if anchor != "contacts" or self.tracker.body.pin is None else "fixed"
         self.functional_proc: dict | None = None     # procedure=functional while it runs
         self._fn_saved = time.monotonic()
         self.calstore = sensorcal.Store(state_dir() / "sensors")

@@ -267,13 +267,13 @@ class BvhMotion(Motion):
                  speed: float = 1.0, **k):
         clip = read_bvh(path)
         clip.names = [n.split(":")[-1] for n in clip.names]
-        nm = names if isinstance(names, Names) else FAMILIES[names or family_of(clip.names)]
+        self.family = "custom" if isinstance(names, Names) else (names or family_of(clip.names))
+        nm = names if isinstance(names, Names) else FAMILIES[self.family]
         own = k.get("geometry") is None
         if own:                     # the clip's own body: its feet stay where the clip put them
             k["geometry"] = clip_geometry(clip, nm)
         super().__init__(*a, **k)
         self.own_geometry = own
-        self.family = names if isinstance(names, str) else (family_of(clip.names) if names is None else "custom")
         self.path = str(path)
         self.blend_s = blend_s
         self.clip_dt = clip.dt / speed
@@ -402,9 +402,7 @@ class BvhMotion(Motion):
         _, P = self._model_frames(flat)
         feet = [_IDX["foot_r"], _IDX["foot_l"]]
         rel = P[:, feet, :2] - P[:, :1, :2]                         # (n, 2, 2) the feet from the root
-        g = self.geometry
-        stand = float(g.offset["lower_trunk"][2] + g.offset["thigh_r"][2] + g.offset["shank_r"][2]
-                      + g.offset["foot_r"][2])
+        stand = float(self.geometry.npose_positions()["foot_r"][2])    # the N-pose's ankle height
         w = np.clip(1.0 - (P[:, feet, 2] - stand) / band_m, 0.0, 1.0)   # (n, 2) 1 on the floor
         wk = w[1:] * w[:-1]
         step = -(wk[:, :, None] * np.diff(rel, axis=0)).sum(1) / np.maximum(wk.sum(1), 1e-12)[:, None]
@@ -426,12 +424,9 @@ class BvhMotion(Motion):
         flat = self._d.copy()
         flat[:, 2] = 0.0
         _, P = self._model_frames(flat)
-        g = self.geometry
         ank = P[:, [_IDX["foot_r"], _IDX["foot_l"]], 2]          # ankle heights without the clip's vertical
         lowest = np.percentile(ank.min(1) + dvert, 5)
-        stand = float(g.offset["lower_trunk"][2] + g.offset["thigh_r"][2] + g.offset["shank_r"][2]
-                      + g.offset["foot_r"][2])                              # the N-pose's ankle height
-        return float(lowest - stand)
+        return float(lowest - self.geometry.npose_positions()["foot_r"][2])   # the N-pose's ankle height
 
 
 __all__ = ["Clip", "read_bvh", "Names", "FAMILIES", "family_of", "hinge_axis", "BvhMotion"]
